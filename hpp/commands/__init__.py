@@ -1,0 +1,1 @@
+"""One module per `hpp` subcommand (see :mod:`hpp.cli`)."""

@@ -1,0 +1,1 @@
+"""Readers, features, rasters and datasets."""
