@@ -1,0 +1,86 @@
+"""L_occ = top-k BCE + λ_Dice · Dice (paper Sec. III-F "Modular Objectives", after UniAD).
+
+Applied to the marginal-conditioned occupancy O^A and to every scale's attention mask M.
+Following the official code, the BCE keeps only the ``topk_ratio`` (0.25) largest per-pixel
+losses of each (sample, agent, frame) mask, which focuses the loss on the rare occupied cells
+and the hard negatives around them; the Dice term uses smoothing 1.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def topk_bce(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, topk_ratio: float) -> torch.Tensor:
+    """Mean over valid masks of the mean of each mask's top-k per-pixel BCE values.
+
+    Args:
+        logits: ``(K, P)`` one mask per row, P pixels.
+        target: ``(K, P)`` binary.
+        valid: ``(K,)`` bool, which masks count.
+        topk_ratio: fraction of pixels kept per mask (``k = max(1, round(ratio * P))``).
+    """
+    if not bool(valid.any()):
+        return logits.sum() * 0.0
+    per_pixel = F.binary_cross_entropy_with_logits(logits, target.to(logits.dtype), reduction="none")
+    k = max(1, int(round(topk_ratio * logits.shape[-1])))
+    per_mask = per_pixel.topk(k, dim=-1).values.mean(dim=-1)
+    return per_mask[valid].mean()
+
+
+def dice_loss(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, smooth: float = 1.0) -> torch.Tensor:
+    """Mean over valid masks of ``1 - (2 Σ p g + s) / (Σ p + Σ g + s)`` with ``p = σ(logits)``.
+
+    Shapes as in :func:`topk_bce`.
+    """
+    if not bool(valid.any()):
+        return logits.sum() * 0.0
+    prob = logits.sigmoid()
+    target = target.to(prob.dtype)
+    numerator = 2 * (prob * target).sum(-1) + smooth
+    denominator = prob.sum(-1) + target.sum(-1) + smooth
+    return (1 - numerator / denominator)[valid].mean()
+
+
+class OccupancyLoss(nn.Module):
+    """Top-k BCE + λ_Dice · Dice on per-agent occupancy.
+
+    Args:
+        dice_weight: λ_Dice (paper: 5).
+        topk_ratio: fraction of pixels in the BCE (official code: 0.25).
+    """
+
+    def __init__(self, dice_weight: float = 5.0, topk_ratio: float = 0.25):
+        super().__init__()
+        self.dice_weight = dice_weight
+        self.topk_ratio = topk_ratio
+
+    def forward(self, logits: torch.Tensor, target: torch.Tensor, agent_valid: torch.Tensor) -> torch.Tensor:
+        """
+        Args:
+            logits: ``(B, T, H, W, N_A)`` per-agent occupancy logits (any resolution).
+            target: ``(B, T, H', W', N_A)`` binary ground truth; max-pooled to the logits'
+                resolution when coarser (a cell is occupied if any fine cell inside is).
+            agent_valid: ``(B, N_A)`` bool; padded agents are excluded.
+        """
+        target = downsample_occupancy(target, logits.shape[2:4]).to(logits.dtype)
+        batch, frames, height, width, agents = logits.shape
+        flat_logits = logits.permute(0, 4, 1, 2, 3).reshape(batch * agents * frames, height * width)
+        flat_target = target.permute(0, 4, 1, 2, 3).reshape(batch * agents * frames, height * width)
+        valid = agent_valid[:, :, None].expand(batch, agents, frames).reshape(-1)
+        return (topk_bce(flat_logits, flat_target, valid, self.topk_ratio)
+                + self.dice_weight * dice_loss(flat_logits, flat_target, valid))
+
+
+def downsample_occupancy(target: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """``(B, T, H, W, N)`` occupancy → ``(B, T, h, w, N)`` by max-pooling (H, W multiples of h, w)."""
+    height, width = target.shape[2:4]
+    if (height, width) == tuple(size):
+        return target
+    if height % size[0] or width % size[1]:
+        raise ValueError(f"occupancy of {height}x{width} cannot be pooled to {size[0]}x{size[1]}")
+    batch, frames, _, _, agents = target.shape
+    grid = target.permute(0, 1, 4, 2, 3).reshape(batch * frames * agents, 1, height, width).float()
+    pooled = F.max_pool2d(grid, kernel_size=(height // size[0], width // size[1]))
+    return pooled.reshape(batch, frames, agents, size[0], size[1]).permute(0, 1, 3, 4, 2)

@@ -1,0 +1,99 @@
+"""Each loss term against a hand computation, with masked steps and padded agents."""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from hpp.losses.imitation import ImitationLoss, positive_mode
+from hpp.losses.interaction import InteractionLoss
+from hpp.losses.occupancy import OccupancyLoss, dice_loss, downsample_occupancy, topk_bce
+from hpp.losses.plan import PlanLoss
+
+
+def _bce(logit: float, y: float) -> float:
+    p = 1 / (1 + math.exp(-logit))
+    return -(y * math.log(p) + (1 - y) * math.log(1 - p))
+
+
+def test_topk_bce_keeps_the_largest_quarter():
+    logits = torch.tensor([[2.0, -1.0, 0.0, 3.0]])
+    target = torch.tensor([[0.0, 0.0, 1.0, 1.0]])
+    losses = sorted([_bce(2, 0), _bce(-1, 0), _bce(0, 1), _bce(3, 1)], reverse=True)
+    # 4 pixels * 0.25 = 1 pixel kept: the largest loss, BCE(2, 0).
+    assert math.isclose(topk_bce(logits, target, torch.tensor([True]), 0.25).item(), losses[0], rel_tol=1e-6)
+    assert math.isclose(topk_bce(logits, target, torch.tensor([True]), 0.5).item(), sum(losses[:2]) / 2, rel_tol=1e-6)
+
+
+def test_dice_hand_case_and_invalid_masks_ignored():
+    logits = torch.tensor([[0.0, 0.0], [50.0, -50.0]])
+    target = torch.tensor([[1.0, 0.0], [1.0, 0.0]])
+    # Row 0: p = (0.5, 0.5): 1 - (2*0.5 + 1) / (1 + 1 + 1) = 1/3. Row 1 is perfect: ~0.
+    assert math.isclose(dice_loss(logits, target, torch.tensor([True, False])).item(), 1 / 3, rel_tol=1e-6)
+    assert math.isclose(dice_loss(logits, target, torch.tensor([True, True])).item(), 1 / 6, rel_tol=1e-5)
+
+
+def test_occupancy_loss_ignores_padded_agents_and_pools_targets():
+    torch.manual_seed(0)
+    logits = torch.randn(1, 2, 4, 4, 3)
+    target = torch.zeros(1, 2, 8, 8, 3, dtype=torch.bool)
+    target[0, 0, 0:2, 0:2, 0] = True
+    valid = torch.tensor([[True, True, False]])
+    loss = OccupancyLoss()(logits, target, valid)
+    changed = logits.clone()
+    changed[..., 2] = 100.0  # the padded agent's logits must not matter
+    assert torch.allclose(loss, OccupancyLoss()(changed, target, valid))
+    pooled = downsample_occupancy(target, (4, 4))
+    assert pooled[0, 0, 0, 0, 0] == 1 and pooled.sum() == 1
+    expected = OccupancyLoss()(logits, pooled, valid)
+    assert torch.allclose(loss, expected)
+
+
+def test_imitation_loss_hand_case_with_masked_step():
+    # One agent, two modes, two steps; the second step is invalid, so the positive mode is
+    # chosen at step 0: mode 1 (distance 0) beats mode 0 (distance 1).
+    traj = torch.tensor([[[[[1.0, 0.0], [9.0, 9.0]], [[0.0, 0.0], [50.0, 50.0]]]]])
+    log_sigma = torch.zeros_like(traj)
+    log_sigma[..., 1, :, :] = math.log(2.0)
+    scores = torch.tensor([[[0.0, 0.0]]])
+    target = torch.zeros(1, 1, 2, 2)
+    valid = torch.tensor([[[True, False]]])
+    assert positive_mode(traj, target, valid).item() == 1
+    loss = ImitationLoss()(traj, log_sigma, scores, target, valid, torch.tensor([[True]]))
+    nll = 2 * math.log(2.0) + 0.0  # log σx + log σy, Δ = 0
+    assert math.isclose(loss.item(), nll + math.log(2.0), rel_tol=1e-6)  # + CE of uniform over 2
+
+
+def test_imitation_loss_padded_agent_has_no_influence():
+    torch.manual_seed(1)
+    traj = torch.randn(2, 3, 4, 5, 2)
+    log_sigma = torch.randn_like(traj) * 0.1
+    scores = torch.randn(2, 3, 4)
+    target = torch.randn(2, 3, 5, 2)
+    valid = torch.ones(2, 3, 5, dtype=torch.bool)
+    mask = torch.tensor([[True, True, False], [True, False, False]])
+    loss = ImitationLoss()(traj, log_sigma, scores, target, valid, mask)
+    traj2 = traj.clone()
+    traj2[0, 2] += 100
+    traj2[1, 1:] -= 50
+    assert torch.allclose(loss, ImitationLoss()(traj2, log_sigma, scores, target, valid, mask))
+
+
+def test_interaction_loss_hand_case():
+    # Agent 0 at (0,0) and agent 1's previous level at (1,0): D = 1 < 3 -> 1 / (1 + 1) = 0.5.
+    current = torch.zeros(1, 3, 1, 1, 2)
+    current[0, 1, 0, 0] = torch.tensor([10.0, 0.0])
+    current[0, 2, 0, 0] = torch.tensor([0.5, 0.0])  # padded agent: ignored on both sides
+    previous = current.clone()
+    previous[0, 1, 0, 0] = torch.tensor([1.0, 0.0])
+    mask = torch.tensor([[True, True, False]])
+    loss = InteractionLoss(collision_distance=3.0)(current, previous, mask)
+    # Agent 0: 0.5 (against 1 at distance 1). Agent 1 (at 10, 0): far from 0's previous (0, 0): 0.
+    assert math.isclose(loss.item(), 0.25, rel_tol=1e-6)
+
+
+def test_plan_loss_masked_mean_distance():
+    plan = torch.tensor([[[3.0, 4.0], [0.0, 0.0], [1.0, 0.0]]])
+    target = torch.zeros(1, 3, 2)
+    valid = torch.tensor([[True, False, True]])
+    assert math.isclose(PlanLoss()(plan, target, valid).item(), (5 + 1) / 2)
