@@ -1,0 +1,93 @@
+"""A sampler and data loader that resume mid-epoch exactly where a killed run stopped.
+
+Lightning saves and restores the state of any data loader that has ``state_dict`` /
+``load_state_dict`` (its ``_Stateful`` protocol), so :class:`ResumableDataLoader` records how
+many batches of the current epoch were consumed and :class:`ResumableSampler` skips them on
+resume. The order of an epoch is a pure function of ``(seed, epoch)``, so the resumed run sees
+exactly the samples the killed run had not seen yet. The sampler also partitions the data across
+DDP ranks itself (like ``DistributedSampler``), so Lightning's automatic sampler replacement must
+be off (``Trainer(use_distributed_sampler=False)``).
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Iterator
+
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+
+class ResumableSampler(Sampler[int]):
+    """Deterministic (optionally shuffled) order, partitioned over ranks, resumable.
+
+    Args:
+        num_samples: dataset length.
+        shuffle: permute each epoch with ``torch.Generator().manual_seed(seed + epoch)``.
+        seed: base seed.
+        rank, world_size: DDP partition; every rank gets ``ceil(N / world_size)`` indices
+            (padding by wrapping, as ``DistributedSampler`` does).
+    """
+
+    def __init__(self, num_samples: int, shuffle: bool = True, seed: int = 0, rank: int = 0, world_size: int = 1):
+        self.num_samples = num_samples
+        self.shuffle = shuffle
+        self.seed = seed
+        self.rank = rank
+        self.world_size = world_size
+        self.epoch = 0
+        self.start = 0  # indices of this epoch already consumed (restored on resume)
+
+    def set_epoch(self, epoch: int) -> None:
+        if epoch != self.epoch:
+            self.start = 0
+        self.epoch = epoch
+
+    def _epoch_order(self) -> list[int]:
+        if self.shuffle:
+            generator = torch.Generator().manual_seed(self.seed + self.epoch)
+            order = torch.randperm(self.num_samples, generator=generator).tolist()
+        else:
+            order = list(range(self.num_samples))
+        per_rank = math.ceil(self.num_samples / self.world_size) if self.num_samples else 0
+        total = per_rank * self.world_size
+        order = (order * math.ceil(total / max(len(order), 1)))[:total] if order else []
+        return order[self.rank:total:self.world_size]
+
+    def __iter__(self) -> Iterator[int]:
+        order = self._epoch_order()[self.start:]
+        self.start = 0  # a later epoch starts from the beginning
+        return iter(order)
+
+    def __len__(self) -> int:
+        return math.ceil(self.num_samples / self.world_size) if self.num_samples else 0
+
+
+class ResumableDataLoader(DataLoader):
+    """A :class:`DataLoader` over a :class:`ResumableSampler` with ``state_dict``."""
+
+    def __init__(self, dataset: Dataset, sampler: ResumableSampler, batch_size: int, **kwargs: Any):
+        super().__init__(dataset, batch_size=batch_size, sampler=sampler, **kwargs)
+        self._batches_done = 0
+        self._resume_batches = 0
+
+    def __iter__(self):
+        sampler: ResumableSampler = self.sampler  # type: ignore[assignment]
+        if self._resume_batches:
+            sampler.start = self._resume_batches * self.batch_size
+            self._batches_done = self._resume_batches
+            self._resume_batches = 0
+        else:
+            self._batches_done = 0
+        for batch in super().__iter__():
+            self._batches_done += 1
+            yield batch
+
+    def state_dict(self) -> dict[str, Any]:
+        sampler: ResumableSampler = self.sampler  # type: ignore[assignment]
+        return {"epoch": sampler.epoch, "batches_done": self._batches_done, "seed": sampler.seed}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        sampler: ResumableSampler = self.sampler  # type: ignore[assignment]
+        sampler.epoch = int(state["epoch"])
+        sampler.seed = int(state["seed"])
+        self._resume_batches = int(state["batches_done"])

@@ -1,0 +1,1 @@
+"""Pictures for checking data and predictions by eye (matplotlib, Agg backend)."""
