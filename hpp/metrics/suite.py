@@ -1,0 +1,246 @@
+"""Evaluation accumulator for ``hpp eval``: planning, motion and occupancy metrics of a model (or
+a baseline) on :class:`~hpp.data.batch.HPPBatch` ground truth, and the paper-style table.
+
+Choices (documented here because they decide the numbers):
+
+* **Planning** (Table 6, GameFormer/DIPP conventions, :mod:`hpp.metrics.planning`): the ego is slot
+  0; GT = ``agent_future[:, 0]``. Collision: circle model of the plan (heading from consecutive
+  plan points, GameFormer's ``atan2(dy, clip(dx, 1e-3))``; ego size from the last history step)
+  against the logged futures of every other slot that is valid now, step by step where their
+  future is valid (GameFormer checks only its 10 predicted neighbours). Miss: 4.5 m to the
+  nearest valid GT point. L2 **at** 1/3/5 s = step ``round(s/dt) - 1`` (9/29/49 at 10 Hz), over
+  samples whose GT is valid at that step; horizons beyond ``min(plan, future)`` are absent
+  (the tiny preset's 3 s plan has no ``l2_5s``).
+* **Motion**: the target agents of a sample are its ``agent_predict`` slots when any non-ego slot
+  has it set, otherwise every valid non-ego slot (the ego is the planner's, never a motion
+  target). minADE/minFDE are marginal over all given modes (FDE at each agent's last valid
+  step); JADE/JFDE share one mode index across a sample's targets (one scene per sample);
+  ``miss_rate`` is the WOMD velocity-scaled miss rate of each target at the largest WOMD
+  measurement time (3/5/8 s) inside the horizon (the 3 s thresholds at the last step when the
+  horizon is shorter), over its 6 best-scored modes.
+* **Occupancy** (Table 5, :mod:`hpp.metrics.occupancy_flow`): Waymo metrics per sample, averaged
+  over samples, from ``occ_observed``, ``occ_occluded``, ``flow``, ``flow_origin_occupancy``.
+
+Every accumulator is a torchmetrics ``Metric`` with summed states, so ``compute()`` is
+DDP-correct when the suite is updated on every rank.
+"""
+from __future__ import annotations
+
+import math
+from typing import Optional
+
+import torch
+
+from hpp.config import DataConfig
+from hpp.data.batch import HPPBatch
+from hpp.metrics._common import step_index
+from hpp.metrics.motion import (WAYMO_MEASURE_SECONDS, WAYMO_MISS_THRESHOLDS, JointADE, JointFDE,
+                                MinADE, MinFDE, waymo_motion_step_stats)
+from hpp.metrics.occupancy_flow import OccupancyFlowMetrics
+from hpp.metrics.planning import (MISS_THRESHOLD_M, CollisionRate, FlagRate, MissRate, PlanL2At,
+                                  heading_from_plan)
+
+PLAN_SECONDS = (1.0, 3.0, 5.0)
+
+
+def motion_targets(batch: HPPBatch) -> torch.Tensor:
+    """``(B, N_A)`` bool motion targets (see module docstring); slot 0 always False."""
+    valid = batch.agent_valid.to(torch.bool).clone()
+    valid[:, 0] = False
+    predict = batch.agent_predict.to(torch.bool) & valid
+    use_predict = predict.any(-1, keepdim=True)
+    return torch.where(use_predict, predict, valid)
+
+
+def waymo_horizon(num_steps: int, dt: float) -> tuple[int, tuple[float, float], float]:
+    """(step index, (lat, lon) thresholds, seconds) of the motion miss rate for a horizon."""
+    fitting = [s for s in WAYMO_MEASURE_SECONDS if step_index(s, dt) < num_steps]
+    if fitting:
+        s = fitting[-1]
+        return step_index(s, dt), WAYMO_MISS_THRESHOLDS[s], s
+    return num_steps - 1, WAYMO_MISS_THRESHOLDS[WAYMO_MEASURE_SECONDS[0]], num_steps * dt
+
+
+class EvalSuite:
+    """Accumulates the metrics of ``hpp eval`` over batches.
+
+    Args:
+        data_cfg: the preset's :class:`DataConfig` (``dt``, grid).
+        miss_threshold: planning miss distance (GameFormer: 4.5 m).
+        count_empty_scenarios: occupancy scenarios without any GT waypoint score 0 (Waymo
+            ``_mean([])``) when True, are skipped when False.
+    """
+
+    def __init__(self, data_cfg: DataConfig, miss_threshold: float = MISS_THRESHOLD_M,
+                 count_empty_scenarios: bool = True):
+        self.data_cfg = data_cfg
+        self.dt = data_cfg.dt
+        self.collision = CollisionRate()
+        self.plan_miss = MissRate(miss_threshold)
+        self.plan_l2 = PlanL2At(PLAN_SECONDS, self.dt)
+        self.min_ade, self.min_fde = MinADE(), MinFDE()
+        self.jade, self.jfde = JointADE(), JointFDE()
+        self.motion_miss = FlagRate()
+        self.occupancy = OccupancyFlowMetrics(count_empty_scenarios=count_empty_scenarios)
+        self.num_samples = 0
+        self._plan_len: Optional[int] = None
+        self._motion_seen = False
+        self._occ_seen = False
+
+    def metrics(self) -> list:
+        return [self.collision, self.plan_miss, self.plan_l2, self.min_ade, self.min_fde, self.jade,
+                self.jfde, self.motion_miss, self.occupancy]
+
+    def reset(self) -> None:
+        for m in self.metrics():
+            m.reset()
+        self.num_samples, self._plan_len, self._motion_seen, self._occ_seen = 0, None, False, False
+
+    @torch.no_grad()
+    def update(self, batch: HPPBatch, predictions: Optional[torch.Tensor], scores: Optional[torch.Tensor],
+               plan: Optional[torch.Tensor], occupancy_observed: Optional[torch.Tensor] = None,
+               occupancy_occluded: Optional[torch.Tensor] = None,
+               flow: Optional[torch.Tensor] = None) -> None:
+        """Add one batch.
+
+        Args:
+            predictions: ``(B, N_A, M, T, 2)`` ego-frame agent futures (slot 0 ignored) or None.
+            scores: ``(B, N_A, M)`` mode scores (any positive scale) or None.
+            plan: ``(B, T_p, 2)`` ego plan or None.
+            occupancy_observed / occupancy_occluded: ``(B, T_occ, H, W)`` probabilities or None.
+            flow: ``(B, T_occ, H, W, 2)`` backward flow (d_col, d_row) in cells or None.
+        """
+        self.num_samples += batch.batch_size
+        fut = batch.agent_future.to(torch.float64)
+        fut_valid = batch.agent_future_valid.to(torch.bool)
+        if plan is not None:
+            self._update_planning(batch, plan.to(torch.float64), fut, fut_valid)
+        if predictions is not None:
+            self._update_motion(batch, predictions.to(torch.float64),
+                                None if scores is None else scores.to(torch.float64), fut, fut_valid)
+        if occupancy_observed is not None:
+            self._occ_seen = True
+            self.occupancy.update(batch.occ_observed, batch.occ_occluded, batch.flow,
+                                  batch.flow_origin_occupancy, occupancy_observed, occupancy_occluded,
+                                  flow)
+
+    def _update_planning(self, batch, plan, fut, fut_valid) -> None:
+        t = min(plan.shape[1], fut.shape[2])
+        self._plan_len = t if self._plan_len is None else min(self._plan_len, t)
+        plan = plan[:, :t]
+        gt, gt_valid = fut[:, 0, :t, :2], fut_valid[:, 0, :t]
+        size = batch.agent_history[:, :, -1, 6:8].to(torch.float64)
+        ego_xyh = torch.cat([plan, heading_from_plan(plan).unsqueeze(-1)], -1)
+        others_valid = fut_valid[:, 1:, :t] & batch.agent_valid[:, 1:, None].to(torch.bool)
+        self.collision.update(ego_xyh, size[:, 0], fut[:, 1:, :t, :3], size[:, 1:], others_valid)
+        self.plan_miss.update(plan, gt, gt_valid)
+        self.plan_l2.update(plan, gt, gt_valid)
+
+    def _update_motion(self, batch, pred, scores, fut, fut_valid) -> None:
+        self._motion_seen = True
+        t = min(pred.shape[3], fut.shape[2])
+        pred = pred[..., :t, :2]
+        target = motion_targets(batch)
+        gt = fut[:, :, :t, :2]
+        valid = fut_valid[:, :, :t] & target[..., None]
+        self.min_ade.update(pred, gt, valid)
+        self.min_fde.update(pred, gt, valid)
+        self.jade.update(pred, gt, valid)
+        self.jfde.update(pred, gt, valid)
+        # WOMD miss rate, one marginal prediction per target agent.
+        step, (lat, lon), _ = waymo_horizon(t, self.dt)
+        b, n, m = pred.shape[:3]
+        if scores is None:
+            scores = torch.ones(b, n, m, dtype=torch.float64)
+        sel = target.reshape(-1)
+        hist = batch.agent_history[:, :, -1].to(torch.float64)
+        speed = torch.linalg.vector_norm(hist[..., 4:6], dim=-1).reshape(-1, 1)[sel]
+        st = waymo_motion_step_stats(pred.reshape(b * n, m, 1, t, 2)[sel], scores.reshape(b * n, m)[sel],
+                                     gt.reshape(b * n, 1, t, 2)[sel],
+                                     fut[:, :, :t, 2].reshape(b * n, 1, t)[sel],
+                                     valid.reshape(b * n, 1, t)[sel], speed, step, lat, lon)
+        self.motion_miss.update(st["miss"], st["fde_ok"])
+
+    def compute(self) -> dict:
+        """Nested results (floats; NaN where nothing was measurable); groups whose output was
+        never given are absent."""
+        out: dict = {"num_samples": self.num_samples}
+        if self._plan_len is not None:
+            l2 = self.plan_l2.compute()
+            plan = {"collision_rate": float(self.collision.compute()),
+                    "miss_rate": float(self.plan_miss.compute())}
+            for i, s in enumerate(PLAN_SECONDS):
+                if step_index(s, self.dt) < self._plan_len:
+                    plan[f"l2_{s:g}s"] = float(l2[i])
+            out["planning"] = plan
+        if self._motion_seen:
+            out["motion"] = {"minADE": float(self.min_ade.compute()), "minFDE": float(self.min_fde.compute()),
+                             "miss_rate": float(self.motion_miss.compute()),
+                             "JADE": float(self.jade.compute()), "JFDE": float(self.jfde.compute())}
+        if self._occ_seen:
+            out["occupancy"] = {k: float(v) for k, v in self.occupancy.compute().items()}
+        return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Paper-style tables
+# ---------------------------------------------------------------------------------------------
+
+def _get(res: Optional[dict], group: str, key: str) -> float:
+    if res is None:
+        return math.nan
+    v = res.get(group, {}).get(key)
+    return math.nan if v is None else float(v)
+
+
+def _render(title: str, header: list[str], rows: list[list[str]]) -> str:
+    widths = [max(len(r[i]) for r in [header] + rows) for i in range(len(header))]
+    line = lambda r: " | ".join(c.ljust(w) if i == 0 else c.rjust(w)  # noqa: E731
+                                for i, (c, w) in enumerate(zip(r, widths)))
+    sep = "-+-".join("-" * w for w in widths)
+    return "\n".join([title, line(header), sep] + [line(r) for r in rows])
+
+
+def _fmt(v: float, scale: float = 1.0, digits: int = 3) -> str:
+    return "-" if v is None or math.isnan(v) else f"{v * scale:.{digits}f}"
+
+
+def format_table(results: dict, baseline: Optional[dict] = None, model_name: str = "HPP",
+                 baseline_name: str = "Constant velocity") -> str:
+    """Tables in the layout of the paper's Table 6 (open-loop planning: collision %, miss %,
+    planning L2 @1/3/5 s, JADE/JFDE), Table 5 (occupancy flow: AUC-obs., AUC-occ., EPE-f., AUC-FT
+    in percent; soft-IoU columns appended) and a motion table (minADE, minFDE, MR %), one row per
+    method (``baseline`` as an extra row beside the model's). Groups absent from both results are
+    skipped; missing values print as ``-``."""
+    methods = [(model_name, results)] + ([(baseline_name, baseline)] if baseline is not None else [])
+    has = lambda g: any(r is not None and g in r for _, r in methods)  # noqa: E731
+    parts = [f"Samples: {results.get('num_samples', 0)}"
+             + (f" (baseline: {baseline.get('num_samples', 0)})" if baseline is not None else "")]
+    if has("planning") or has("motion"):
+        header = ["Method", "Collision rate (%)", "Miss rate (%)", "L2 @1 s", "L2 @3 s", "L2 @5 s",
+                  "JADE", "JFDE"]
+        rows = [[name, _fmt(_get(r, "planning", "collision_rate"), 100, 2),
+                 _fmt(_get(r, "planning", "miss_rate"), 100, 2),
+                 _fmt(_get(r, "planning", "l2_1s")), _fmt(_get(r, "planning", "l2_3s")),
+                 _fmt(_get(r, "planning", "l2_5s")), _fmt(_get(r, "motion", "JADE")),
+                 _fmt(_get(r, "motion", "JFDE"))] for name, r in methods]
+        parts.append(_render("Open-loop planning (Table 6 layout; planning error and prediction "
+                             "error in m)", header, rows))
+    if has("motion"):
+        header = ["Method", "minADE", "minFDE", "MR (%)"]
+        rows = [[name, _fmt(_get(r, "motion", "minADE")), _fmt(_get(r, "motion", "minFDE")),
+                 _fmt(_get(r, "motion", "miss_rate"), 100, 1)] for name, r in methods]
+        parts.append(_render("Motion prediction (m; MR = WOMD velocity-scaled miss rate)", header, rows))
+    if has("occupancy"):
+        header = ["Method", "AUC-obs.", "AUC-occ.", "EPE-f.", "AUC-FT", "sIoU-obs.", "sIoU-occ.",
+                  "sIoU-FT"]
+        rows = [[name, _fmt(_get(r, "occupancy", "auc_observed"), 100, 1),
+                 _fmt(_get(r, "occupancy", "auc_occluded"), 100, 1),
+                 _fmt(_get(r, "occupancy", "epe"), 1, 2),
+                 _fmt(_get(r, "occupancy", "flow_grounded_auc"), 100, 1),
+                 _fmt(_get(r, "occupancy", "soft_iou_observed"), 100, 1),
+                 _fmt(_get(r, "occupancy", "soft_iou_occluded"), 100, 1),
+                 _fmt(_get(r, "occupancy", "flow_grounded_soft_iou"), 100, 1)] for name, r in methods]
+        parts.append(_render("Occupancy flow (Table 5 layout; AUC / soft-IoU in %, EPE in grid cells)",
+                             header, rows))
+    return "\n\n".join(parts)
