@@ -1,0 +1,89 @@
+"""`hpp eval`: benchmark metrics of HPP (or a baseline) over every sample of the given scenarios."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "eval", help="open-loop metrics of HPP or a baseline (JSON + paper-style tables)",
+        description="Runs the model (default: the shipped checkpoint) or a baseline over every sample of "
+                    "the scenarios and writes planning/motion/occupancy metrics. With the model, the "
+                    "constant-velocity baseline is evaluated on the same samples and shown beside it.")
+    parser.add_argument("--checkpoint", default=None, help="checkpoint (default: the shipped one)")
+    parser.add_argument("--data", nargs="+", required=True, metavar="PATH")
+    parser.add_argument("--out", required=True, metavar="metrics.json")
+    parser.add_argument("--preset", default=None, help="preset (default: the checkpoint's; tiny for baselines)")
+    parser.add_argument("--split", default=None, choices=["train", "val"], help="only this split")
+    parser.add_argument("--refine", action=argparse.BooleanOptionalAction, default=False,
+                        help="refine the plan with hybrid-prediction guidance")
+    parser.add_argument("--baseline", choices=["constant-velocity", "log"], default=None,
+                        help="evaluate a baseline instead of the model")
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--max-samples", type=int, default=None)
+    parser.add_argument("--num-workers", type=int, default=0)
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+    from torch.utils.data import DataLoader, Subset
+    from tqdm import tqdm
+
+    from hpp.data.batch import collate
+    from hpp.data.dataset import ScenarioDataset
+    from hpp.inference import constant_velocity, load_checkpoint, log_replay, predict
+    from hpp.metrics.suite import EvalSuite, format_table
+    from hpp.presets import get_preset
+
+    model = None
+    if args.baseline is None:
+        try:
+            model, preset = load_checkpoint(args.checkpoint)
+        except (FileNotFoundError, ValueError) as error:
+            print(f"hpp eval: {error}", file=sys.stderr)
+            return 2
+        if args.preset and args.preset != preset.name:
+            print(f"hpp eval: checkpoint is preset {preset.name!r}, not {args.preset!r}", file=sys.stderr)
+            return 2
+    else:
+        preset = get_preset(args.preset or "tiny")
+    data_cfg = preset.data
+    dataset = ScenarioDataset(args.data, data_cfg, split=args.split)
+    if args.max_samples is not None:
+        dataset_view = Subset(dataset, range(min(args.max_samples, len(dataset))))
+    else:
+        dataset_view = dataset
+    if len(dataset_view) == 0:
+        print("hpp eval: no samples in the given data", file=sys.stderr)
+        return 2
+    loader = DataLoader(dataset_view, batch_size=args.batch_size, collate_fn=collate, num_workers=args.num_workers)
+    suite = EvalSuite(data_cfg)
+    baseline_suite = EvalSuite(data_cfg) if model is not None else None
+    fallbacks = 0
+    for batch in tqdm(loader, desc="eval", unit="batch", file=sys.stderr):
+        if model is not None:
+            pred = predict(model, batch, data_cfg, preset.refine if args.refine else None)
+            fallbacks += pred.num_refine_fallbacks
+            cv = constant_velocity(batch, data_cfg)
+            baseline_suite.update(batch, cv.trajectories, cv.scores, cv.plan, cv.occupancy, None, cv.flow)
+        else:
+            pred = (constant_velocity if args.baseline == "constant-velocity" else log_replay)(batch, data_cfg)
+        suite.update(batch, pred.trajectories, pred.scores, pred.final_plan, pred.occupancy, None, pred.flow)
+    results = suite.compute()
+    method = args.baseline or ("HPP + refinement" if args.refine else "HPP")
+    results["config"] = {"method": method, "preset": preset.name, "checkpoint": None if model is None else
+                         str(args.checkpoint or "default"), "refine": bool(args.refine), "split": args.split,
+                         "data": [str(p) for p in args.data], "skipped_inputs": dataset.skipped,
+                         "refine_fallbacks": fallbacks}
+    baseline = None
+    if baseline_suite is not None:
+        baseline = baseline_suite.compute()
+        results["constant_velocity"] = baseline
+    with open(args.out, "w") as handle:
+        json.dump(results, handle, indent=1, default=float)
+    print(format_table(results, baseline, model_name=method))
+    print(f"{results['num_samples']} samples, {len(dataset.skipped)} skipped inputs; wrote {args.out}")
+    return 0

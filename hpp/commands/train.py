@@ -1,0 +1,47 @@
+"""`hpp train`: Lightning training from one CPU to multi-node DDP."""
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "train", help="train HPP (Lightning; CPU, GPU, multi-node DDP)",
+        description="Train on raw scenario files or a directory of shards from `hpp prepare`. Writes "
+                    "RUN_DIR/config.json, CSV and TensorBoard logs, checkpoints/last.ckpt and best.ckpt.")
+    parser.add_argument("--preset", default="tiny", help="preset name (default: tiny)")
+    parser.add_argument("--data", nargs="+", required=True, metavar="PATH", help="scenario files/dirs or a shard dir")
+    parser.add_argument("--out", required=True, metavar="RUN_DIR")
+    parser.add_argument("--epochs", type=int, default=20)
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--lr", type=float, default=1e-4)
+    parser.add_argument("--warmup-epochs", type=int, default=0, help="epochs of stage 1 of the two-stage schedule")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--num-workers", type=int, default=0)
+    parser.add_argument("--no-every-agent-ego", action="store_true", help="train on the recorded ego only")
+    parser.add_argument("--devices", default="1", help="devices per node (int or 'auto')")
+    parser.add_argument("--num-nodes", type=int, default=1)
+    parser.add_argument("--strategy", default="auto", help="e.g. ddp, ddp_spawn, auto")
+    parser.add_argument("--accelerator", default="auto", help="cpu, gpu, auto")
+    parser.add_argument("--precision", default="32-true", help="e.g. 32-true, bf16-mixed")
+    parser.add_argument("--resume", action="store_true", help="continue RUN_DIR from checkpoints/last.ckpt")
+    parser.add_argument("--max-steps", type=int, default=-1)
+    parser.add_argument("--max-train-samples", type=int, default=None)
+    parser.add_argument("--max-val-samples", type=int, default=None)
+    parser.add_argument("--checkpoint-every", type=int, default=50, help="refresh last.ckpt every N steps")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from hpp.train import TrainConfig, train
+
+    cfg = TrainConfig(preset=args.preset, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+                      warmup_epochs=args.warmup_epochs, seed=args.seed, num_workers=args.num_workers,
+                      every_agent_ego=not args.no_every_agent_ego, checkpoint_every_n_steps=args.checkpoint_every)
+    devices = args.devices if args.devices == "auto" else int(args.devices)
+    best = train(cfg, args.data, args.out, devices=devices, num_nodes=args.num_nodes, strategy=args.strategy,
+                 precision=args.precision, accelerator=args.accelerator, resume=args.resume,
+                 max_steps=args.max_steps, max_train_samples=args.max_train_samples,
+                 max_val_samples=args.max_val_samples)
+    print(f"best checkpoint: {best}")
+    return 0

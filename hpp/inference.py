@@ -1,0 +1,123 @@
+"""Checkpoints and prediction: the model (or a baseline) on a batch → typed predictions.
+
+:data:`DEFAULT_CHECKPOINT` is the trained model shipped with the package (``hpp/assets``); every
+command that takes ``--checkpoint`` defaults to it. A checkpoint is either a Lightning ``.ckpt``
+from `hpp train` or the compact ``.pt`` export (:func:`export_checkpoint`: weights, preset and
+configs, no optimiser state).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from hpp.data.batch import HPPBatch
+
+ASSETS = Path(__file__).resolve().parent / "assets"
+DEFAULT_CHECKPOINT = ASSETS / "hpp_tiny.pt"
+
+
+@dataclass
+class Prediction:
+    """What a planner predicts for a batch (ego frame).
+
+    Attributes:
+        trajectories: ``(B, N_A, M, T, 2)`` marginal mode means (last reasoning level).
+        scores: ``(B, N_A, M)`` mode probabilities.
+        plan: ``(B, T_p, 2)`` the network (or baseline) plan.
+        occupancy: ``(B, T_occ, H, W)`` joint occupancy probabilities of the agents observed now,
+            or ``None``.
+        refined_plan: ``(B, T_p, 2)`` after hybrid-prediction refinement, or ``None``.
+        num_refine_fallbacks: samples where the refinement returned the network plan.
+        flow: ``(B, T_occ, H, W, 2)`` backward flow (d_col, d_row) in cells, or ``None``.
+    """
+    trajectories: torch.Tensor
+    scores: torch.Tensor
+    plan: torch.Tensor
+    occupancy: torch.Tensor | None = None
+    refined_plan: torch.Tensor | None = None
+    num_refine_fallbacks: int = 0
+    flow: torch.Tensor | None = None
+
+    @property
+    def final_plan(self) -> torch.Tensor:
+        return self.refined_plan if self.refined_plan is not None else self.plan
+
+
+def export_checkpoint(ckpt_path: str | Path, out_path: str | Path) -> Path:
+    """Write the compact ``.pt`` form of a Lightning checkpoint (weights in float32)."""
+    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    train_cfg = ckpt["hyper_parameters"]["train_cfg"]
+    state = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
+    out_path = Path(out_path)
+    torch.save({"format": "hpp-checkpoint-v1", "preset": train_cfg["preset"], "train_cfg": train_cfg,
+                "state_dict": state, "epoch": ckpt.get("epoch"), "global_step": ckpt.get("global_step")}, out_path)
+    return out_path
+
+
+def load_checkpoint(path: str | Path | None = None, map_location: str | torch.device = "cpu"):
+    """Load a checkpoint → ``(model in eval mode, Preset)``; ``None`` loads :data:`DEFAULT_CHECKPOINT`."""
+    from hpp.presets import build_model, get_preset
+    path = Path(path) if path is not None else DEFAULT_CHECKPOINT
+    if not path.exists():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    ckpt = torch.load(path, map_location=map_location, weights_only=False)
+    if ckpt.get("format") == "hpp-checkpoint-v1":
+        preset_name, state = ckpt["preset"], ckpt["state_dict"]
+    elif "state_dict" in ckpt and "hyper_parameters" in ckpt:
+        preset_name = ckpt["hyper_parameters"]["train_cfg"]["preset"]
+        state = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
+    else:
+        raise ValueError(f"{path} is neither an hpp export nor a Lightning checkpoint of hpp")
+    preset = get_preset(preset_name)
+    model = build_model(preset)
+    model.load_state_dict(state)
+    model.eval()
+    return model, preset
+
+
+def joint_occupancy_probability(output: Any) -> torch.Tensor:
+    """``(B, T_occ, H, W)`` probabilities of the model's joint occupancy O = max_A O^A."""
+    return output.occ_joint_logits.float().sigmoid()
+
+
+@torch.no_grad()
+def predict(model: torch.nn.Module, batch: HPPBatch, data_cfg: Any, refine_cfg: Any | None = None) -> Prediction:
+    """Run HPP on a batch; refine the plan when ``refine_cfg`` is given."""
+    output = model(batch)
+    trajectories = output.trajectories[-1].float()
+    scores = output.scores[-1].float().softmax(-1)
+    occupancy = joint_occupancy_probability(output)
+    plan = output.plan[..., :2].float()
+    prediction = Prediction(trajectories, scores, plan, occupancy)
+    if refine_cfg is not None:
+        from hpp.refine import refine_batch
+        result = refine_batch(output.plan.float(), {"predictions": trajectories, "scores": scores,
+                                                    "occupancy": occupancy}, batch, data_cfg, refine_cfg)
+        prediction.refined_plan = result.plan[..., :2]
+        prediction.num_refine_fallbacks = result.num_fallback
+    return prediction
+
+
+@torch.no_grad()
+def constant_velocity(batch: HPPBatch, data_cfg: Any) -> Prediction:
+    """The constant-velocity baseline in the same form as :func:`predict`."""
+    from hpp.baselines import (constant_velocity_flow, constant_velocity_occupancy, constant_velocity_plan,
+                               constant_velocity_predictions)
+    trajectories, scores = constant_velocity_predictions(batch, data_cfg.future_steps, data_cfg.dt)
+    plan = constant_velocity_plan(batch, data_cfg.plan_steps, data_cfg.dt)
+    occupancy = constant_velocity_occupancy(batch, data_cfg)
+    return Prediction(trajectories.float(), scores.float(), plan.float(), occupancy.float(),
+                      flow=constant_velocity_flow(batch, data_cfg).float())
+
+
+@torch.no_grad()
+def log_replay(batch: HPPBatch, data_cfg: Any) -> Prediction:
+    """The logged future as prediction and plan (a sanity check: zero error, perfect occupancy)."""
+    future = batch.agent_future[..., :2].float() * batch.agent_future_valid[..., None]
+    trajectories = future[:, :, None]
+    scores = torch.ones(trajectories.shape[:3])
+    return Prediction(trajectories, scores, future[:, 0, :data_cfg.plan_steps],
+                      batch.occ_observed.float(), flow=batch.flow.float())

@@ -1,0 +1,106 @@
+"""The full training objective L = L_occ + L_GT + L_plan (paper Sec. III-F; L_per is absent
+with privileged perception).
+
+L_GT = Σ_k (L^k_IL + λ_col · L^k_col) over the K reasoning levels; L_occ on the per-agent
+occupancy O^A and on every scale's attention mask M (each scale's ground truth is max-pooled to
+its resolution); L_plan on the Ego Planner's trajectory. Which agents are supervised: every
+valid agent slot for occupancy and for L_IL (the ego too: GTFormer predicts the ego like any
+other player, paper Sec. III-D).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from hpp.data.batch import HPPBatch
+from hpp.losses.imitation import ImitationLoss
+from hpp.losses.interaction import InteractionLoss
+from hpp.losses.occupancy import OccupancyLoss
+from hpp.losses.plan import PlanLoss
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Weights of the objective.
+
+    Attributes:
+        occupancy_weight: weight of L_occ on O^A.
+        mask_weight: weight of L_occ on the attention masks (per scale, summed).
+        dice_weight: λ_Dice inside L_occ (paper: 5).
+        topk_ratio: top-k fraction of the BCE (official code: 0.25).
+        imitation_weight: weight of Σ_k L^k_IL.
+        score_weight: cross-entropy weight inside L_IL.
+        collision_weight: λ_col (Table 11 row 1 sets it to 0).
+        collision_distance: d_col in metres.
+        plan_weight: weight of L_plan.
+        log_sigma_min, log_sigma_max: clamp of log σ in the NLL.
+    """
+    occupancy_weight: float = 1.0
+    mask_weight: float = 1.0
+    dice_weight: float = 5.0
+    topk_ratio: float = 0.25
+    imitation_weight: float = 1.0
+    score_weight: float = 1.0
+    collision_weight: float = 1.0
+    collision_distance: float = 3.0
+    plan_weight: float = 1.0
+    log_sigma_min: float = -2.0
+    log_sigma_max: float = 2.0
+
+
+class HPPLoss(nn.Module):
+    """Computes every term from an ``HPPOutput`` and the batch; returns a dict of scalars
+    with the total under ``"loss"``."""
+
+    def __init__(self, cfg: LossConfig = LossConfig()):
+        super().__init__()
+        self.cfg = cfg
+        self.occupancy = OccupancyLoss(cfg.dice_weight, cfg.topk_ratio)
+        self.imitation = ImitationLoss(cfg.score_weight, cfg.log_sigma_min, cfg.log_sigma_max)
+        self.interaction = InteractionLoss(cfg.collision_distance)
+        self.plan = PlanLoss()
+
+    def forward(self, output, batch: HPPBatch, stage: str = "end_to_end") -> dict[str, torch.Tensor]:
+        """``stage="warmup"`` keeps only the scene-understanding terms (occupancy and level-0
+        imitation), the first stage of the paper's two-stage schedule."""
+        cfg = self.cfg
+        agent_mask = batch.agent_valid
+        steps = output.trajectories.shape[-2]
+        target = batch.agent_future[:, :, :steps, :2]
+        target_valid = batch.agent_future_valid[:, :, :steps]
+        terms: dict[str, torch.Tensor] = {}
+        levels = output.trajectories.shape[0] if stage == "end_to_end" else 1
+        imitation = []
+        interaction = []
+        for level in range(levels):
+            imitation.append(self.imitation(output.trajectories[level], output.log_sigma[level],
+                                            output.scores[level], target, target_valid, agent_mask))
+            if level > 0 and cfg.collision_weight > 0:
+                interaction.append(self.interaction(output.trajectories[level], output.trajectories[level - 1],
+                                                    agent_mask))
+        terms["imitation"] = torch.stack(imitation).sum()
+        terms["interaction"] = torch.stack(interaction).sum() if interaction else terms["imitation"] * 0.0
+        if output.occ_agent_logits is not None:
+            terms["occupancy"] = self.occupancy(output.occ_agent_logits, batch.occ_agents, agent_mask)
+        else:  # ablation without agent-conditioned occupancy (Table 9 row 3): supervise the joint map
+            joint_target = (batch.occ_agents & agent_mask[:, None, None, None, :]).any(-1, keepdim=True)
+            any_agent = agent_mask.any(-1, keepdim=True)
+            terms["occupancy"] = self.occupancy(output.occ_joint_logits[..., None], joint_target, any_agent)
+        masks = [self.occupancy(logits, batch.occ_agents, agent_mask) for logits in output.attention_mask_logits]
+        terms["attention_mask"] = torch.stack(masks).sum() if masks else terms["occupancy"] * 0.0
+        plan_steps = output.plan.shape[1]
+        if stage == "end_to_end":
+            terms["plan"] = self.plan(output.plan[..., :2], batch.agent_future[:, 0, :plan_steps, :2],
+                                      batch.agent_future_valid[:, 0, :plan_steps])
+        else:
+            terms["plan"] = output.plan.sum() * 0.0
+        terms["loss"] = (cfg.imitation_weight * terms["imitation"] + cfg.collision_weight * terms["interaction"]
+                         + cfg.occupancy_weight * terms["occupancy"] + cfg.mask_weight * terms["attention_mask"]
+                         + cfg.plan_weight * terms["plan"])
+        if stage != "end_to_end":
+            # Keep every head in the graph with zero weight, so DDP sees no unused parameters.
+            terms["loss"] = terms["loss"] + 0.0 * (output.trajectories.sum() + output.log_sigma.sum()
+                                                   + output.scores.sum())
+        return terms

@@ -1,0 +1,250 @@
+"""Training: a LightningModule owning model, losses, optimiser and validation metrics, a
+DataModule over prepared shards or raw files, and the `hpp train` entry point.
+
+Scaling: one CPU to multi-node DDP through Lightning (``--devices N --num-nodes M --strategy
+ddp``; torchrun and SLURM launchers work unchanged because Lightning reads their environment).
+The data loaders are :class:`~hpp.data.resumable.ResumableDataLoader` objects partitioned per
+rank, so a run killed mid-epoch resumes (``--resume``) on the next unseen batch with the same
+optimiser, scheduler and sampler state.
+
+Two-stage schedule (paper Sec. III-F): with privileged perception there are no perception
+decoders to warm up, so stage 1 (``warmup_epochs``) trains the scene encoder, MS-OccFormer and
+GTFormer level 0 on L_occ + L^0_IL only; stage 2 trains end to end on every term.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+
+from hpp.data.batch import HPPBatch, collate
+from hpp.data.resumable import ResumableDataLoader, ResumableSampler
+from hpp.losses.hpp_loss import HPPLoss, LossConfig
+
+try:  # Lightning is the `train` extra; the rest of hpp works without it.
+    import lightning.pytorch as pl
+except ImportError:  # pragma: no cover
+    pl = None
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings (paper "Implementation Details": AdamW, lr 1e-4, cosine, 20 epochs).
+
+    Attributes:
+        preset: preset name (data + model + refine configs).
+        epochs: training epochs.
+        batch_size: samples per device and step.
+        lr: AdamW learning rate.
+        weight_decay: AdamW weight decay.
+        grad_clip: gradient-norm clip.
+        warmup_epochs: epochs of the paper's stage 1 (0 = end to end from the start).
+        min_lr_ratio: cosine annealing floor as a fraction of ``lr``.
+        seed: seed of weights, sampler order and dropout.
+        num_workers: data-loader workers per device.
+        checkpoint_every_n_steps: how often the ``last.ckpt`` is refreshed mid-epoch.
+        every_agent_ego: "every agent an ego" augmentation for the training split.
+        loss: loss weights.
+    """
+    preset: str = "tiny"
+    epochs: int = 20
+    batch_size: int = 8
+    lr: float = 1e-4
+    weight_decay: float = 0.01
+    grad_clip: float = 5.0
+    warmup_epochs: int = 0
+    min_lr_ratio: float = 0.01
+    seed: int = 0
+    num_workers: int = 0
+    checkpoint_every_n_steps: int = 50
+    every_agent_ego: bool = True
+    loss: LossConfig = field(default_factory=LossConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(values: dict[str, Any]) -> "TrainConfig":
+        values = dict(values)
+        values["loss"] = LossConfig(**values.get("loss", {}))
+        return TrainConfig(**values)
+
+
+def _require_lightning() -> None:
+    if pl is None:
+        raise ImportError("training needs Lightning: pip install 'hpp[train]'")
+
+
+LightningModuleBase = pl.LightningModule if pl is not None else object
+
+
+class HPPLightningModule(LightningModuleBase):
+    """Model + losses + optimiser + validation metrics."""
+
+    def __init__(self, train_cfg: dict[str, Any] | TrainConfig):
+        _require_lightning()
+        super().__init__()
+        cfg = train_cfg if isinstance(train_cfg, TrainConfig) else TrainConfig.from_dict(train_cfg)
+        self.save_hyperparameters({"train_cfg": cfg.to_dict()})
+        from hpp.presets import build_model, get_preset
+        self.cfg = cfg
+        self.preset = get_preset(cfg.preset)
+        self.model = build_model(self.preset)
+        self.criterion = HPPLoss(cfg.loss)
+        self._val_suite = None
+
+    def forward(self, batch: HPPBatch):
+        return self.model(batch)
+
+    def stage(self) -> str:
+        return "warmup" if self.current_epoch < self.cfg.warmup_epochs else "end_to_end"
+
+    def training_step(self, batch: HPPBatch, batch_idx: int) -> torch.Tensor:
+        terms = self.criterion(self.model(batch), batch, stage=self.stage())
+        self.log_dict({f"train/{k}": v.detach() for k, v in terms.items()}, batch_size=batch.batch_size,
+                      prog_bar=False, on_step=True, on_epoch=True, sync_dist=False)
+        self.log("loss", terms["loss"].detach(), prog_bar=True, batch_size=batch.batch_size, logger=False)
+        return terms["loss"]
+
+    def on_validation_epoch_start(self) -> None:
+        from hpp.metrics.suite import EvalSuite
+        self._val_suite = EvalSuite(self.preset.data).to(self.device)
+
+    def validation_step(self, batch: HPPBatch, batch_idx: int) -> None:
+        output = self.model(batch)
+        terms = self.criterion(output, batch)
+        self.log("val/loss", terms["loss"], batch_size=batch.batch_size, on_epoch=True, sync_dist=True,
+                 prog_bar=True)
+        self._val_suite.update(batch, **self.model.predictions_for_metrics(output))
+
+    def on_validation_epoch_end(self) -> None:
+        results = self._val_suite.compute()
+        flat = {f"val/{group}/{name}": float(value) for group, values in results.items() if isinstance(values, dict)
+                for name, value in values.items()}
+        self.log_dict(flat, sync_dist=False)  # torchmetrics states are already reduced across ranks
+        if "val/motion/minADE" in flat:
+            self.log("val_minADE", flat["val/motion/minADE"], prog_bar=True)
+
+    def configure_optimizers(self):
+        optimizer = torch.optim.AdamW(self.parameters(), lr=self.cfg.lr, weight_decay=self.cfg.weight_decay)
+        total = max(1, int(self.trainer.estimated_stepping_batches))
+        floor = self.cfg.min_lr_ratio
+
+        def cosine(step: int) -> float:
+            progress = min(1.0, step / total)
+            return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * progress))
+
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, cosine)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+    def transfer_batch_to_device(self, batch: HPPBatch, device: torch.device, dataloader_idx: int) -> HPPBatch:
+        return batch.to(device)
+
+
+class HPPDataModuleResumable(pl.LightningDataModule if pl is not None else object):
+    """Train/val loaders over raw scenario files or prepared shards, resumable and rank-partitioned.
+
+    Args:
+        preset: preset name.
+        paths: scenario files/directories, or one directory of shards from `hpp prepare`.
+        batch_size, num_workers, seed, every_agent_ego: see :class:`TrainConfig`.
+        max_train_samples, max_val_samples: optional caps (smoke runs, tests).
+    """
+
+    def __init__(self, preset: str, paths: Sequence[str], batch_size: int, num_workers: int = 0, seed: int = 0,
+                 every_agent_ego: bool = True, max_train_samples: int | None = None,
+                 max_val_samples: int | None = None):
+        _require_lightning()
+        super().__init__()
+        self.preset_name = preset
+        self.paths = [str(p) for p in paths]
+        self.batch_size = batch_size
+        self.num_workers = num_workers
+        self.seed = seed
+        self.every_agent_ego = every_agent_ego
+        self.max_train_samples = max_train_samples
+        self.max_val_samples = max_val_samples
+        self.train_set = self.val_set = None
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.train_set is not None:
+            return
+        from torch.utils.data import Subset
+
+        from hpp.data.dataset import ScenarioDataset, ShardDataset
+        from hpp.presets import get_preset
+        data_cfg = get_preset(self.preset_name).data
+        if len(self.paths) == 1 and Path(self.paths[0], "index.json").exists():
+            self.train_set = ShardDataset(self.paths[0], split="train")
+            self.val_set = ShardDataset(self.paths[0], split="val")
+        else:
+            self.train_set = ScenarioDataset(self.paths, data_cfg, split="train", every_agent_ego=self.every_agent_ego)
+            self.val_set = ScenarioDataset(self.paths, data_cfg, split="val", every_agent_ego=False)
+        if self.max_train_samples is not None:
+            self.train_set = Subset(self.train_set, range(min(self.max_train_samples, len(self.train_set))))
+        if self.max_val_samples is not None:
+            self.val_set = Subset(self.val_set, range(min(self.max_val_samples, len(self.val_set))))
+
+    def _loader(self, dataset, shuffle: bool) -> ResumableDataLoader:
+        trainer = getattr(self, "trainer", None)
+        rank = trainer.global_rank if trainer is not None else 0
+        world = trainer.world_size if trainer is not None else 1
+        sampler = ResumableSampler(len(dataset), shuffle=shuffle, seed=self.seed, rank=rank, world_size=world)
+        return ResumableDataLoader(dataset, sampler, batch_size=self.batch_size, num_workers=self.num_workers,
+                                   collate_fn=collate, persistent_workers=self.num_workers > 0)
+
+    def train_dataloader(self) -> ResumableDataLoader:
+        return self._loader(self.train_set, shuffle=True)
+
+    def val_dataloader(self) -> ResumableDataLoader:
+        return self._loader(self.val_set, shuffle=False)
+
+
+def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices: int | str = 1, num_nodes: int = 1,
+          strategy: str = "auto", precision: str = "32-true", accelerator: str = "auto", resume: bool = False,
+          max_steps: int = -1, max_train_samples: int | None = None, max_val_samples: int | None = None,
+          limit_val_batches: float | int = 1.0, val_check_interval: float | int = 1.0,
+          enable_progress_bar: bool = True) -> Path:
+    """Train and return the path of the best checkpoint (``out_dir/checkpoints/best.ckpt``)."""
+    _require_lightning()
+    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+    from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    config_path = out_dir / "config.json"
+    last = out_dir / "checkpoints" / "last.ckpt"
+    if resume:
+        if not last.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint at {last}")
+        saved = TrainConfig.from_dict(json.loads(config_path.read_text())["train"])
+        if saved != cfg:
+            cfg = saved  # the run's own config wins on resume
+    else:
+        config_path.write_text(json.dumps({"train": cfg.to_dict(), "data": [str(p) for p in data],
+                                           "devices": devices, "num_nodes": num_nodes, "strategy": strategy,
+                                           "precision": precision}, indent=1))
+    pl.seed_everything(cfg.seed, workers=True)
+    module = HPPLightningModule(cfg)
+    datamodule = HPPDataModuleResumable(cfg.preset, data, cfg.batch_size, cfg.num_workers, cfg.seed,
+                                        cfg.every_agent_ego, max_train_samples, max_val_samples)
+    # last.ckpt is refreshed every N steps (so a kill loses at most N steps) and at every
+    # validation; best.ckpt follows the validation loss.
+    step_ckpt = ModelCheckpoint(dirpath=out_dir / "checkpoints", every_n_train_steps=cfg.checkpoint_every_n_steps,
+                                save_top_k=0, save_last=True)
+    best_ckpt = ModelCheckpoint(dirpath=out_dir / "checkpoints", filename="best", monitor="val/loss", mode="min",
+                                save_top_k=1, save_last=True, enable_version_counter=False)
+    trainer = pl.Trainer(
+        default_root_dir=out_dir, max_epochs=cfg.epochs, max_steps=max_steps, devices=devices, num_nodes=num_nodes,
+        strategy=strategy, precision=precision, accelerator=accelerator, gradient_clip_val=cfg.grad_clip,
+        deterministic=True, use_distributed_sampler=False, enable_progress_bar=enable_progress_bar,
+        logger=[CSVLogger(out_dir, name="logs", version=""), TensorBoardLogger(out_dir, name="tb", version="")],
+        callbacks=[step_ckpt, best_ckpt, LearningRateMonitor("step")],
+        limit_val_batches=limit_val_batches, val_check_interval=val_check_interval, log_every_n_steps=1)
+    trainer.fit(module, datamodule=datamodule, ckpt_path=str(last) if resume else None)
+    return out_dir / "checkpoints" / "best.ckpt"
