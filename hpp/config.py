@@ -85,6 +85,12 @@ class DataConfig:
         """Step length after subsampling, assuming a 10 Hz native log."""
         return 0.1 * self.step_stride
 
+    def native_stride(self, scenario_dt: float) -> int:
+        """Native steps per subsampled step for a log with step ``scenario_dt`` (``step_stride``
+        for 10 Hz logs; 1 for the 2 Hz nuScenes trainval scenes)."""
+        dt = float(scenario_dt) if scenario_dt and scenario_dt > 0 else 0.1
+        return max(1, int(round(self.dt / dt)))
+
     @property
     def num_occupancy_frames(self) -> int:
         return len(self.occupancy_frames)

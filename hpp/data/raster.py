@@ -27,7 +27,7 @@ Ground truth follows Waymo's occupancy-flow renderer (``occupancy_flow_renderer.
   because the occupancy frames are ``flow_interval`` apart.
 
 Time indexing: an offset ``o`` (in subsampled steps) is the native step
-``current_index + o * cfg.step_stride``; steps outside the log give empty (all False) frames.
+``current_index + o * cfg.native_stride(scenario.dt)``; steps outside the log give empty (all False) frames.
 """
 from __future__ import annotations
 
@@ -381,7 +381,7 @@ def rasterize_sample(scenario: Scenario, current_index: int, ego_pose: np.ndarra
     ego_pose, agent_rows = _check_inputs(scenario, current_index, ego_pose, agent_rows, cfg)
     height, width, cells = cfg.grid_height, cfg.grid_width, cfg.grid_height * cfg.grid_width
     ppm = float(cfg.pixels_per_meter)
-    stride = cfg.step_stride
+    stride = cfg.native_stride(scenario.dt)
     ego_track = int(agent_rows[0])
     num_tracks, num_log_steps = scenario.num_tracks, scenario.num_steps
     num_frames = cfg.num_occupancy_frames

@@ -1,0 +1,161 @@
+"""``hpp prepare``: raw scenario files → prepared sample shards (:mod:`hpp.data.shards`).
+
+    hpp prepare --preset womd_planning --data /data/womd/training --out /data/prepared/womd \
+        [--workers 16] [--shard K/N] [--every-agent-ego]
+
+* one shard per input file, in parallel over files (``multiprocessing.Pool``), a progress bar;
+* resumes: an input whose shard is already complete is skipped (a rerun writes nothing new);
+* ``--shard K/N``: this machine takes the inputs ``i % N == K`` of the sorted input list, so N
+  machines (a SLURM array with ``--shard $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT``, Ray tasks)
+  prepare disjoint parts of one dataset into one ``--out`` directory;
+* every sample carries its split (:func:`hpp.data.dataset.split_of`) and route source;
+* ``DIR/skipped.jsonl`` lists what was skipped and why: unreadable inputs (the reader's
+  :class:`~hpp.errors.DataError` message), scenarios without any sample (e.g. history-only
+  files) and samples that failed to build. It is rewritten by every run from the finished
+  shards' records plus this run's failures (with ``--shard``, each machine's run rewrites it:
+  read the per-shard ``meta.json`` ``skipped`` lists for the union).
+
+Exit code: 0 when every selected input was prepared (skipped scenarios/samples inside an input do
+not count as failures); 1 when at least one input could not be read (the others are still
+prepared; a summary line says how many failed); 2 for bad arguments.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from typing import Any
+
+
+def register(subparsers: Any) -> None:
+    parser = subparsers.add_parser("prepare", help="build training shards from raw scenario files",
+                                   description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", required=True, help="data preset (hpp.config.DATA_PRESETS)")
+    parser.add_argument("--data", required=True, nargs="+", metavar="PATH", help="scenario files or directories")
+    parser.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    parser.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    parser.add_argument("--shard", default=None, metavar="K/N", help="prepare only inputs i %% N == K")
+    parser.add_argument("--every-agent-ego", action="store_true", help="every valid vehicle as ego (training)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run)
+
+
+def prepare_input(path: str, out_dir: str, preset: str, every_agent_ego: bool) -> dict[str, Any]:
+    """Prepare one input file into its shard (runs in a worker). Never raises for bad data."""
+    from hpp.config import get_data_config
+    from hpp.data.dataset import split_of
+    from hpp.data.features import build_sample_with_info
+    from hpp.data.readers import read_scenarios
+    from hpp.data.sampling import sample_indices
+    from hpp.data.shards import ShardWriter, is_done, shard_name
+    from hpp.errors import DataError
+
+    cfg = get_data_config(preset)
+    name = shard_name(path, cfg, every_agent_ego)
+    if is_done(out_dir, name):
+        return {"input": path, "name": name, "status": "done_before", "num_samples": 0, "skipped": []}
+    writer = ShardWriter(out_dir, name)
+    skipped: list[dict[str, Any]] = []
+    status, reason = "ok", None
+    try:
+        record = -1
+        for record, scenario in enumerate(read_scenarios(path)):
+            pairs = sample_indices(scenario, cfg, every_agent_ego)
+            if not pairs:
+                skipped.append({"input": path, "record": record, "scenario_id": scenario.scenario_id,
+                                "reason": f"no sample: no current step with a valid ego and a future within "
+                                          f"{cfg.future_steps} steps ({scenario.num_steps} steps in the log)"})
+            split = split_of(scenario.scenario_id, scenario.metadata)
+            for current_index, ego_row in pairs:
+                try:
+                    sample, info = build_sample_with_info(scenario, current_index, ego_row, cfg)
+                except DataError as error:
+                    skipped.append({"input": path, "record": record, "scenario_id": scenario.scenario_id,
+                                    "current_index": current_index, "ego_row": ego_row, "reason": str(error)})
+                    continue
+                writer.add(sample, split=split, route_source=info["route_source"],
+                           record=record, ego_row=int(ego_row))
+    except DataError as error:
+        status, reason = ("failed" if writer.count == 0 and record < 0 else "partial"), str(error)
+        skipped.append({"input": path, "record": getattr(error, "record", None), "reason": reason,
+                        "status": status})
+    except Exception as error:  # noqa: BLE001 - a worker must report, not die
+        writer.abort()
+        reason = f"unexpected {type(error).__name__}: {error}"
+        return {"input": path, "name": name, "status": "failed", "num_samples": 0,
+                "skipped": [{"input": path, "reason": reason, "status": "failed"}]}
+    if status == "failed":
+        writer.abort()  # nothing readable: no shard, so a rerun retries the input
+        return {"input": path, "name": name, "status": status, "num_samples": 0, "skipped": skipped}
+    writer.commit({"input": path, "preset": preset, "every_agent_ego": every_agent_ego, "skipped": skipped,
+                   "status": status})
+    return {"input": path, "name": name, "status": status, "num_samples": writer.count, "skipped": skipped}
+
+
+def _star(job: tuple[str, str, str, bool]) -> dict[str, Any]:
+    return prepare_input(*job)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    import multiprocessing
+    import shutil
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from hpp.config import DATA_PRESETS
+    from hpp.data.readers import iter_scenario_files
+    from hpp.data.shards import META, SKIPPED, finished_shards, parse_shard, select_shard, write_index, write_jsonl
+
+    if args.preset not in DATA_PRESETS:
+        print(f"hpp prepare: unknown preset {args.preset!r}; choose one of {sorted(DATA_PRESETS)}", file=sys.stderr)
+        return 2
+    try:
+        shard = parse_shard(args.shard)
+        inputs = select_shard(list(iter_scenario_files(args.data)), shard)
+    except (ValueError, FileNotFoundError) as error:
+        print(f"hpp prepare: {error}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in out.glob(".tmp-*"):  # left by a killed run
+        if stale.is_dir():
+            shutil.rmtree(stale, ignore_errors=True)
+
+    jobs = [(str(p), str(out), args.preset, bool(args.every_agent_ego)) for p in inputs]
+    started = time.time()
+    results: list[dict[str, Any]] = []
+    bar = tqdm(total=len(jobs), desc=f"prepare {args.preset}", unit="file", disable=args.no_progress)
+    workers = max(1, int(args.workers))
+    if workers == 1 or len(jobs) <= 1:
+        for job in jobs:
+            results.append(_star(job))
+            bar.update(1)
+    else:
+        with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+            for result in pool.imap_unordered(_star, jobs):
+                results.append(result)
+                bar.update(1)
+    bar.close()
+
+    # skipped.jsonl: the records of every finished shard plus this run's failed inputs.
+    records: list[dict[str, Any]] = []
+    for path in finished_shards(out):
+        records.extend(json.loads((path / META).read_text()).get("skipped", []))
+    records.extend(r for res in results if res["status"] == "failed" for r in res["skipped"])
+    write_jsonl(out / SKIPPED, records)
+    index = write_index(out, {"preset": args.preset, "every_agent_ego": bool(args.every_agent_ego)})
+
+    counts = {status: sum(r["status"] == status for r in results)
+              for status in ("ok", "partial", "done_before", "failed")}
+    new_samples = sum(r["num_samples"] for r in results)
+    print(f"hpp prepare: {len(jobs)} inputs ({counts['ok']} prepared, {counts['done_before']} already done, "
+          f"{counts['partial']} partial, {counts['failed']} failed), {new_samples} new samples in "
+          f"{time.time() - started:.1f} s; {index['num_samples']} samples in {index['num_shards']} shards "
+          f"under {out}; route sources {index['route_sources']}; skipped: {len(records)} entries in {out / SKIPPED}")
+    bad = counts["failed"] + counts["partial"]
+    if bad:
+        print(f"hpp prepare: {bad} input(s) could not be read (fully or partly); see {out / SKIPPED}", file=sys.stderr)
+        return 1
+    return 0
