@@ -35,6 +35,8 @@ class LossConfig:
         collision_weight: λ_col (Table 11 row 1 sets it to 0).
         collision_distance: d_col in metres.
         plan_weight: weight of L_plan.
+        plan_heading_weight: weight of the plan's heading term (our addition, see
+            :mod:`hpp.losses.plan`).
         log_sigma_min, log_sigma_max: clamp of log σ in the NLL.
     """
     occupancy_weight: float = 1.0
@@ -46,6 +48,7 @@ class LossConfig:
     collision_weight: float = 1.0
     collision_distance: float = 3.0
     plan_weight: float = 1.0
+    plan_heading_weight: float = 0.5
     log_sigma_min: float = -2.0
     log_sigma_max: float = 2.0
 
@@ -60,7 +63,7 @@ class HPPLoss(nn.Module):
         self.occupancy = OccupancyLoss(cfg.dice_weight, cfg.topk_ratio)
         self.imitation = ImitationLoss(cfg.score_weight, cfg.log_sigma_min, cfg.log_sigma_max)
         self.interaction = InteractionLoss(cfg.collision_distance)
-        self.plan = PlanLoss()
+        self.plan = PlanLoss(cfg.plan_heading_weight)
 
     def forward(self, output, batch: HPPBatch, stage: str = "end_to_end") -> dict[str, torch.Tensor]:
         """``stage="warmup"`` keeps only the scene-understanding terms (occupancy and level-0
@@ -92,7 +95,7 @@ class HPPLoss(nn.Module):
         terms["attention_mask"] = torch.stack(masks).sum() if masks else terms["occupancy"] * 0.0
         plan_steps = output.plan.shape[1]
         if stage == "end_to_end":
-            terms["plan"] = self.plan(output.plan[..., :2], batch.agent_future[:, 0, :plan_steps, :2],
+            terms["plan"] = self.plan(output.plan, batch.agent_future[:, 0, :plan_steps, :3],
                                       batch.agent_future_valid[:, 0, :plan_steps])
         else:
             terms["plan"] = output.plan.sum() * 0.0

@@ -97,3 +97,11 @@ def test_plan_loss_masked_mean_distance():
     target = torch.zeros(1, 3, 2)
     valid = torch.tensor([[True, False, True]])
     assert math.isclose(PlanLoss()(plan, target, valid).item(), (5 + 1) / 2)
+
+
+def test_plan_heading_term():
+    plan = torch.tensor([[[0.0, 0.0, math.pi / 2]]])
+    target = torch.zeros(1, 1, 3)
+    valid = torch.tensor([[True]])
+    assert math.isclose(PlanLoss(heading_weight=2.0)(plan, target, valid).item(), 2.0, rel_tol=1e-6)
+    assert PlanLoss()(plan, target, valid).item() == 0.0

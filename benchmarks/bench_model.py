@@ -1,0 +1,250 @@
+"""Benchmark of the HPP network per preset (CPU, 2 threads by default; CUDA too when present).
+
+For each preset and batch size: forward latency (median of ``--reps`` after warm-up, eval mode,
+``torch.inference_mode``), FLOPs (``torch.utils.flop_counter``: matmuls/convs/attention), the
+achieved GFLOP/s and its fraction of the machine's ceiling (a 2048^2 fp32 matmul measured by
+the same script), parameter count, peak memory (CPU: peak RSS increase over the pre-forward
+RSS, sampled every 1 ms; CUDA: ``max_memory_allocated``) and a per-module breakdown (latency
+from forward hooks, FLOPs from the counter's module tree).
+
+Inputs are random batches of the preset's shapes (``tests/model/conftest.py``) until the data
+layer produces real ones; the network's cost does not depend on the values.
+
+    .venv/bin/python benchmarks/bench_model.py --json /tmp/bench_model.json
+    .venv/bin/python benchmarks/bench_model.py --presets womd_planning --batch-sizes 1
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests" / "model"))
+
+from conftest import random_batch  # noqa: E402
+
+from hpp.config import get_data_config  # noqa: E402
+from hpp.model import HPP, MODEL_INPUTS, get_model_config  # noqa: E402
+
+PRESETS = ("womd_planning", "carla", "nuscenes", "womd_occflow", "tiny")
+
+
+def matmul_ceiling(device: str = "cpu", reps: int = 10, dtype=torch.float32, best: bool = False) -> float:
+    """GFLOP/s of a 2048^2 matmul (median of ``reps``; the best rep with ``best``)."""
+    n = 2048
+    a = torch.randn(n, n, device=device, dtype=dtype)
+    b = torch.randn(n, n, device=device, dtype=dtype)
+    for _ in range(3):
+        a @ b
+    _sync(device)
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        a @ b
+        _sync(device)
+        times.append(time.perf_counter() - t)
+    return 2 * n ** 3 / (min(times) if best else statistics.median(times)) / 1e9
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+class _PeakRSS:
+    def __enter__(self):
+        self.base = _rss_bytes()
+        self.peak = self.base
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+        return self
+
+    def _run(self):
+        while not self._stop.is_set():
+            self.peak = max(self.peak, _rss_bytes())
+            time.sleep(0.001)
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._t.join()
+        self.peak = max(self.peak, _rss_bytes())
+
+
+def _breakdown_modules(model: HPP):
+    """Modules whose forward is called, grouped by top-level name (GTFormer is driven level by
+    level, so its sub-modules and ModuleList elements are used)."""
+    mods = {}
+    for name, child in model.named_children():
+        if name == "gtformer":
+            for cname, c in child.named_children():
+                if isinstance(c, torch.nn.ModuleList):
+                    for i, e in enumerate(c):
+                        mods[f"gtformer.{cname}.{i}"] = e
+                else:
+                    mods[f"gtformer.{cname}"] = c
+        else:
+            mods[name] = child
+    return mods
+
+
+def module_times(model: HPP, inputs, device: str, reps: int = 3) -> dict[str, float]:
+    """Median per-module forward time (ms) from pre/post forward hooks (top-level modules)."""
+    acc: dict[str, list[float]] = defaultdict(list)
+    handles = []
+    start: dict[str, float] = {}
+
+    def group(name: str) -> str:
+        return "gtformer" if name.startswith("gtformer.") else name
+
+    for name, mod in _breakdown_modules(model).items():
+        def pre(_m, _i, name=name):
+            _sync(device)
+            start[name] = time.perf_counter()
+
+        def post(_m, _i, _o, name=name):
+            _sync(device)
+            cur[group(name)] += time.perf_counter() - start[name]
+        handles.append(mod.register_forward_pre_hook(pre))
+        handles.append(mod.register_forward_hook(post))
+    try:
+        for _ in range(reps):
+            cur: dict[str, float] = defaultdict(float)
+            with torch.inference_mode():
+                model(inputs)
+            for k, v in cur.items():
+                acc[k].append(v * 1000)
+    finally:
+        for h in handles:
+            h.remove()
+    return {k: statistics.median(v) for k, v in acc.items()}
+
+
+def module_flops(model: HPP, inputs) -> tuple[int, dict[str, float]]:
+    counter = FlopCounterMode(display=False, depth=5)
+    with torch.inference_mode(), counter:
+        model(inputs)
+    total = counter.get_total_flops()
+    counts = {name.split(".", 1)[1]: sum(ops.values()) for name, ops in counter.get_flop_counts().items()
+              if "." in name}
+    per: dict[str, float] = defaultdict(float)
+    for fq in _breakdown_modules(model):
+        per[fq.split(".")[0]] += counts.get(fq, 0) / 1e9
+    return total, dict(per)
+
+
+def bench_one(preset: str, batch_size: int, reps: int, device: str = "cpu", autocast: bool = False,
+              breakdown: bool = True) -> dict:
+    dc = get_data_config(preset)
+    cfg = get_model_config(preset, dc)
+    torch.manual_seed(0)
+    model = HPP(cfg).eval().to(device)
+    batch = random_batch(dc, batch_size, seed=0).to(device)
+    inputs = {k: getattr(batch, k) for k in MODEL_INPUTS}
+    params = sum(p.numel() for p in model.parameters())
+    ctx = (torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16) if autocast
+           else torch.autocast(device_type="cpu", enabled=False))
+    with ctx:
+        flops, per_flops = module_flops(model, inputs)
+        with torch.inference_mode():
+            for _ in range(2):
+                model(inputs)
+            _sync(device)
+            times = []
+            if device == "cpu":
+                with _PeakRSS() as rss:
+                    model(inputs)
+                peak_mb = (rss.peak - rss.base) / 2 ** 20
+            else:
+                torch.cuda.reset_peak_memory_stats()
+                base = torch.cuda.memory_allocated()
+                model(inputs)
+                _sync(device)
+                peak_mb = (torch.cuda.max_memory_allocated() - base) / 2 ** 20
+            for _ in range(reps):
+                t = time.perf_counter()
+                model(inputs)
+                _sync(device)
+                times.append(time.perf_counter() - t)
+        per_ms = module_times(model, inputs, device) if breakdown else {}
+    lat = statistics.median(times)
+    return {"latency_ms": lat * 1000, "latency_min_ms": min(times) * 1000, "gflop": flops / 1e9, "gflops": flops / lat / 1e9,
+            "params": params, "peak_mem_mb": peak_mb,
+            "modules": {k: {"ms": per_ms.get(k, float("nan")), "gflop": per_flops.get(k, 0.0)}
+                        for k in sorted(set(per_ms) | set(per_flops))}}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--presets", nargs="+", default=list(PRESETS))
+    ap.add_argument("--batch-sizes", nargs="+", type=int, default=[1, 8])
+    ap.add_argument("--reps", type=int, default=10)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--no-cuda", action="store_true")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    ceiling = matmul_ceiling()
+    ceiling_best = matmul_ceiling(best=True)
+    result: dict = {"ceiling_gflops": ceiling, "ceiling_gflops_best": ceiling_best, "threads": args.threads,
+                    "load_average_at_start": os.getloadavg()}
+    print(f"CPU ({args.threads} threads) 2048^2 fp32 matmul ceiling: {ceiling:.1f} GFLOP/s (best rep "
+          f"{ceiling_best:.1f}); load average {os.getloadavg()}")
+    hdr = f"{'preset':14s} {'B':>2s} {'ms':>8s} {'min ms':>8s} {'GFLOP':>7s} {'GFLOP/s':>8s} {'ceil%':>6s} {'best%':>6s} {'params':>9s} {'peakMB':>7s}"
+    print(hdr)
+    for preset in args.presets:
+        result[preset] = {}
+        for bs in args.batch_sizes:
+            r = bench_one(preset, bs, args.reps)
+            r["fraction_of_ceiling"] = r["gflops"] / ceiling
+            r["fraction_of_ceiling_best"] = r["gflop"] / (r["latency_min_ms"] / 1000) / ceiling_best
+            result[preset][f"batch{bs}"] = r
+            print(f"{preset:14s} {bs:2d} {r['latency_ms']:8.1f} {r['latency_min_ms']:8.1f} {r['gflop']:7.2f} {r['gflops']:8.1f} "
+                  f"{100 * r['fraction_of_ceiling']:5.1f}% {100 * r['fraction_of_ceiling_best']:5.1f}% {r['params'] / 1e6:8.2f}M {r['peak_mem_mb']:7.0f}")
+            for mod, v in r["modules"].items():
+                print(f"    {mod:24s} {v['ms']:8.1f} ms {v['gflop']:7.2f} GFLOP")
+            sys.stdout.flush()
+    if torch.cuda.is_available() and not args.no_cuda:
+        cuda: dict = {"device": torch.cuda.get_device_name(0),
+                      "ceiling_gflops_fp32": matmul_ceiling("cuda", 50),
+                      "ceiling_gflops_bf16": matmul_ceiling("cuda", 50, torch.bfloat16)}
+        print(f"CUDA {cuda['device']}: ceiling fp32 {cuda['ceiling_gflops_fp32']:.0f}, "
+              f"bf16 {cuda['ceiling_gflops_bf16']:.0f} GFLOP/s")
+        for preset in args.presets:
+            cuda[preset] = {}
+            for bs in args.batch_sizes:
+                for mode, ac in (("fp32", False), ("bf16", True)):
+                    r = bench_one(preset, bs, max(args.reps, 20), "cuda", ac, breakdown=False)
+                    ceil = cuda["ceiling_gflops_bf16" if ac else "ceiling_gflops_fp32"]
+                    r["fraction_of_ceiling"] = r["gflops"] / ceil
+                    r.pop("modules")
+                    cuda[preset][f"batch{bs}_{mode}"] = r
+                    print(f"cuda {mode} {preset:14s} {bs:2d} {r['latency_ms']:8.2f} ms "
+                          f"{r['gflops']:9.0f} GFLOP/s {100 * r['fraction_of_ceiling']:5.1f}% "
+                          f"{r['peak_mem_mb']:7.0f} MB")
+        result["cuda"] = cuda
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2))
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

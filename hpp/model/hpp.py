@@ -1,0 +1,115 @@
+"""HPP network (paper Fig. 2): wiring of the scene encoder, GTFormer, MS-OccFormer and the Ego
+Planner.
+
+Order of computation (documented choice; the paper's Mode2Occ needs occupancy, which needs
+marginal predictions, so level 0 has to come first):
+
+1. Scene encoder: ``Q_A, Q_Map`` (vector part, joint transformer over ``[Q_Map; Q_A]``) and
+   ``Q_B`` (BEV backbone: raster Swin encoder, or a plugged-in camera backbone).
+2. GTFormer level 0 (independent policies: Mode2Mode, Mode2Agent, Mode2Map) -> ``Y^_0``.
+3. MS-OccFormer conditioned on level 0's queries / trajectories / scores (eq. 2) -> ``O^A, O``
+   and the attention masks.
+4. ``H_occ = ResConv(max_T Conv(PE(I_B) . O^) + Q_occ)`` (decode grid).
+5. GTFormer levels 1..K-1: GT-reasoning on level k-1 and Mode2Occ into ``H_occ``.
+6. Ego Planner on level K-1 (GT-reasoning + Mode2Occ + agent/map attention) -> plan.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from hpp.model.bev_encoder import BEVBackbone, RasterBEVEncoder
+from hpp.model.config import NUM_AGENT_TYPES, ModelConfig
+from hpp.model.ego_planner import EgoPlanner
+from hpp.model.gtformer import GTFormer, OccupancyFusion
+from hpp.model.ms_occformer import MSOccFormer
+from hpp.model.outputs import HPPOutput
+from hpp.model.scene_encoder import SceneEncoder
+
+#: ``HPPBatch`` fields the network reads (in this order for :class:`HPPExportable`).
+MODEL_INPUTS = ("agent_history", "agent_history_valid", "agent_valid", "agent_type",
+                "map_points", "map_point_valid", "map_valid", "map_type", "map_traffic_light",
+                "map_speed_limit", "route", "route_valid", "route_speed_limit", "route_stop_s",
+                "route_stop_valid", "goal", "ego_status", "ego_traffic_light", "bev_raster")
+
+
+class HPP(nn.Module):
+    """The HPP network. ``forward(batch: HPPBatch | dict[str, Tensor]) -> HPPOutput``."""
+
+    def __init__(self, cfg: ModelConfig, bev_backbone: BEVBackbone | None = None):
+        super().__init__()
+        self.cfg = cfg
+        self.scene_encoder = SceneEncoder(cfg)
+        self.bev_encoder = RasterBEVEncoder(cfg) if bev_backbone is None else bev_backbone
+        self.gtformer = GTFormer(cfg)
+        self.occformer = MSOccFormer(cfg)
+        self.occ_fusion = OccupancyFusion(cfg)
+        self.planner = EgoPlanner(cfg)
+        table = torch.zeros(NUM_AGENT_TYPES, dtype=torch.bool)
+        table[list(cfg.occ_agent_types)] = True
+        self.register_buffer("occ_type_table", table, persistent=False)
+        self.register_buffer("occ_index", torch.tensor([f - 1 for f in cfg.occupancy_frames]),
+                             persistent=False)
+
+    # Anchors are part of GTFormer's state dict; this is a convenience.
+    def set_anchors_from_endpoints(self, endpoints, types, seed: int = 0) -> None:
+        self.gtformer.set_anchors_from_endpoints(endpoints, types, seed)
+
+    def forward(self, batch: Any) -> HPPOutput:
+        if isinstance(batch, dict):
+            inputs = batch
+        else:
+            inputs = {name: getattr(batch, name) for name in MODEL_INPUTS}
+        return self.run(inputs)
+
+    def run(self, inputs: dict[str, torch.Tensor]) -> HPPOutput:
+        cfg = self.cfg
+        agent_valid = inputs["agent_valid"]
+        q_agent, q_map = self.scene_encoder(inputs)
+        q_b = self.bev_encoder(inputs)
+        ctx = {"q_agent": q_agent, "agent_valid": agent_valid, "q_map": q_map,
+               "map_valid": inputs["map_valid"]}
+        last = inputs["agent_history"][:, :, -1]
+        pose = last[..., 0:4]
+        origin = last[..., 0:2]
+        gt = self.gtformer
+        intention = gt.intention_points(inputs["agent_type"], pose)
+        q = gt.init_queries(q_agent, intention)
+        trajs, sigmas, scores = [], [], []
+        q, traj, log_sigma, score = gt.level(0, q, ctx, origin)
+        trajs.append(traj); sigmas.append(log_sigma); scores.append(score)
+
+        joint_valid = agent_valid & self.occ_type_table[inputs["agent_type"]]
+        if not cfg.occ_include_ego:
+            joint_valid = torch.cat((torch.zeros_like(joint_valid[:, :1]), joint_valid[:, 1:]), dim=1)
+        occ = self.occformer(q_b, q_agent, agent_valid, joint_valid, q,
+                             traj.index_select(3, self.occ_index), score)
+        ctx["h_occ"] = self.occ_fusion(torch.sigmoid(occ["joint_logits_decode"]),
+                                       self.occformer.grid_pe, occ["q_occ"])
+        for k in range(1, cfg.num_levels):
+            prev = {"query": q, "traj": traj, "scores": score}
+            q, traj, log_sigma, score = gt.level(k, q, ctx, origin, prev)
+            trajs.append(traj); sigmas.append(log_sigma); scores.append(score)
+        plan = self.planner(inputs, ctx, q, traj, score)
+        return HPPOutput(trajectories=torch.stack(trajs), log_sigma=torch.stack(sigmas),
+                         scores=torch.stack(scores), occ_agent_logits=occ["agent_logits"],
+                         occ_joint_logits=occ["joint_logits"],
+                         attention_mask_logits=occ["mask_logits"], plan=plan,
+                         occ_agent_logits_decode=occ["agent_logits_decode"],
+                         occ_joint_logits_decode=occ["joint_logits_decode"])
+
+
+class HPPExportable(nn.Module):
+    """Inference path with tensor-only inputs/outputs (for ``torch.export`` / deployment):
+    ``forward(*tensors in MODEL_INPUTS order) -> (trajectories[-1] (B, N, M, T, 2),
+    scores[-1] (B, N, M), occ_joint_logits (B, T_occ, H, W), plan (B, T_p, 3))``."""
+
+    def __init__(self, model: HPP):
+        super().__init__()
+        self.model = model
+
+    def forward(self, *tensors: torch.Tensor):
+        out = self.model.run(dict(zip(MODEL_INPUTS, tensors)))
+        return out.trajectories[-1], out.scores[-1], out.occ_joint_logits, out.plan

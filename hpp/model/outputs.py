@@ -1,0 +1,52 @@
+"""The network's typed output."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+
+@dataclass
+class HPPOutput:
+    """Outputs of :class:`hpp.model.HPP` (all in the ego frame; logits before any sigmoid).
+
+    Shapes use K reasoning levels, B samples, N_A agent slots, M modes, T = future_steps,
+    T_occ occupancy frames, H x W the data grid, h_l x w_l the grid of occupancy scale l
+    (coarsest first), T_p = plan_steps.
+
+    Attributes:
+        trajectories: ``(K, B, N_A, M, T, 2)`` GMM means [x, y] of every level's policy.
+        log_sigma: ``(K, B, N_A, M, T, 2)`` log standard deviations [log s_x, log s_y].
+        scores: ``(K, B, N_A, M)`` mode logits (softmax over M = p^).
+        occ_agent_logits: ``(B, T_occ, H, W, N_A)`` marginal-conditioned (per-agent) occupancy
+            O^A of eq. 3, bilinearly upsampled from the decode grid; ``None`` when
+            ``occ_agent_conditioned`` is off. Padded slots hold arbitrary values.
+        occ_joint_logits: ``(B, T_occ, H, W)`` joint occupancy O = max over the agents that count
+            (valid, of an occupancy type, the ego only if ``occ_include_ego``); a large negative
+            value where no agent counts.
+        attention_mask_logits: per occupancy scale, coarsest first, ``(B, T_occ, h_l, w_l, N_A)``
+            logits of the learnable attention masks M^l (logit of the blended probability);
+            empty when ``occ_attention_mask`` is off.
+        plan: ``(B, T_p, 3)`` planned ego trajectory [x, y, heading].
+        occ_agent_logits_decode: ``(B, T_occ, h, w, N_A)`` O^A logits at the decode grid
+            (``None`` as ``occ_agent_logits``), for cheaper losses.
+        occ_joint_logits_decode: ``(B, T_occ, h, w)`` joint logits at the decode grid.
+    """
+    trajectories: torch.Tensor
+    log_sigma: torch.Tensor
+    scores: torch.Tensor
+    occ_agent_logits: torch.Tensor | None
+    occ_joint_logits: torch.Tensor
+    attention_mask_logits: list[torch.Tensor] = field(default_factory=list)
+    plan: torch.Tensor | None = None
+    occ_agent_logits_decode: torch.Tensor | None = None
+    occ_joint_logits_decode: torch.Tensor | None = None
+
+    @property
+    def final_trajectories(self) -> torch.Tensor:
+        """``(B, N_A, M, T, 2)`` the last level's means."""
+        return self.trajectories[-1]
+
+    @property
+    def final_scores(self) -> torch.Tensor:
+        return self.scores[-1]
