@@ -83,15 +83,18 @@ def joint_occupancy_probability(output: Any) -> torch.Tensor:
     return output.occ_joint_logits.float().sigmoid()
 
 
+def prediction_from_output(output: Any) -> Prediction:
+    """The :class:`Prediction` view of an ``HPPOutput`` (last level, probabilities)."""
+    return Prediction(output.trajectories[-1].float(), output.scores[-1].float().softmax(-1),
+                      output.plan[..., :2].float(), joint_occupancy_probability(output))
+
+
 @torch.no_grad()
 def predict(model: torch.nn.Module, batch: HPPBatch, data_cfg: Any, refine_cfg: Any | None = None) -> Prediction:
     """Run HPP on a batch; refine the plan when ``refine_cfg`` is given."""
     output = model(batch)
-    trajectories = output.trajectories[-1].float()
-    scores = output.scores[-1].float().softmax(-1)
-    occupancy = joint_occupancy_probability(output)
-    plan = output.plan[..., :2].float()
-    prediction = Prediction(trajectories, scores, plan, occupancy)
+    prediction = prediction_from_output(output)
+    trajectories, scores, occupancy = prediction.trajectories, prediction.scores, prediction.occupancy
     if refine_cfg is not None:
         from hpp.refine import refine_batch
         result = refine_batch(output.plan.float(), {"predictions": trajectories, "scores": scores,

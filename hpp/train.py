@@ -113,14 +113,18 @@ class HPPLightningModule(LightningModuleBase):
 
     def on_validation_epoch_start(self) -> None:
         from hpp.metrics.suite import EvalSuite
-        self._val_suite = EvalSuite(self.preset.data).to(self.device)
+        self._val_suite = EvalSuite(self.preset.data)  # metric states live on the CPU
 
     def validation_step(self, batch: HPPBatch, batch_idx: int) -> None:
         output = self.model(batch)
         terms = self.criterion(output, batch)
         self.log("val/loss", terms["loss"], batch_size=batch.batch_size, on_epoch=True, sync_dist=True,
                  prog_bar=True)
-        self._val_suite.update(batch, **self.model.predictions_for_metrics(output))
+        from hpp.inference import prediction_from_output
+        pred = prediction_from_output(output)
+        cpu = batch.to("cpu")
+        self._val_suite.update(cpu, pred.trajectories.cpu(), pred.scores.cpu(), pred.plan.cpu(),
+                               pred.occupancy.cpu())
 
     def on_validation_epoch_end(self) -> None:
         results = self._val_suite.compute()

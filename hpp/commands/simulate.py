@@ -1,0 +1,190 @@
+"""`hpp simulate`: closed-loop evaluation.
+
+Log replay on WOMD (paper Table 7 protocol, :mod:`hpp.sim.log_replay`)::
+
+    hpp simulate --data PATH... --out closed_loop.json [--planner hpp|constant-velocity|log]
+                 [--checkpoint CKPT] [--refine] [--replan-hz 2] [--gif DIR]
+
+Interactive, reactive traffic (highway-env, :mod:`hpp.sim.interactive`)::
+
+    hpp simulate --interactive highway|merge|roundabout|intersection --episodes 20 --seed 0 \
+                 --out interactive.json [--planner ...] [--duration 15] [--gif DIR]
+
+The JSON holds ``success_rate, collision_rate, off_route_rate, progress_m, acc, jerk, lat_acc,
+pos_err_3s, pos_err_5s, pos_err_8s, num_scenarios, per_scenario`` (rates are fractions; NaN is
+written as null) plus extra rates (predicted-only collisions, at-fault collisions), the
+expert's own statistics and the run settings.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+#: Where ``hpp simulate --planner hpp`` looks for a checkpoint when none is given.
+DEFAULT_CHECKPOINT = Path("checkpoints") / "hpp_womd.ckpt"
+PLANNERS = ("hpp", "constant-velocity", "log")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "simulate", help="closed-loop evaluation: WOMD log replay or interactive highway-env traffic",
+        description="Drive the ego with a planner in closed loop and report success, collision, "
+                    "off-route, progress, comfort and position error to the expert.")
+    parser.add_argument("--data", nargs="+", metavar="PATH", help="scenario files or directories (log replay)")
+    parser.add_argument("--interactive", choices=("highway", "merge", "roundabout", "intersection"),
+                        help="run seeded highway-env episodes instead of log replay")
+    parser.add_argument("--out", required=True, help="output JSON path")
+    parser.add_argument("--planner", choices=PLANNERS, default="hpp")
+    parser.add_argument("--checkpoint", default=None,
+                        help=f"HPP checkpoint (only for --planner hpp; default {DEFAULT_CHECKPOINT})")
+    parser.add_argument("--refine", action="store_true", help="HPP with the hybrid-prediction refinement")
+    parser.add_argument("--preset", default=None, help="data preset (default: the checkpoint's, else womd_planning)")
+    parser.add_argument("--replan-hz", type=float, default=2.0, help="replanning rate (paper: 2; also 10)")
+    parser.add_argument("--follower", choices=("auto", "bicycle", "exact"), default="auto",
+                        help="log replay: how the ego executes plans (auto: exact for the log planner)")
+    parser.add_argument("--max-scenarios", type=int, default=None)
+    parser.add_argument("--max-steps", type=int, default=None, help="log replay: cap on simulated steps")
+    parser.add_argument("--episodes", type=int, default=20, help="interactive: number of episodes")
+    parser.add_argument("--seed", type=int, default=0, help="interactive: first seed (seeds seed..seed+N-1)")
+    parser.add_argument("--duration", type=float, default=15.0, help="interactive: episode length (s)")
+    parser.add_argument("--gif", default=None, metavar="DIR", help="write one closed-loop GIF per scenario")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--quiet", action="store_true")
+    parser.set_defaults(func=run)
+
+
+def _planner(args: argparse.Namespace):
+    from hpp.config import get_data_config
+    from hpp.sim.planners import ConstantVelocityPlanner, HPPPlanner, LogPlanner, load_hpp_model, \
+        refine_with_hpp_outputs
+
+    if args.planner != "hpp":
+        if args.refine:
+            raise SystemExit("hpp simulate: --refine needs --planner hpp")
+        data_cfg = get_data_config(args.preset or "womd_planning")
+        cls = LogPlanner if args.planner == "log" else ConstantVelocityPlanner
+        return cls(horizon_s=data_cfg.plan_steps * data_cfg.dt, dt=data_cfg.dt), data_cfg
+    ckpt = Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT
+    try:
+        model, preset = load_hpp_model(ckpt, device=args.device)
+    except (FileNotFoundError, ValueError, KeyError, RuntimeError) as error:
+        raise SystemExit(f"hpp simulate: --planner hpp needs a loadable checkpoint "
+                         f"(--checkpoint CKPT): {error}") from None
+    data_cfg = get_data_config(args.preset) if args.preset else preset.data
+    refine = refine_with_hpp_outputs(data_cfg, preset.refine) if args.refine else None
+    return HPPPlanner(model, data_cfg, refine=refine, device=args.device), data_cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    torch.set_num_threads(max(1, args.threads))
+    if (args.data is None) == (args.interactive is None):
+        print("hpp simulate: give either --data PATH... (log replay) or --interactive ENV", file=sys.stderr)
+        return 2
+    planner, data_cfg = _planner(args)
+    summary = _run_interactive(args, planner, data_cfg) if args.interactive else _run_log_replay(args, planner, data_cfg)
+    if summary is None:
+        return 2
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(summary, indent=1) + "\n")
+    if not args.quiet:
+        keys = ("success_rate", "collision_rate", "off_route_rate", "progress_m", "acc", "jerk", "lat_acc",
+                "pos_err_3s", "pos_err_5s", "pos_err_8s", "num_scenarios")
+        print(" ".join(f"{k}={_fmt(summary.get(k))}" for k in keys), file=sys.stderr)
+        print(f"hpp simulate: wrote {out}", file=sys.stderr)
+    return 0
+
+
+def _fmt(x) -> str:
+    return "null" if x is None else f"{x:.3f}" if isinstance(x, float) else str(x)
+
+
+def _run_log_replay(args, planner, data_cfg):
+    from hpp.data.readers import iter_scenario_files, read_scenarios
+    from hpp.errors import DataError
+    from hpp.sim.follower import BicycleFollower, ExactFollower
+    from hpp.sim.gif import log_replay_gif
+    from hpp.sim.log_replay import LogReplayConfig, episode_start, simulate_log_replay
+    from hpp.sim.report import summarize
+
+    try:
+        files = list(iter_scenario_files(args.data))
+    except FileNotFoundError as error:
+        print(f"hpp simulate: {error}", file=sys.stderr)
+        return None
+    cfg = LogReplayConfig(replan_hz=args.replan_hz, max_steps=args.max_steps, record=args.gif is not None)
+    follower = {"auto": None, "bicycle": BicycleFollower(), "exact": ExactFollower()}[args.follower]
+    records, skipped = [], []
+    for path in files:
+        try:
+            scenarios = list(read_scenarios(path))
+        except (DataError, OSError) as error:
+            skipped.append({"source": str(path), "reason": f"unreadable: {error}"})
+            continue
+        for scenario in scenarios:
+            if args.max_scenarios is not None and len(records) >= args.max_scenarios:
+                break
+            start = episode_start(scenario, cfg, data_cfg)
+            reason = None
+            if start >= scenario.num_steps - 1:
+                reason = "no logged step after the first history window"
+            elif not scenario.valid[scenario.sdc_index, start]:
+                reason = "SDC invalid at the start"
+            elif not scenario.valid[scenario.sdc_index, start + 1:].any():
+                reason = "no logged SDC future after the first history window (test split?)"
+            if reason:
+                skipped.append({"scenario_id": str(scenario.scenario_id), "source": str(scenario.source),
+                                "reason": reason})
+                continue
+            result = simulate_log_replay(scenario, planner, cfg, data_cfg=data_cfg, follower=follower)
+            records.append(result.stats)
+            if args.gif:
+                gif = Path(args.gif) / f"{scenario.scenario_id}_{planner.name}_{args.replan_hz:g}hz.gif"
+                log_replay_gif(gif, scenario, result)
+                result.stats["gif"] = str(gif)
+            if not args.quiet:
+                s = result.stats
+                print(f"{s['scenario_id']}: {s['end_reason']} after {s['duration_s']:.1f}s, progress "
+                      f"{s['progress_m']:.1f} m, calls {s['planner_calls']}", file=sys.stderr)
+    return summarize(records, mode="log_replay", planner=planner.name, replan_hz=args.replan_hz,
+                     follower=args.follower, preset=data_cfg.name, skipped=skipped,
+                     rates_are_fractions=True)
+
+
+def _run_interactive(args, planner, data_cfg):
+    from hpp.sim.gif import interactive_gif
+    from hpp.sim.interactive import HighwayEnvAdapter, run_interactive_episode
+    from hpp.sim.report import summarize
+
+    if args.planner == "log":
+        print("hpp simulate: --planner log has no log to replay in --interactive mode", file=sys.stderr)
+        return None
+    env = HighwayEnvAdapter(args.interactive, data_cfg=data_cfg)
+    records = []
+    try:
+        for seed in range(args.seed, args.seed + args.episodes):
+            result = run_interactive_episode(env, planner, seed, args.replan_hz, args.duration,
+                                             record=args.gif is not None)
+            if args.gif:
+                gif = Path(args.gif) / f"{args.interactive}_seed{seed}_{planner.name}_{args.replan_hz:g}hz.gif"
+                interactive_gif(gif, result)
+                result.stats["gif"] = str(gif)
+            records.append(result.stats)
+            if not args.quiet:
+                s = result.stats
+                print(f"{s['scenario_id']}: {s['end_reason']} after {s['duration_s']:.1f}s, "
+                      f"progress {s['progress_m']:.1f} m", file=sys.stderr)
+    finally:
+        env.close()
+    summary = summarize(records, mode="interactive", env=args.interactive, planner=planner.name,
+                        replan_hz=args.replan_hz, duration_s=args.duration, seeds=[args.seed, args.seed + args.episodes - 1],
+                        preset=data_cfg.name, rates_are_fractions=True)
+    summary["off_road_rate"] = summary.get("off_route_rate")
+    for key in ("log_progress_m", "log_acc", "log_jerk", "log_lat_acc"):  # no expert here
+        summary.pop(key, None)
+    return summary

@@ -1,0 +1,169 @@
+"""Planners for the closed loop: the :class:`Planner` protocol and its implementations.
+
+A planner sees the simulated world as a :class:`~hpp.data.scenario.Scenario` whose ego track
+(``ego_row``) holds the *simulated* ego up to ``current_index`` (log replay: the log's future after
+it, which is where the route and goal context come from, as in DIPP/GameFormer; interactive: the
+route intent) and returns a plan in the ego frame at ``current_index`` (x forward, y left):
+``(T, 3)`` [x, y, heading] at times ``planner.dt * (1..T)``.
+
+* :class:`LogPlanner` — the expert's logged future (sanity check of the simulator).
+* :class:`ConstantVelocityPlanner` — keep the current velocity vector.
+* :class:`HPPPlanner` — the HPP network (+ optional refinement) through the same
+  :func:`hpp.data.features.build_sample` path as training.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any, Callable, Protocol, runtime_checkable
+
+import numpy as np
+
+from hpp.data.features import ego_pose_of, rotate_world_to_ego, world_to_ego, wrap_angle
+from hpp.data.scenario import HEADING, VX, VY, Scenario
+
+
+@runtime_checkable
+class Planner(Protocol):
+    """What the simulators call. ``dt``: step of the returned plan (s)."""
+    name: str
+    dt: float
+
+    def plan(self, scenario: Scenario, current_index: int, ego_row: int) -> np.ndarray:
+        """``(T, 3)`` [x, y, heading] ego frame at ``current_index``, times ``dt * (1..T)``."""
+        ...
+
+
+class LogPlanner:
+    """Replays the ego track's logged future (invalid/missing steps: constant-velocity
+    extrapolation from the last valid one)."""
+    name = "log"
+    #: Executed verbatim by the simulator (:class:`hpp.sim.follower.ExactFollower`).
+    exact_execution = True
+
+    def __init__(self, horizon_s: float = 5.0, dt: float = 0.1):
+        self.dt, self.horizon_s = float(dt), float(horizon_s)
+
+    def plan(self, scenario: Scenario, current_index: int, ego_row: int) -> np.ndarray:
+        stride = max(1, int(round(self.dt / float(scenario.dt))))
+        n = int(round(self.horizon_s / self.dt))
+        steps = current_index + stride * np.arange(1, n + 1)
+        states = scenario.states[ego_row]
+        valid = scenario.valid[ego_row]
+        ok = (steps < scenario.num_steps) & valid[np.minimum(steps, scenario.num_steps - 1)]
+        # Stop using the log at its first gap; extrapolate from the last used step.
+        first_bad = int(np.argmin(ok)) if not ok.all() else n
+        xy = np.zeros((n, 2))
+        heading = np.zeros(n)
+        xy[:first_bad] = states[steps[:first_bad], :2]
+        heading[:first_bad] = states[steps[:first_bad], HEADING]
+        if first_bad < n:
+            last = steps[first_bad - 1] if first_bad > 0 else current_index
+            base = states[last]
+            vel = base[VX:VY + 1]
+            k = np.arange(1, n - first_bad + 1) * self.dt
+            xy[first_bad:] = base[:2] + k[:, None] * vel
+            heading[first_bad:] = base[HEADING]
+        pose = ego_pose_of(scenario, current_index, ego_row)
+        out = np.zeros((n, 3))
+        out[:, :2] = world_to_ego(xy, pose)
+        out[:, 2] = wrap_angle(heading - pose[2])
+        return out
+
+
+class ConstantVelocityPlanner:
+    """Keeps the ego's current velocity vector (ego frame) for the whole horizon."""
+    name = "constant-velocity"
+
+    def __init__(self, horizon_s: float = 5.0, dt: float = 0.1):
+        self.dt, self.horizon_s = float(dt), float(horizon_s)
+
+    def plan(self, scenario: Scenario, current_index: int, ego_row: int) -> np.ndarray:
+        state = scenario.states[ego_row, current_index]
+        pose = np.array([0.0, 0.0, state[HEADING]])
+        vel = rotate_world_to_ego(state[VX:VY + 1], pose)
+        n = int(round(self.horizon_s / self.dt))
+        t = self.dt * np.arange(1, n + 1)
+        out = np.zeros((n, 3))
+        out[:, :2] = t[:, None] * vel[None]
+        out[:, 2] = np.arctan2(vel[1], vel[0]) if np.hypot(*vel) > 1e-3 else 0.0
+        return out
+
+
+def refine_with_hpp_outputs(data_cfg: Any, refine_cfg: Any = None) -> Callable[[Any, Any], Any]:
+    """A ``refine(batch, output) -> plan (B, T, 3)`` callable using :func:`hpp.refine.refine_batch`
+    with the network's final-level marginal modes, their scores and the joint occupancy."""
+    import torch
+    from hpp.refine import RefineConfig, refine_batch
+
+    cfg = refine_cfg if refine_cfg is not None else RefineConfig()
+
+    def refine(batch, output):
+        context = {"predictions": output.final_trajectories, "scores": output.final_scores,
+                   "occupancy": torch.sigmoid(output.occ_joint_logits)}
+        return refine_batch(output.plan, context, batch, data_cfg, cfg).plan
+    return refine
+
+
+class HPPPlanner:
+    """The HPP network as a closed-loop planner.
+
+    Args:
+        model: :class:`hpp.model.HPP` (or anything with ``forward(batch) -> .plan (B, T_p, 3)``).
+        data_cfg: the :class:`hpp.config.DataConfig` it was trained with.
+        refine: optional ``refine(batch, output) -> plan (B, T_p, 2|3)`` applied to the network's
+            plan (see :func:`refine_with_hpp_outputs`).
+    """
+    def __init__(self, model: Any, data_cfg: Any, refine: Callable[[Any, Any], Any] | None = None,
+                 device: str = "cpu"):
+        self.model = model.eval().to(device) if hasattr(model, "eval") else model
+        self.data_cfg, self.refine, self.device = data_cfg, refine, device
+        self.dt = float(data_cfg.dt)
+        self.name = "hpp+refine" if refine is not None else "hpp"
+        self.seconds = 0.0
+
+    def plan(self, scenario: Scenario, current_index: int, ego_row: int) -> np.ndarray:
+        import torch
+        from hpp.data.batch import collate
+        from hpp.data.features import build_sample
+
+        t0 = time.perf_counter()
+        batch = collate([build_sample(scenario, current_index, ego_row, self.data_cfg)]).to(self.device)
+        with torch.no_grad():
+            output = self.model(batch)
+            plan = output.plan
+            if self.refine is not None:
+                plan = self.refine(batch, output)
+        plan = plan[0].detach().to("cpu", torch.float64).numpy()
+        if plan.shape[-1] == 2:  # heading from consecutive points
+            full = np.concatenate([np.zeros((1, 2)), plan], 0)
+            d = np.diff(full, axis=0)
+            plan = np.concatenate([plan, np.arctan2(d[:, 1], np.maximum(d[:, 0], 1e-3))[:, None]], -1)
+        self.seconds += time.perf_counter() - t0
+        return plan
+
+
+def load_hpp_model(checkpoint: str | Path, device: str = "cpu"):
+    """``(model, preset)`` from a training checkpoint (``hpp train``'s Lightning ``.ckpt``:
+    ``hyper_parameters.train_cfg.preset`` + ``state_dict`` with ``model.`` keys) or a plain
+    ``{"preset": name, "state_dict": ...}`` file. Raises ``FileNotFoundError``/``ValueError``
+    with a clear message otherwise."""
+    import torch
+    from hpp.presets import build_model, get_preset
+
+    path = Path(checkpoint)
+    if not path.is_file():
+        raise FileNotFoundError(f"no HPP checkpoint at {path}")
+    ckpt = torch.load(path, map_location=device, weights_only=False)
+    if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
+        raise ValueError(f"{path} is not an HPP checkpoint (no state_dict)")
+    preset_name = ckpt.get("preset") or (ckpt.get("hyper_parameters", {}).get("train_cfg", {}) or {}).get("preset")
+    if not preset_name:
+        raise ValueError(f"{path} does not name its preset (hyper_parameters.train_cfg.preset)")
+    preset = get_preset(preset_name)
+    model = build_model(preset)
+    state = ckpt["state_dict"]
+    if any(k.startswith("model.") for k in state):
+        state = {k[len("model."):]: v for k, v in state.items() if k.startswith("model.")}
+    model.load_state_dict(state)
+    return model.eval().to(device), preset

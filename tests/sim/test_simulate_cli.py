@@ -1,0 +1,63 @@
+import json
+
+import numpy as np
+import pytest
+
+from hpp.cli import main
+from hpp.data.readers import read_scenarios
+from hpp.sim.log_replay import LogReplayConfig, simulate_log_replay
+from hpp.sim.report import SUMMARY_KEYS
+
+
+def test_cli_log_replay_with_gif(womd_pickles, tmp_path):
+    out, gifs = tmp_path / "closed_loop.json", tmp_path / "gifs"
+    rc = main(["simulate", "--data", str(womd_pickles[0]), "--planner", "constant-velocity", "--replan-hz", "10",
+               "--max-steps", "30", "--out", str(out), "--gif", str(gifs), "--quiet"])
+    assert rc == 0
+    summary = json.loads(out.read_text())
+    for key in SUMMARY_KEYS:
+        assert key in summary, key
+    assert summary["num_scenarios"] == 1 and summary["replan_hz"] == 10.0
+    rec = summary["per_scenario"][0]
+    assert rec["planner"] == "constant-velocity" and rec["replan_every_steps"] == 1
+    gif_files = list(gifs.glob("*.gif"))
+    assert len(gif_files) == 1 and gif_files[0].stat().st_size > 1000
+
+
+def test_cli_hpp_without_checkpoint_fails_clearly(womd_pickles, tmp_path, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["simulate", "--data", str(womd_pickles[0]), "--planner", "hpp",
+              "--checkpoint", str(tmp_path / "missing.ckpt"), "--out", str(tmp_path / "x.json")])
+    assert "checkpoint" in str(info.value)
+
+
+def test_cli_interactive(tmp_path):
+    pytest.importorskip("highway_env")
+    out = tmp_path / "interactive.json"
+    rc = main(["simulate", "--interactive", "merge", "--planner", "constant-velocity", "--episodes", "2",
+               "--seed", "5", "--duration", "2", "--out", str(out), "--quiet"])
+    assert rc == 0
+    summary = json.loads(out.read_text())
+    assert summary["num_scenarios"] == 2 and summary["env"] == "merge"
+    assert [r["seed"] for r in summary["per_scenario"]] == [5, 6]
+
+
+def test_hpp_planner_plugs_in(womd_pickles):
+    """The HPP network (tiny preset, random weights) drives the loop through the adapter."""
+    pytest.importorskip("hpp.model")
+    import torch
+
+    from hpp.presets import build_model, get_preset
+    from hpp.sim.planners import HPPPlanner, refine_with_hpp_outputs
+
+    preset = get_preset("tiny")
+    torch.manual_seed(0)
+    model = build_model(preset)
+    scenario = next(read_scenarios(womd_pickles[0]))
+    for refine in (None, refine_with_hpp_outputs(preset.data, preset.refine)):
+        planner = HPPPlanner(model, preset.data, refine=refine)
+        res = simulate_log_replay(scenario, planner, LogReplayConfig(replan_hz=2.0, max_steps=6),
+                                  data_cfg=preset.data)
+        assert res.stats["planner_calls"] == 2
+        assert np.isfinite(res.executed).all()
+        assert planner.name == ("hpp" if refine is None else "hpp+refine")
