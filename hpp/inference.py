@@ -65,13 +65,13 @@ def load_checkpoint(path: str | Path | None = None, map_location: str | torch.de
         raise FileNotFoundError(f"checkpoint not found: {path}")
     ckpt = torch.load(path, map_location=map_location, weights_only=False)
     if ckpt.get("format") == "hpp-checkpoint-v1":
-        preset_name, state = ckpt["preset"], ckpt["state_dict"]
+        train_cfg, state = ckpt["train_cfg"], ckpt["state_dict"]
     elif "state_dict" in ckpt and "hyper_parameters" in ckpt:
-        preset_name = ckpt["hyper_parameters"]["train_cfg"]["preset"]
+        train_cfg = ckpt["hyper_parameters"]["train_cfg"]
         state = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
     else:
         raise ValueError(f"{path} is neither an hpp export nor a Lightning checkpoint of hpp")
-    preset = get_preset(preset_name)
+    preset = get_preset(train_cfg["preset"], train_cfg.get("ablation"), **train_cfg.get("model_overrides", {}))
     model = build_model(preset)
     model.load_state_dict(state)
     model.eval()

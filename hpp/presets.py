@@ -22,11 +22,12 @@ class Preset:
     refine: Any
 
 
-def get_preset(name: str, ablation: str | None = None) -> Preset:
-    """The preset ``name``; ``ablation`` names a paper ablation row (see :mod:`hpp.model.config`)."""
+def get_preset(name: str, ablation: str | None = None, **model_overrides: Any) -> Preset:
+    """The preset ``name``; ``ablation`` names a paper ablation row (see :mod:`hpp.model.config`),
+    ``model_overrides`` replace :class:`~hpp.model.config.ModelConfig` fields (e.g. ``dropout=0``)."""
     from hpp.model.config import get_model_config
     data = get_data_config(name)
-    model = get_model_config(name, data, ablation=ablation) if ablation else get_model_config(name, data)
+    model = get_model_config(name, data, ablation=ablation, **model_overrides)
     return Preset(name=name, data=data, model=model, refine=refine_config_for(data))
 
 

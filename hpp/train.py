@@ -48,7 +48,13 @@ class TrainConfig:
         seed: seed of weights, sampler order and dropout.
         num_workers: data-loader workers per device.
         checkpoint_every_n_steps: how often the ``last.ckpt`` is refreshed mid-epoch.
+        train_batches_per_epoch: cap on training batches per epoch (a fresh random subset each
+            epoch, since the order is reshuffled); ``None`` = the whole training split.
+        anchor_samples: training samples whose endpoints fit the intention anchors (k-means)
+            at the start of a fresh run.
         every_agent_ego: "every agent an ego" augmentation for the training split.
+        ablation: paper ablation row of the network (see :mod:`hpp.model.config`), or None.
+        model_overrides: ModelConfig fields to replace (e.g. ``{"dropout": 0.0}``).
         loss: loss weights.
     """
     preset: str = "tiny"
@@ -62,7 +68,11 @@ class TrainConfig:
     seed: int = 0
     num_workers: int = 0
     checkpoint_every_n_steps: int = 50
+    train_batches_per_epoch: int | None = None
+    anchor_samples: int = 1000
     every_agent_ego: bool = True
+    ablation: str | None = None
+    model_overrides: dict[str, Any] = field(default_factory=dict)
     loss: LossConfig = field(default_factory=LossConfig)
 
     def to_dict(self) -> dict[str, Any]:
@@ -93,7 +103,7 @@ class HPPLightningModule(LightningModuleBase):
         self.save_hyperparameters({"train_cfg": cfg.to_dict()})
         from hpp.presets import build_model, get_preset
         self.cfg = cfg
-        self.preset = get_preset(cfg.preset)
+        self.preset = get_preset(cfg.preset, cfg.ablation, **cfg.model_overrides)
         self.model = build_model(self.preset)
         self.criterion = HPPLoss(cfg.loss)
         self._val_suite = None
@@ -131,6 +141,10 @@ class HPPLightningModule(LightningModuleBase):
         flat = {f"val/{group}/{name}": float(value) for group, values in results.items() if isinstance(values, dict)
                 for name, value in values.items()}
         self.log_dict(flat, sync_dist=False)  # torchmetrics states are already reduced across ranks
+        if self.trainer.world_size > 1 and self.trainer.log_dir:
+            # Every rank writes what it computed, so a run can show that the ranks agree.
+            path = Path(self.trainer.default_root_dir) / f"val_metrics_rank{self.global_rank}.json"
+            path.write_text(json.dumps({"epoch": self.current_epoch, "step": self.global_step, **flat}))
         if "val/motion/minADE" in flat:
             self.log("val_minADE", flat["val/motion/minADE"], prog_bar=True)
 
@@ -209,6 +223,31 @@ class HPPDataModuleResumable(pl.LightningDataModule if pl is not None else objec
         return self._loader(self.val_set, shuffle=False)
 
 
+def training_endpoints(dataset, max_samples: int, seed: int = 0):
+    """Endpoints of the agents' logged futures in each agent's own frame at the current step,
+    with their types, from up to ``max_samples`` random training samples: ``((K, 2), (K,))``.
+    Used to fit the intention anchors by k-means (paper Sec. III-D)."""
+    import numpy as np
+    rng = np.random.default_rng(seed)
+    picks = rng.permutation(len(dataset))[:max_samples]
+    ends, kinds = [], []
+    for item in picks:
+        sample = dataset[int(item)]
+        valid = sample.agent_future_valid & sample.agent_valid[:, None]
+        has = valid.any(-1)
+        if not has.any():
+            continue
+        last = valid.shape[-1] - 1 - np.argmax(valid[:, ::-1], axis=-1)
+        end = sample.agent_future[np.arange(len(last)), last, :2]
+        current = sample.agent_history[:, -1]
+        offset = end - current[:, :2]
+        cos, sin = current[:, 2], current[:, 3]
+        local = np.stack([cos * offset[:, 0] + sin * offset[:, 1], -sin * offset[:, 0] + cos * offset[:, 1]], -1)
+        ends.append(local[has])
+        kinds.append(sample.agent_type[has])
+    return np.concatenate(ends), np.concatenate(kinds)
+
+
 def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices: int | str = 1, num_nodes: int = 1,
           strategy: str = "auto", precision: str = "32-true", accelerator: str = "auto", resume: bool = False,
           max_steps: int = -1, max_train_samples: int | None = None, max_val_samples: int | None = None,
@@ -237,6 +276,10 @@ def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices
     module = HPPLightningModule(cfg)
     datamodule = HPPDataModuleResumable(cfg.preset, data, cfg.batch_size, cfg.num_workers, cfg.seed,
                                         cfg.every_agent_ego, max_train_samples, max_val_samples)
+    if not resume and cfg.anchor_samples > 0:  # on resume the anchors come back with the weights
+        datamodule.setup("fit")
+        endpoints, types = training_endpoints(datamodule.train_set, cfg.anchor_samples, cfg.seed)
+        module.model.set_anchors_from_endpoints(endpoints, types, seed=cfg.seed)
     # last.ckpt is refreshed every N steps (so a kill loses at most N steps) and at every
     # validation; best.ckpt follows the validation loss.
     step_ckpt = ModelCheckpoint(dirpath=out_dir / "checkpoints", every_n_train_steps=cfg.checkpoint_every_n_steps,
@@ -249,6 +292,7 @@ def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices
         deterministic=True, use_distributed_sampler=False, enable_progress_bar=enable_progress_bar,
         logger=[CSVLogger(out_dir, name="logs", version=""), TensorBoardLogger(out_dir, name="tb", version="")],
         callbacks=[step_ckpt, best_ckpt, LearningRateMonitor("step")],
-        limit_val_batches=limit_val_batches, val_check_interval=val_check_interval, log_every_n_steps=1)
+        limit_val_batches=limit_val_batches, val_check_interval=val_check_interval, log_every_n_steps=1,
+        limit_train_batches=cfg.train_batches_per_epoch or 1.0)
     trainer.fit(module, datamodule=datamodule, ckpt_path=str(last) if resume else None)
     return out_dir / "checkpoints" / "best.ckpt"

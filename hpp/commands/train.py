@@ -29,15 +29,34 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--max-train-samples", type=int, default=None)
     parser.add_argument("--max-val-samples", type=int, default=None)
     parser.add_argument("--checkpoint-every", type=int, default=50, help="refresh last.ckpt every N steps")
+    parser.add_argument("--train-batches-per-epoch", type=int, default=None,
+                        help="cap per epoch (a new random subset each epoch)")
+    parser.add_argument("--anchor-samples", type=int, default=1000,
+                        help="training samples whose endpoints fit the intention anchors")
+    parser.add_argument("--ablation", default=None, help="paper ablation row, e.g. T9-3 (see hpp.model.config)")
+    parser.add_argument("--model-override", action="append", default=[], metavar="FIELD=VALUE",
+                        help="replace a ModelConfig field, e.g. dropout=0.0 (repeatable)")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    import ast
+
     from hpp.train import TrainConfig, train
+
+    overrides = {}
+    for item in args.model_override:
+        field_name, _, value = item.partition("=")
+        try:
+            overrides[field_name] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            overrides[field_name] = value
 
     cfg = TrainConfig(preset=args.preset, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                       warmup_epochs=args.warmup_epochs, seed=args.seed, num_workers=args.num_workers,
-                      every_agent_ego=not args.no_every_agent_ego, checkpoint_every_n_steps=args.checkpoint_every)
+                      every_agent_ego=not args.no_every_agent_ego, checkpoint_every_n_steps=args.checkpoint_every,
+                      train_batches_per_epoch=args.train_batches_per_epoch, anchor_samples=args.anchor_samples,
+                      ablation=args.ablation, model_overrides=overrides)
     devices = args.devices if args.devices == "auto" else int(args.devices)
     best = train(cfg, args.data, args.out, devices=devices, num_nodes=args.num_nodes, strategy=args.strategy,
                  precision=args.precision, accelerator=args.accelerator, resume=args.resume,

@@ -1,0 +1,199 @@
+"""Benchmark of the refinement (issue 5): 50-step MPC, 20 iterations, 10 agents x 6 modes and
+a realistic occupancy grid, batch 1 and 32, on 2 CPU threads; agreement with scipy; and the
+before/after PNG of the avoidance scene.
+
+    .venv/bin/python benchmarks/bench_refine.py [--json PATH] [--png PATH] [--repeats N]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import statistics
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from hpp.refine import GridGeometry, RefineConfig, levenberg_marquardt, refine_plan  # noqa: E402
+from hpp.refine.refine import build_problem  # noqa: E402
+
+T, NUM_AGENTS, NUM_MODES, DT = 50, 11, 6, 0.1
+GRID = GridGeometry()   # WOMD planning preset: 128 x 128 at 2 px/m, frames 5..50
+
+
+def make_scenes(B: int, seed: int = 0) -> dict:
+    """Curved road, ego at 10 m/s, 10 agents x 6 modes around it, occupancy blobs for them."""
+    g = torch.Generator().manual_seed(seed)
+    t = torch.arange(1, T + 1) * DT
+    R = 120
+    s = torch.arange(R, dtype=torch.float32) - 10.0
+    curv = (torch.rand(B, 1, generator=g) - 0.5) * 0.02               # radius >= 50 m
+    heading = curv * s.clamp_min(0)
+    route = torch.zeros(B, R, 5)
+    route[..., 0] = torch.cumsum(torch.cos(heading), 1) - 10.0
+    route[..., 1] = torch.cumsum(torch.sin(heading), 1)
+    route[..., 2], route[..., 3], route[..., 4] = heading, curv.expand(B, R), s
+    speed = 10.0
+    idx = (speed * t).long().clamp(max=R - 1) + 10
+    plan = route[:, idx, :2].clone()                                  # along the route
+    pred = torch.zeros(B, NUM_AGENTS, NUM_MODES, T, 2)
+    pred[:, 0] = plan[:, None]
+    start = torch.rand(B, NUM_AGENTS, 1, 1, 2, generator=g) * torch.tensor([50.0, 16.0]) \
+        - torch.tensor([5.0, 8.0])
+    vel = (torch.rand(B, NUM_AGENTS, NUM_MODES, 1, 2, generator=g) - 0.5) * torch.tensor([16.0, 3.0])
+    pred[:, 1:] = (start + vel * t[:, None])[:, 1:]
+    scores = torch.softmax(torch.randn(B, NUM_AGENTS, NUM_MODES, generator=g), -1)
+    agent_valid = torch.ones(B, NUM_AGENTS, dtype=torch.bool)
+    occ = torch.zeros(B, len(GRID.occupancy_frames), 128, 128)
+    for f, step in enumerate(GRID.occupancy_frames):                  # 4.5 x 2 m boxes
+        centre = (pred[:, 1:, :, step - 1] * scores[:, 1:, :, None]).sum(2)   # (B, 10, 2)
+        rows = (GRID.ego_row - centre[..., 0] * GRID.pixels_per_meter).round().long()
+        cols = (GRID.ego_col - centre[..., 1] * GRID.pixels_per_meter).round().long()
+        for dr in range(-4, 5):
+            for dc in range(-2, 2):
+                r, c = rows + dr, cols + dc
+                ok = (r >= 0) & (r < 128) & (c >= 0) & (c < 128)
+                b, a = torch.nonzero(ok, as_tuple=True)
+                occ[b, f, r[b, a], c[b, a]] = 0.3 + 0.6 * torch.rand(len(b), generator=g)
+    ego_status = torch.tensor([[speed, 0.0, speed, 0.0, 0.0]]).repeat(B, 1)
+    return dict(plan=plan, predictions=pred, scores=scores, agent_valid=agent_valid,
+                occupancy=occ, route=route, route_valid=torch.ones(B, R, dtype=torch.bool),
+                route_speed_limit=torch.full((B, R), 13.0), route_stop_s=torch.zeros(B),
+                route_stop_valid=torch.zeros(B, dtype=torch.bool), ego_status=ego_status)
+
+
+def time_refine(B: int, cfg: RefineConfig, repeats: int) -> dict:
+    scenes = make_scenes(B)
+    with torch.no_grad():
+        refine_plan(**scenes, cfg=cfg, grid=GRID)                     # warm-up
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            res = refine_plan(**scenes, cfg=cfg, grid=GRID)
+            times.append(time.perf_counter() - t0)
+    med = statistics.median(times)
+    occupied = int((scenes["occupancy"] > cfg.occupancy_threshold).sum() / (B * 10))
+    return {"ms_per_scene": 1000 * med / B, "ms_per_batch": 1000 * med,
+            "iterations": int(res.iterations.max()), "mean_iterations": float(res.iterations.float().mean()),
+            "fallbacks": res.num_fallback, "cost_reduction": float((1 - res.final_cost / res.initial_cost).mean()),
+            "occupied_cells_per_frame": occupied}
+
+
+def scipy_agreement(cfg: RefineConfig, num: int = 1) -> dict:
+    """Same float64 problems, our LM (converged, and capped at 20 iterations) vs scipy trf."""
+    from scipy.optimize import least_squares
+
+    diffs, diffs20, t_scipy = [], [], []
+    for seed in range(num):
+        sc = {k: (v.double() if v.is_floating_point() else v) for k, v in make_scenes(1, seed + 1).items()}
+        problem, _, _ = build_problem(sc["plan"], sc["predictions"], sc["scores"], sc["agent_valid"],
+                                      sc["occupancy"], sc["route"], sc["route_valid"],
+                                      sc["route_speed_limit"], sc["route_stop_s"],
+                                      sc["route_stop_valid"], sc["ego_status"], cfg, GRID)
+        x0 = problem.initial_variables()
+        ours = levenberg_marquardt(problem.residuals_and_jacobian, x0, lower=problem.lower,
+                                   upper=problem.upper, max_iterations=300, tolerance=1e-14)
+        ours20 = levenberg_marquardt(problem.residuals_and_jacobian, x0, lower=problem.lower,
+                                     upper=problem.upper, max_iterations=20, tolerance=cfg.tolerance)
+        cache = {}
+
+        def ev(x):
+            k = x.tobytes()
+            if k not in cache:
+                cache.clear()
+                r, J = problem.residuals_and_jacobian(torch.from_numpy(x.copy())[None])
+                cache[k] = (r[0].numpy(), J[0].numpy())
+            return cache[k]
+
+        t0 = time.perf_counter()
+        ref = least_squares(lambda x: ev(x)[0].copy(), x0[0].numpy(), jac=lambda x: ev(x)[1].copy(),
+                            bounds=(problem.lower[0].numpy(), problem.upper[0].numpy()),
+                            method="trf", ftol=1e-15, xtol=1e-15, gtol=1e-15, max_nfev=300)
+        t_scipy.append(time.perf_counter() - t0)
+        diffs.append(abs(float(ours.cost[0]) - ref.cost) / max(ref.cost, 1e-12))
+        diffs20.append((float(ours20.cost[0]) - ref.cost) / max(ref.cost, 1e-12))
+    return {"rel_cost_diff_converged": max(diffs), "rel_cost_excess_20_iterations": max(diffs20),
+            "scipy_ms_per_problem": 1000 * statistics.median(t_scipy)}
+
+
+def avoidance_png(path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests", "refine"))
+    from conftest import min_distance_to_agent, straight_scene
+
+    scene = straight_scene()
+    fig, ax = plt.subplots(figsize=(10, 3.8))
+    lead = scene["predictions"][0, 1, :, :30]
+    for m in range(lead.shape[0]):
+        ax.plot(lead[m, :, 0], lead[m, :, 1], color="tab:red", alpha=0.4, lw=1,
+                label="lead vehicle modes" if m == 0 else None)
+    before = scene["plan"][0]
+    d0 = float(min_distance_to_agent(scene["plan"], scene["predictions"]))
+    ax.plot(before[:, 0], before[:, 1], "o-", ms=3, color="gray", label=f"network plan (min dist {d0:.2f} m)")
+    for problem, color in (("path", "tab:blue"), ("motion", "tab:green")):
+        res = refine_plan(**scene, cfg=RefineConfig(problem=problem))
+        d = float(min_distance_to_agent(res.plan, scene["predictions"]))
+        ax.plot(res.plan[0, :, 0], res.plan[0, :, 1], "o-", ms=3, color=color,
+                label=f"refined, {problem} problem (min dist {d:.2f} m)")
+    for t in (9, 19, 29):
+        ax.annotate(f"t={t + 1}", (float(lead[0, t, 0]), float(lead[0, t, 1]) + 0.2), fontsize=7)
+    ax.set_xlabel("x [m] (forward)")
+    ax.set_ylabel("y [m] (left)")
+    ax.set_aspect("equal")
+    ax.legend(fontsize=7, loc="lower left")
+    ax.set_title("Refinement around a slower predicted vehicle ahead (straight road)")
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--png", default="benchmarks/out/refine_avoidance.png")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    cfg = RefineConfig(problem="motion", max_iterations=20)
+    results = {"batch1": time_refine(1, cfg, args.repeats),
+               "batch32": time_refine(32, cfg, 2)}
+    agree = scipy_agreement(cfg)
+    try:
+        import theseus  # noqa: F401
+        theseus_ratio = None   # installed, but no identical Theseus problem is implemented yet
+    except Exception:
+        theseus_ratio = None
+    print(f"threads={torch.get_num_threads()}  T={T}  agents={NUM_AGENTS - 1}x{NUM_MODES} modes  "
+          f"occupied cells/frame~{results['batch1']['occupied_cells_per_frame']}")
+    print(f"{'batch':>6} {'ms/scene':>9} {'ms/batch':>9} {'max it':>7} {'mean it':>8} {'fallbacks':>9}"
+          f" {'cost red.':>9}")
+    for name, r in results.items():
+        print(f"{name[5:]:>6} {r['ms_per_scene']:9.2f} {r['ms_per_batch']:9.2f} {r['iterations']:7d}"
+              f" {r['mean_iterations']:8.1f} {r['fallbacks']:9d} {r['cost_reduction']:9.3f}")
+    print(f"scipy trf: rel cost diff (ours converged) {agree['rel_cost_diff_converged']:.2e}, "
+          f"excess at 20 iterations {agree['rel_cost_excess_20_iterations']:.2e}, "
+          f"scipy {agree['scipy_ms_per_problem']:.1f} ms/problem")
+    avoidance_png(args.png)
+    print(f"wrote {args.png}")
+    if args.json:
+        out = {"batch1": {"ms_per_scene": results["batch1"]["ms_per_scene"],
+                          "iterations": results["batch1"]["iterations"]},
+               "batch32": {"ms_per_scene": results["batch32"]["ms_per_scene"],
+                           "iterations": results["batch32"]["iterations"]},
+               "scipy_rel_cost_diff": agree["rel_cost_diff_converged"],
+               "theseus_ratio": theseus_ratio, "details": {**results, "scipy": agree}}
+        with open(args.json, "w") as fh:
+            json.dump(out, fh, indent=2)
+        print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()

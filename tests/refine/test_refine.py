@@ -1,0 +1,152 @@
+"""End-to-end refinement: avoidance, ablation switches, never-worse, garbage in."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from hpp.refine import GridGeometry, RefineConfig, RefineCounter, refine_batch, refine_plan
+
+from tests.refine.conftest import min_distance_to_agent, straight_scene
+
+#: The clearance the fields ask for: at 2 sigma the field has fallen to alpha * e^-2 (13 %).
+CLEARANCE_M = 2.0
+
+
+@pytest.mark.parametrize("problem", ["path", "motion"])
+def test_avoids_predicted_vehicle_ahead(problem):
+    scene = straight_scene()
+    before = min_distance_to_agent(scene["plan"], scene["predictions"])
+    assert float(before) < 0.5                                   # the network plan collides
+    res = refine_plan(**scene, cfg=RefineConfig(problem=problem))
+    after = min_distance_to_agent(res.plan, scene["predictions"])
+    assert not res.fallback.any()
+    assert float(after) >= CLEARANCE_M, float(after)
+    assert (res.final_cost < res.initial_cost).all()
+    assert torch.isfinite(res.plan).all()
+    if problem == "motion":
+        assert res.controls.shape == (1, 30, 2)
+        cfg = RefineConfig()
+        assert (res.controls[..., 0] <= cfg.max_accel + 1e-6).all()
+        assert (res.controls[..., 1].abs() <= cfg.max_steer + 1e-6).all()
+
+
+def test_guidance_off_changes_nothing():
+    scene = straight_scene()
+    cfg = RefineConfig(problem="path", use_occupancy=False, motion_guidance="none")
+    res = refine_plan(**scene, cfg=cfg)
+    assert torch.allclose(res.plan, scene["plan"], atol=1e-6)
+    # Sources farther than D2 from the plan do not count either.
+    far = dict(scene, predictions=scene["predictions"].clone())
+    far["predictions"][:, 1, :, :, 1] = 3.5
+    res = refine_plan(**far, cfg=RefineConfig(problem="path"))
+    assert torch.allclose(res.plan, scene["plan"], atol=1e-6)
+
+
+def test_occupancy_guidance_and_switch():
+    scene = straight_scene()
+    scene["predictions"][:, 1:, :, :, 0] = -60.0                 # no marginal threat
+    grid = GridGeometry(occupancy_frames=(10, 20, 30), pixels_per_meter=2.0, ego_row=64,
+                        ego_col=64)
+    occ = torch.zeros(1, 3, 128, 128)
+    # A static blob 15 m ahead, 0.5 m left: rows 64 - 30, cols 64 - 1.
+    occ[:, :, 64 - 32:64 - 28, 64 - 2:64 + 1] = 0.9
+    kw = dict(scene, occupancy=occ, grid=grid)
+    on = refine_plan(**kw, cfg=RefineConfig(problem="path"))
+    off = refine_plan(**kw, cfg=RefineConfig(problem="path", use_occupancy=False))
+    blob = torch.tensor([15.0, 0.5])
+    d_on = (on.plan[0] - blob).norm(dim=-1).min()
+    d_off = (off.plan[0] - blob).norm(dim=-1).min()
+    assert float(d_off) < 1.0 and float(d_on) > float(d_off) + 1.0
+
+
+def test_most_likely_mode_vs_full_guidance():
+    scene = straight_scene(lead_y=0.4)
+    # Mode 0 (the most likely) goes far to the left; the others stay in the lane.
+    scene["predictions"][:, 1, 0, :, 1] = 8.0
+    scene["scores"][:, 1] = torch.tensor([0.5, 0.1, 0.1, 0.1, 0.1, 0.1])
+    full = refine_plan(**scene, cfg=RefineConfig(problem="path", motion_guidance="full"))
+    likely = refine_plan(**scene, cfg=RefineConfig(problem="path",
+                                                   motion_guidance="most_likely"))
+    assert (full.plan - scene["plan"]).abs().max() > 0.5          # in-lane modes are avoided
+    assert torch.allclose(likely.plan, scene["plan"], atol=1e-5)   # mode 0 is out of reach
+
+
+def test_batch_is_independent_and_never_worse():
+    g = torch.Generator().manual_seed(0)
+    scenes = [straight_scene(lead_y=float(y), lead_x0=float(x)) for y, x in
+              zip(torch.rand(6, generator=g) * 2 - 1, torch.rand(6, generator=g) * 10 + 5)]
+    batched = {k: torch.cat([s[k] for s in scenes]) for k in scenes[0]}
+    for problem in ("path", "motion"):
+        cfg = RefineConfig(problem=problem)
+        res = refine_plan(**batched, cfg=cfg)
+        assert (res.final_cost <= res.initial_cost + 1e-6).all()
+        single = refine_plan(**scenes[3], cfg=cfg)
+        assert torch.allclose(res.plan[3], single.plan[0], atol=1e-4)
+
+
+def test_logit_scores_are_softmaxed():
+    scene = straight_scene()
+    probs = refine_plan(**scene, cfg=RefineConfig(problem="path"))
+    logits = dict(scene, scores=torch.zeros_like(scene["scores"]) + 3.0)  # uniform logits
+    res = refine_plan(**logits, cfg=RefineConfig(problem="path"))
+    assert torch.allclose(res.plan, probs.plan, atol=1e-5)
+
+
+def test_garbage_inputs_never_give_nan():
+    scene = straight_scene(B=2)
+    counter = RefineCounter()
+    # NaN predictions of one agent's modes: ignored and flagged, never propagated.
+    bad = dict(scene, predictions=scene["predictions"].clone(), scores=scene["scores"].clone())
+    bad["predictions"][0, 1, 2:4] = float("nan")
+    bad["scores"][1, 2, 0] = float("nan")
+    res = refine_plan(**bad, cfg=RefineConfig(), counter=counter)
+    assert torch.isfinite(res.plan).all() and torch.isfinite(res.final_cost).all()
+    assert res.sanitized.tolist() == [True, True]
+    # Empty occupancy, empty agents and a zero-length route.
+    res = refine_plan(scene["plan"], scene["predictions"][:, :1], scene["scores"][:, :1],
+                      scene["agent_valid"][:, :1], torch.zeros(2, 3, 64, 64),
+                      torch.zeros(2, 0, 5), torch.zeros(2, 0, dtype=torch.bool),
+                      cfg=RefineConfig(), grid=GridGeometry((10, 20, 30), 1.0, 32, 32),
+                      counter=counter)
+    assert torch.isfinite(res.plan).all() and not res.fallback.any()
+    # A non-finite weight makes the cost non-finite: counted fallback to the network plan.
+    res = refine_plan(**scene, cfg=RefineConfig(), weights={"safety": float("nan")},
+                      counter=counter)
+    assert res.fallback.all() and res.num_fallback == 2
+    assert torch.equal(res.plan, scene["plan"])
+    assert counter.calls == 3 and counter.fallbacks == 2 and counter.samples == 6
+    # A NaN plan cannot fall back to anything: clear error.
+    nan_plan = scene["plan"].clone()
+    nan_plan[0, 3, 0] = float("nan")
+    with pytest.raises(ValueError, match="non-finite"):
+        refine_plan(**dict(scene, plan=nan_plan))
+    with pytest.raises(ValueError, match="plan must be"):
+        refine_plan(scene["plan"][..., :1])
+
+
+def test_refine_batch_reads_an_hpp_batch():
+    from types import SimpleNamespace
+
+    from hpp.config import get_data_config
+
+    scene = straight_scene()
+    data_cfg = get_data_config("womd_planning")
+    batch = SimpleNamespace(agent_valid=scene["agent_valid"], route=scene["route"],
+                            route_valid=scene["route_valid"],
+                            route_speed_limit=scene["route_speed_limit"],
+                            route_stop_s=torch.tensor([100.0]),
+                            route_stop_valid=torch.tensor([False]),
+                            ego_status=scene["ego_status"])
+    out = {"predictions": scene["predictions"], "scores": scene["scores"],
+           "occupancy": torch.zeros(1, 10, 128, 128)}
+    res = refine_batch(scene["plan"], out, batch, data_cfg)
+    assert float(min_distance_to_agent(res.plan, scene["predictions"])) >= CLEARANCE_M
+
+
+def test_red_light_stop_line_is_respected():
+    scene = straight_scene()
+    scene["predictions"][:, 1:, :, :, 0] = -60.0
+    res = refine_plan(**scene, route_stop_s=torch.tensor([15.0]),
+                      route_stop_valid=torch.tensor([True]), cfg=RefineConfig())
+    # Without the stop line the plan reaches x = 30 m; with it the ego stays near the line.
+    assert float(res.plan[0, :, 0].max()) < 15.0

@@ -1,0 +1,149 @@
+"""The batched LM solver against scipy.optimize.least_squares, and its implicit gradients
+against finite differences."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.optimize import least_squares
+
+from hpp.refine import RefineConfig, levenberg_marquardt, refine_plan
+from hpp.refine.fields import build_field_sources
+from hpp.refine.frenet import FrenetFrame
+from hpp.refine.problems import MotionContext, MotionProblem, PathProblem
+from hpp.refine.refine import _initial_state, _weights
+from hpp.refine import bicycle
+
+from tests.refine.conftest import straight_scene
+
+
+def random_scene(seed: int, T: int = 30, dtype=torch.float64) -> dict:
+    """A straight road scene with a randomly placed slower vehicle and random occupancy."""
+    g = torch.Generator().manual_seed(seed)
+    u = lambda lo, hi: float(lo + (hi - lo) * torch.rand((), generator=g))  # noqa: E731
+    scene = straight_scene(B=1, T=T, dtype=dtype, ego_speed=u(6, 12), lead_x0=u(6, 15),
+                           lead_speed=u(2, 6), lead_y=u(-1.2, 1.2))
+    scene["predictions"][:, 1] += 0.5 * torch.randn(scene["predictions"][:, 1, :, :1].shape,
+                                                    generator=g, dtype=dtype)
+    scene["scores"] = torch.softmax(torch.randn(1, 3, 6, generator=g, dtype=dtype), -1)
+    occ = torch.zeros(1, 3, 40, 40, dtype=dtype)
+    r, c = int(torch.randint(8, 16, (), generator=g)), int(torch.randint(17, 23, (), generator=g))
+    occ[:, :, r:r + 3, c:c + 2] = 0.8             # a blob ~ 12 m ahead
+    scene["occupancy"] = occ
+    return scene
+
+
+def build_problem(kind: str, scene: dict, cfg: RefineConfig):
+    """The least-squares problem refine_plan would solve for this scene."""
+    plan = scene["plan"]
+    w = _weights(cfg, None, plan.shape[0], plan.dtype, plan.device)
+    sources = build_field_sources(plan, cfg, scene["predictions"], scene["scores"],
+                                  scene["agent_valid"], scene.get("occupancy"), (10, 20, 30),
+                                  1.0, 20, 20)
+    state, a0, d0 = _initial_state(plan, scene["ego_status"], cfg)
+    if kind == "path":
+        return PathProblem(plan, sources, w, state[:, 3], cfg)
+    frame = FrenetFrame(scene["route"], scene["route_valid"], scene["route_speed_limit"])
+    st = bicycle.states_from_positions(plan, state, cfg.dt)
+    ctx = MotionContext(state, a0, d0, plan, st[..., 3], frame, torch.tensor([25.0], dtype=plan.dtype),
+                        torch.tensor([True]))
+    return MotionProblem(ctx, sources, w, cfg)
+
+
+def scipy_least_squares(problem, x0: torch.Tensor):
+    """scipy's trust-region reflective solver on the same residuals and Jacobian."""
+    cache = {}
+
+    def evaluate(x):
+        key = x.tobytes()
+        if key not in cache:
+            cache.clear()
+            r, J = problem.residuals_and_jacobian(torch.from_numpy(x.copy())[None])
+            cache[key] = (r[0].numpy(), J[0].numpy())
+        return cache[key]
+
+    bounds = (-np.inf, np.inf)
+    if problem.lower is not None:
+        bounds = (problem.lower[0].numpy(), problem.upper[0].numpy())
+    return least_squares(lambda x: evaluate(x)[0].copy(), x0[0].numpy(),
+                         jac=lambda x: evaluate(x)[1].copy(),
+                         bounds=bounds, method="trf", ftol=1e-15, xtol=1e-15, gtol=1e-15,
+                         max_nfev=1000)
+
+
+@pytest.mark.parametrize("kind", ["path", "motion"])
+def test_matches_scipy_least_squares(kind):
+    cfg = RefineConfig(problem=kind, max_iterations=300, tolerance=1e-14)
+    diffs = []
+    for seed in range(2):
+        scene = random_scene(seed, T=20)
+        problem = build_problem(kind, scene, cfg)
+        x0 = problem.initial_variables()
+        ours = levenberg_marquardt(problem.residuals_and_jacobian, x0, lower=problem.lower,
+                                   upper=problem.upper, max_iterations=300, tolerance=1e-14)
+        ref = float(scipy_least_squares(problem, x0).cost)
+        assert float(ours.cost[0]) < float(ours.initial_cost[0])
+        diffs.append(abs(float(ours.cost[0]) - ref) / max(ref, 1e-12))
+    assert max(diffs) <= 1e-4, diffs
+
+
+def test_generic_solver_on_batched_rosenbrock():
+    # Rosenbrock as residuals [10 (y - x^2), 1 - x]: minimum 0 at (1, 1), from 3 starts.
+    def fn(x):
+        r = torch.stack((10 * (x[:, 1] - x[:, 0] ** 2), 1 - x[:, 0]), -1)
+        J = torch.zeros(x.shape[0], 2, 2, dtype=x.dtype)
+        J[:, 0, 0] = -20 * x[:, 0]
+        J[:, 0, 1] = 10
+        J[:, 1, 0] = -1
+        return r, J
+
+    x0 = torch.tensor([[-1.2, 1.0], [2.0, -1.0], [0.0, 0.0]], dtype=torch.float64)
+    res = levenberg_marquardt(fn, x0, max_iterations=200, tolerance=1e-15)
+    assert torch.allclose(res.x, torch.ones_like(x0), atol=1e-6)
+    assert (res.cost <= res.initial_cost).all()
+    # Box limits by projection: x <= 0.5 gives the constrained optimum at x = 0.5, y = 0.25.
+    res = levenberg_marquardt(fn, x0.clamp(max=0.5), upper=torch.tensor([0.5, 10.0],
+                              dtype=torch.float64), max_iterations=300, tolerance=1e-15)
+    assert torch.allclose(res.x, torch.tensor([0.5, 0.25], dtype=torch.float64).expand(3, 2),
+                          atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["path", "motion"])
+def test_implicit_gradient_matches_finite_differences(kind):
+    cfg = RefineConfig(problem=kind, max_iterations=300, tolerance=1e-15, implicit_grad="exact")
+    scene = random_scene(5, T=20)
+    scene.pop("occupancy")
+    g = torch.Generator().manual_seed(7)
+    probe = torch.randn(1, 20, 2, generator=g, dtype=torch.float64)
+
+    def loss(w_safety, pred):
+        s = dict(scene, predictions=pred)
+        res = refine_plan(**s, cfg=cfg, weights={"safety": w_safety})
+        assert not res.fallback.any()
+        return (res.plan * probe).sum()
+
+    w0 = torch.tensor(1.0, dtype=torch.float64, requires_grad=True)
+    pred0 = scene["predictions"].clone().requires_grad_(True)
+    gw, gp = torch.autograd.grad(loss(w0, pred0), (w0, pred0))
+    eps = 1e-3   # central differences: O(eps^2) error, far above the solver's tolerance
+    with torch.no_grad():
+        fd_w = (loss(w0 + eps, pred0) - loss(w0 - eps, pred0)) / (2 * eps)
+        assert abs(float(gw) - float(fd_w)) <= 1e-4 * max(1.0, abs(float(fd_w))), (gw, fd_w)
+        # A few prediction coordinates of the lead vehicle where it is close to the plan.
+        for (m, t, c) in [(0, 8, 1), (3, 10, 0), (5, 12, 1)]:
+            e = torch.zeros_like(pred0)
+            e[0, 1, m, t, c] = eps
+            fd = (loss(w0, pred0 + e) - loss(w0, pred0 - e)) / (2 * eps)
+            an = gp[0, 1, m, t, c]
+            assert abs(float(an) - float(fd)) <= 1e-4 * max(1.0, abs(float(fd))), (an, fd)
+        assert gp[0, 1].abs().sum() > 1e-6              # the gradient is not trivially zero
+
+
+def test_gauss_newton_gradient_is_close_and_weights_learnable():
+    scene = straight_scene(T=20, dtype=torch.float64)
+    w = torch.tensor(1.0, dtype=torch.float64, requires_grad=True)
+    res = refine_plan(**scene, cfg=RefineConfig(problem="path", tolerance=1e-12,
+                                                max_iterations=100), weights={"safety": w})
+    # Pushing harder on safety moves the path further from the lead vehicle (y < 0 side).
+    (g,) = torch.autograd.grad(res.plan[0, :, 1].sum(), w)
+    assert float(g) < 0

@@ -1,0 +1,127 @@
+"""Training: overfitting a real batch, seeded reproducibility, kill -9 + resume, DDP on 2 CPUs."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+pytest.importorskip("lightning")
+
+from hpp.data.batch import collate  # noqa: E402
+from hpp.data.dataset import ScenarioDataset  # noqa: E402
+from hpp.losses.hpp_loss import HPPLoss  # noqa: E402
+from hpp.presets import build_model, get_preset  # noqa: E402
+from hpp.train import TrainConfig, train  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[2]
+HPP = [sys.executable, "-m", "hpp.cli"]
+
+
+def _small_args(data: Path, out: Path, *extra: str) -> list[str]:
+    return [*HPP, "train", "--preset", "tiny", "--data", str(data), "--out", str(out), "--batch-size", "2",
+            "--max-train-samples", "12", "--max-val-samples", "4", "--anchor-samples", "20",
+            "--model-override", "dropout=0.0", *extra]
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env.update(PYTHONPATH=str(REPO), OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    return env
+
+
+def test_ten_steps_overfit_one_real_batch(shared_data):
+    torch.manual_seed(0)
+    preset = get_preset("tiny", dropout=0.0)
+    dataset = ScenarioDataset(shared_data / "womd" / "scenarionet", preset.data, split="train")
+    batch = collate([dataset[i * 37] for i in range(4)])
+    model = build_model(preset).train()
+    criterion = HPPLoss()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(10):
+        optimizer.zero_grad()
+        loss = criterion(model(batch), batch)["loss"]
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+        optimizer.step()
+        losses.append(loss.item())
+    assert losses[-1] <= 0.5 * losses[0], losses
+
+
+def _logged_losses(run_dir: Path) -> list[float]:
+    with open(run_dir / "logs" / "metrics.csv") as handle:
+        rows = [r for r in csv.DictReader(handle) if r.get("train/loss_step")]
+    return [float(r["train/loss_step"]) for r in rows]
+
+
+def test_same_seed_gives_bit_identical_steps(shared_data, tmp_path):
+    cfg = TrainConfig(preset="tiny", epochs=1, batch_size=2, seed=7, anchor_samples=20, checkpoint_every_n_steps=100)
+    kwargs = dict(max_steps=4, max_train_samples=8, max_val_samples=2, enable_progress_bar=False)
+    data = [shared_data / "womd" / "scenarionet"]
+    train(cfg, data, tmp_path / "a", **kwargs)
+    train(cfg, data, tmp_path / "b", **kwargs)
+    a, b = _logged_losses(tmp_path / "a"), _logged_losses(tmp_path / "b")
+    assert len(a) == 4 and a == b
+    wa = torch.load(tmp_path / "a" / "checkpoints" / "last.ckpt", weights_only=False)["state_dict"]
+    wb = torch.load(tmp_path / "b" / "checkpoints" / "last.ckpt", weights_only=False)["state_dict"]
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_kill_minus_nine_then_resume_matches_an_uninterrupted_run(shared_data, tmp_path):
+    data = shared_data / "womd" / "scenarionet"
+    # Uninterrupted reference: 2 epochs x 6 batches.
+    ref = tmp_path / "ref"
+    subprocess.run(_small_args(data, ref, "--epochs", "2", "--checkpoint-every", "2"), check=True, env=_env(),
+                   cwd=tmp_path, capture_output=True, timeout=600)
+    # Same run, killed with SIGKILL once a mid-epoch checkpoint (step >= 4, in epoch 0) exists.
+    run = tmp_path / "run"
+    proc = subprocess.Popen(_small_args(data, run, "--epochs", "2", "--checkpoint-every", "2"), env=_env(),
+                            cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    last = run / "checkpoints" / "last.ckpt"
+    deadline = time.time() + 400
+    killed_at = None
+    while time.time() < deadline and proc.poll() is None:
+        if last.exists():
+            try:
+                step = torch.load(last, weights_only=False, map_location="cpu")["global_step"]
+            except Exception:  # being written
+                step = 0
+            if step >= 4:
+                proc.send_signal(signal.SIGKILL)
+                killed_at = step
+                break
+        time.sleep(0.2)
+    proc.wait(timeout=60)
+    assert killed_at is not None and 4 <= killed_at < 12, "the run was not killed mid-training"
+    state = torch.load(last, weights_only=False)
+    loader_state = state["loops"]["fit_loop"]["state_dict"]["combined_loader"][0]
+    assert loader_state["batches_done"] == killed_at % 6 and loader_state["epoch"] == killed_at // 6
+    assert state["optimizer_states"][0]["state"], "optimiser moments were saved"
+    subprocess.run(_small_args(data, run, "--epochs", "2", "--checkpoint-every", "2", "--resume"), check=True,
+                   env=_env(), cwd=tmp_path, capture_output=True, timeout=600)
+    final = torch.load(last, weights_only=False)
+    reference = torch.load(ref / "checkpoints" / "last.ckpt", weights_only=False)
+    assert final["global_step"] == reference["global_step"] == 12
+    assert final["lr_schedulers"][0]["last_epoch"] == reference["lr_schedulers"][0]["last_epoch"]
+    for key, value in reference["state_dict"].items():
+        torch.testing.assert_close(final["state_dict"][key], value, rtol=1e-5, atol=1e-6, msg=key)
+
+
+def test_ddp_two_cpu_processes_agree_on_metrics(shared_data, tmp_path):
+    out = tmp_path / "ddp"
+    result = subprocess.run(
+        _small_args(shared_data / "womd" / "scenarionet", out, "--epochs", "1", "--devices", "2", "--strategy",
+                    "ddp", "--accelerator", "cpu"), env=_env(), cwd=tmp_path, capture_output=True, text=True,
+        timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    ranks = [json.loads((out / f"val_metrics_rank{r}.json").read_text()) for r in range(2)]
+    assert ranks[0] == ranks[1]
+    assert "val/motion/minADE" in ranks[0] and ranks[0]["step"] == 3  # 12 samples / (2 ranks x 2)
