@@ -14,9 +14,7 @@ from typing import Any
 import torch
 
 from hpp.data.batch import HPPBatch
-
-ASSETS = Path(__file__).resolve().parent / "assets"
-DEFAULT_CHECKPOINT = ASSETS / "hpp_tiny.pt"
+from hpp.paths import DEFAULT_CHECKPOINT
 
 
 @dataclass

@@ -22,8 +22,8 @@ import json
 import sys
 from pathlib import Path
 
-#: Where ``hpp simulate --planner hpp`` looks for a checkpoint when none is given.
-DEFAULT_CHECKPOINT = Path("checkpoints") / "hpp_womd.ckpt"
+#: Where ``hpp simulate --planner hpp`` looks for a checkpoint when none is given: the shipped one.
+from hpp.paths import DEFAULT_CHECKPOINT  # noqa: E402
 PLANNERS = ("hpp", "constant-velocity", "log")
 
 

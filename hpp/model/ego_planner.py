@@ -63,7 +63,9 @@ class EgoPlanner(nn.Module):
             h = h + self.status(inputs["ego_status"] * 0.1)
         return h
 
-    def forward(self, inputs, ctx, query, traj, scores) -> torch.Tensor:
+    def forward(self, inputs, ctx, query, traj, scores, base) -> torch.Tensor:
+        """``base (B, T_p, 2)``: the ego's constant-velocity extrapolation; the decoder outputs
+        offsets from it (and the heading directly), like the GTFormer decoders."""
         b, n, m, d = query.shape
         h_e = self.context(inputs)
         q_e = self.query(torch.cat((query[:, 0], h_e[:, None].expand(b, m, d)), dim=-1)).amax(dim=1)
@@ -81,4 +83,5 @@ class EgoPlanner(nn.Module):
             ref = to_grid_coords(ego_traj.index_select(1, self.occ_index), self.cfg).view(b, 1, 1, -1, 2)
         for layer in self.layers:
             q_e = layer(q_e, ctx, gt_tokens, gt_mask, ref)
-        return self.decoder(q_e.view(b, d)).view(b, self.cfg.plan_steps, 3)
+        plan = self.decoder(q_e.view(b, d)).view(b, self.cfg.plan_steps, 3)
+        return torch.cat((plan[..., :2] + base, plan[..., 2:]), dim=-1)

@@ -106,8 +106,13 @@ class GTLayer(nn.Module):
 
 
 class GMMDecoder(nn.Module):
-    """Per-mode GMM head: ``(B, N, M, D)`` -> means ``(B, N, M, T, 2)`` (current position +
-    offsets), log sigma ``(B, N, M, T, 2)``, score logits ``(B, N, M)``."""
+    """Per-mode GMM head: ``(B, N, M, D)`` -> means ``(B, N, M, T, 2)``, log sigma
+    ``(B, N, M, T, 2)``, score logits ``(B, N, M)``.
+
+    The means are decoded as offsets from each agent's constant-velocity extrapolation
+    ``base (B, N, T, 2)`` (our choice, not the paper's: the GMM form is unchanged, but a freshly
+    initialised decoder starts at the constant-velocity forecast and learns the residual, which
+    trains far faster on small data)."""
 
     def __init__(self, d: int, steps: int):
         super().__init__()
@@ -115,10 +120,10 @@ class GMMDecoder(nn.Module):
         self.traj = MLP(d, d, steps * 4)
         self.score = MLP(d, d, 1)
 
-    def forward(self, q: torch.Tensor, origin: torch.Tensor):
+    def forward(self, q: torch.Tensor, base: torch.Tensor):
         b, n, m, _ = q.shape
         out = self.traj(q).view(b, n, m, self.steps, 4)
-        mean = out[..., :2] + origin[:, :, None, None, :]
+        mean = out[..., :2] + base[:, :, None]
         return mean, out[..., 2:], self.score(q).squeeze(-1)
 
 
@@ -200,7 +205,7 @@ class GTFormer(nn.Module):
         grid coordinates and detached: ``(B, N, M, T_occ, 2)``."""
         return to_grid_coords(traj.detach().index_select(3, self.occ_index), self.cfg)
 
-    def level(self, k: int, q: torch.Tensor, ctx: dict[str, torch.Tensor], origin: torch.Tensor,
+    def level(self, k: int, q: torch.Tensor, ctx: dict[str, torch.Tensor], base: torch.Tensor,
               prev: dict[str, torch.Tensor] | None = None):
         """Run reasoning level ``k`` on queries ``q (B, N, M, D)``; ``prev`` holds level k-1's
         ``query``, ``traj`` and ``scores``. Returns ``(query, traj, log_sigma, scores)``."""
@@ -213,5 +218,5 @@ class GTFormer(nn.Module):
         if layer.has_occ:
             ref = self.occ_refs(prev["traj"])
         q = layer(q, ctx, gt_tokens, gt_mask, ref)
-        traj, log_sigma, scores = self.decoders[k](q, origin)
+        traj, log_sigma, scores = self.decoders[k](q, base)
         return q, traj, log_sigma, scores

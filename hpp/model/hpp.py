@@ -73,12 +73,15 @@ class HPP(nn.Module):
                "map_valid": inputs["map_valid"]}
         last = inputs["agent_history"][:, :, -1]
         pose = last[..., 0:4]
-        origin = last[..., 0:2]
+        # Constant-velocity extrapolation (B, N, T, 2): the base the trajectory and plan decoders
+        # add their offsets to (see GMMDecoder).
+        horizon = torch.arange(1, cfg.future_steps + 1, device=last.device, dtype=last.dtype) * cfg.dt
+        base = last[..., None, 0:2] + last[..., None, 4:6] * horizon[:, None]
         gt = self.gtformer
         intention = gt.intention_points(inputs["agent_type"], pose)
         q = gt.init_queries(q_agent, intention)
         trajs, sigmas, scores = [], [], []
-        q, traj, log_sigma, score = gt.level(0, q, ctx, origin)
+        q, traj, log_sigma, score = gt.level(0, q, ctx, base)
         trajs.append(traj); sigmas.append(log_sigma); scores.append(score)
 
         joint_valid = agent_valid & self.occ_type_table[inputs["agent_type"]]
@@ -90,9 +93,9 @@ class HPP(nn.Module):
                                        self.occformer.grid_pe, occ["q_occ"])
         for k in range(1, cfg.num_levels):
             prev = {"query": q, "traj": traj, "scores": score}
-            q, traj, log_sigma, score = gt.level(k, q, ctx, origin, prev)
+            q, traj, log_sigma, score = gt.level(k, q, ctx, base, prev)
             trajs.append(traj); sigmas.append(log_sigma); scores.append(score)
-        plan = self.planner(inputs, ctx, q, traj, score)
+        plan = self.planner(inputs, ctx, q, traj, score, base[:, 0, :cfg.plan_steps])
         return HPPOutput(trajectories=torch.stack(trajs), log_sigma=torch.stack(sigmas),
                          scores=torch.stack(scores), occ_agent_logits=occ["agent_logits"],
                          occ_joint_logits=occ["joint_logits"],

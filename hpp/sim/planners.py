@@ -143,27 +143,9 @@ class HPPPlanner:
         return plan
 
 
-def load_hpp_model(checkpoint: str | Path, device: str = "cpu"):
-    """``(model, preset)`` from a training checkpoint (``hpp train``'s Lightning ``.ckpt``:
-    ``hyper_parameters.train_cfg.preset`` + ``state_dict`` with ``model.`` keys) or a plain
-    ``{"preset": name, "state_dict": ...}`` file. Raises ``FileNotFoundError``/``ValueError``
-    with a clear message otherwise."""
-    import torch
-    from hpp.presets import build_model, get_preset
-
-    path = Path(checkpoint)
-    if not path.is_file():
-        raise FileNotFoundError(f"no HPP checkpoint at {path}")
-    ckpt = torch.load(path, map_location=device, weights_only=False)
-    if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
-        raise ValueError(f"{path} is not an HPP checkpoint (no state_dict)")
-    preset_name = ckpt.get("preset") or (ckpt.get("hyper_parameters", {}).get("train_cfg", {}) or {}).get("preset")
-    if not preset_name:
-        raise ValueError(f"{path} does not name its preset (hyper_parameters.train_cfg.preset)")
-    preset = get_preset(preset_name)
-    model = build_model(preset)
-    state = ckpt["state_dict"]
-    if any(k.startswith("model.") for k in state):
-        state = {k[len("model."):]: v for k, v in state.items() if k.startswith("model.")}
-    model.load_state_dict(state)
-    return model.eval().to(device), preset
+def load_hpp_model(checkpoint: str | Path | None = None, device: str = "cpu"):
+    """``(model, preset)`` from a checkpoint (see :func:`hpp.inference.load_checkpoint`; ``None``
+    loads the shipped one)."""
+    from hpp.inference import load_checkpoint
+    model, preset = load_checkpoint(checkpoint, map_location=device)
+    return model.to(device), preset

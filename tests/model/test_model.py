@@ -151,8 +151,12 @@ def test_every_parameter_gets_gradient(make_batch):
     batch.route_stop_s[1] = 12.0
     loss = HPPLoss()(model(batch), batch)["loss"]
     loss.backward()
-    missing = [n for n, p in model.named_parameters()
-               if p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0]
+    # The last bias of a score head is shared by all M modes and the scores only enter through a
+    # softmax, which is invariant to it: its gradient is zero up to rounding.
+    invariant = {n for n, _ in model.named_parameters() if ".score.net." in n and n.endswith(".bias")
+                 and n.split(".score.net.")[1].startswith(str(len(model.gtformer.decoders[0].score.net) - 1))}
+    missing = [n for n, p in model.named_parameters() if n not in invariant and
+               (p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0)]
     assert not missing, missing
 
 
