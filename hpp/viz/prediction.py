@@ -23,6 +23,7 @@ import torch  # noqa: E402
 
 from hpp.data.batch import MAP_TYPES, HPPBatch  # noqa: E402
 from hpp.sim.collision import box_corners  # noqa: E402
+from hpp.viz import save_figure  # noqa: E402
 
 _MAP_STYLE = {"LANE": ("#b8c4d6", 0.8, "--"), "ROAD_LINE": ("#9a9a9a", 0.8, "-"), "ROAD_EDGE": ("#333333", 1.3, "-"),
               "CROSSWALK": ("#e0c060", 1.0, "-"), "SPEED_BUMP": ("#c08040", 1.0, "-"),
@@ -123,12 +124,7 @@ def render_prediction(batch: HPPBatch, prediction: Any, out_png: str | os.PathLi
         sub.set_title(f"O at +{step * dt:.1f} s", fontsize=8)
         sub.set_xticks([])
         sub.set_yticks([])
-    fig.tight_layout()
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=90)
-    plt.close(fig)
-    return out_png
+    return save_figure(fig, out_png, dpi=90)
 
 
 def render_attention_masks(batch: HPPBatch, output: Any, out_png: str | os.PathLike, index: int = 0,
@@ -156,9 +152,4 @@ def render_attention_masks(batch: HPPBatch, output: Any, out_png: str | os.PathL
             if r == 0:
                 ax.set_title(f"frame {frame}", fontsize=8)
     fig.suptitle(f"attention masks vs occupancy, scenario {batch.scenario_id[i]}", fontsize=9)
-    fig.tight_layout()
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=90)
-    plt.close(fig)
-    return out_png
+    return save_figure(fig, out_png, dpi=90)

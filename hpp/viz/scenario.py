@@ -13,6 +13,7 @@ import numpy as np
 from hpp.config import DataConfig
 from hpp.data.raster import BEV_CHANNEL_NAMES, rasterize_sample, world_to_ego
 from hpp.data.scenario import HEADING, LENGTH, WIDTH, X, Y, MapKind, ObjectType, Scenario
+from hpp.viz import save_figure
 
 #: Box colours per :class:`ObjectType` (the ego is drawn in ``_EGO_COLOUR``).
 _TYPE_COLOURS = {int(ObjectType.VEHICLE): "#1f77b4", int(ObjectType.PEDESTRIAN): "#ff7f0e",
@@ -198,15 +199,10 @@ def render_scenario(scenario: Scenario, cfg: DataConfig, current_index: int, out
               Patch(color=_LAYER_RGB["crosswalks"], label="crosswalk")]
     ax_grid.legend(handles=legend, loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=4, fontsize=8,
                    frameon=False)
-    steps = [current_index + f * cfg.step_stride for f in cfg.occupancy_frames]
+    steps = [current_index + f * cfg.native_stride(scenario.dt) for f in cfg.occupancy_frames]
     ax_grid.set_title(f"rasters: {cfg.grid_height}x{cfg.grid_width} @ {ppm:g} px/m, ego (+) at "
                       f"({cfg.ego_row}, {cfg.ego_col})\nframes at steps {steps[0]}..{steps[-1]}, "
                       f"arrows: backward flow of frame 0", fontsize=9)
 
     fig.suptitle(f"scenario {scenario.scenario_id}  step {current_index}  preset {cfg.name}")
-    fig.tight_layout()
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=110)
-    plt.close(fig)
-    return out_png
+    return save_figure(fig, out_png, dpi=110)
