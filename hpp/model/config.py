@@ -108,6 +108,13 @@ class ModelConfig:
         occ_attention_mask: Table 10 "w/o attn. mask M_t".
         planner_ego_status: ego status in H_E (the paper's "optional ego status"; not a table
             row).
+        occ_trajectory_prior: our addition (not a paper row): the per-agent occupancy logits of
+            eq. 3 get a learned-weight prior ``w * log(eps + sum_m p_m N(cell; y_m,t, s_a))`` that
+            splats each agent's marginal modes onto the grid, which ties O^A to the marginal
+            predictions from the first step on (the paper learns that tie from data alone).
+        offset_scale_m: the trajectory and plan decoders output offsets (from the
+            constant-velocity extrapolation) in units of this many metres; with Adam this sets
+            how fast metre-sized offsets are learned.
         collision_loss: Table 11 L_col (read by hpp.losses; no effect on the network).
         guide_occupancy: Table 11 "Occ." guidance (read by hpp.refine).
         guide_motion: Table 11 "none" | "most_likely" | "full" (read by hpp.refine).
@@ -160,6 +167,8 @@ class ModelConfig:
     occ_local_integration: bool = True
     occ_attention_mask: bool = True
     planner_ego_status: bool = True
+    occ_trajectory_prior: bool = True
+    offset_scale_m: float = 5.0
     collision_loss: bool = True
     guide_occupancy: bool = True
     guide_motion: str = "full"
@@ -221,7 +230,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
 NETWORK_SWITCHES = ("occ_score_scaling", "occ_motion_fusion", "occ_agent_conditioned",
                     "gt_score_scaling", "gt_reasoning", "gt_mode2occ", "planner_motion",
                     "planner_occ", "occ_global_integration", "occ_local_integration",
-                    "occ_attention_mask", "planner_ego_status")
+                    "occ_attention_mask", "planner_ego_status", "occ_trajectory_prior")
 
 #: Per-preset overrides of the Table 12 defaults.
 MODEL_PRESETS: dict[str, dict[str, Any]] = {

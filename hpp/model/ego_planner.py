@@ -20,7 +20,7 @@ from hpp.data.batch import TRAFFIC_LIGHT_STATES
 from hpp.layers import MLP, PointNetEncoder, sine_embed_2d
 from hpp.model.config import ModelConfig
 from hpp.model.fusion import MarginalFusion, to_grid_coords
-from hpp.model.gtformer import GTLayer
+from hpp.model.gtformer import GTLayer, shrink_last_layer
 
 _ROUTE_SCALE = (0.1, 0.1, 1.0, 10.0, 0.02, 1.0 / 30.0)
 
@@ -49,6 +49,7 @@ class EgoPlanner(nn.Module):
         self.layers = nn.ModuleList(GTLayer(cfg, mode2mode=False, gt=cfg.planner_motion, occ=cfg.planner_occ)
                                     for _ in range(cfg.planner_layers))
         self.decoder = MLP(d, d, cfg.plan_steps * 3)
+        shrink_last_layer(self.decoder)
 
     def context(self, inputs: dict[str, torch.Tensor]) -> torch.Tensor:
         """``H_E (B, D)``."""
@@ -84,4 +85,4 @@ class EgoPlanner(nn.Module):
         for layer in self.layers:
             q_e = layer(q_e, ctx, gt_tokens, gt_mask, ref)
         plan = self.decoder(q_e.view(b, d)).view(b, self.cfg.plan_steps, 3)
-        return torch.cat((plan[..., :2] + base, plan[..., 2:]), dim=-1)
+        return torch.cat((plan[..., :2] * self.cfg.offset_scale_m + base, plan[..., 2:]), dim=-1)

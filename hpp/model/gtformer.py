@@ -105,6 +105,15 @@ class GTLayer(nn.Module):
         return self.ffn(x).view(b, n, m, d)
 
 
+def shrink_last_layer(mlp: nn.Module, factor: float = 0.01) -> None:
+    """Scale the last linear layer of an MLP down so that a fresh decoder starts (almost) at its
+    base trajectory; not zero, so every layer still gets a gradient on the first step."""
+    last = [m for m in mlp.modules() if isinstance(m, nn.Linear)][-1]
+    with torch.no_grad():
+        last.weight.mul_(factor)
+        last.bias.mul_(factor)
+
+
 class GMMDecoder(nn.Module):
     """Per-mode GMM head: ``(B, N, M, D)`` -> means ``(B, N, M, T, 2)``, log sigma
     ``(B, N, M, T, 2)``, score logits ``(B, N, M)``.
@@ -114,16 +123,18 @@ class GMMDecoder(nn.Module):
     initialised decoder starts at the constant-velocity forecast and learns the residual, which
     trains far faster on small data)."""
 
-    def __init__(self, d: int, steps: int):
+    def __init__(self, d: int, steps: int, offset_scale: float = 1.0):
         super().__init__()
         self.steps = steps
+        self.offset_scale = offset_scale
         self.traj = MLP(d, d, steps * 4)
         self.score = MLP(d, d, 1)
+        shrink_last_layer(self.traj)
 
     def forward(self, q: torch.Tensor, base: torch.Tensor):
         b, n, m, _ = q.shape
         out = self.traj(q).view(b, n, m, self.steps, 4)
-        mean = out[..., :2] + base[:, :, None]
+        mean = out[..., :2] * self.offset_scale + base[:, :, None]
         return mean, out[..., 2:], self.score(q).squeeze(-1)
 
 
@@ -163,7 +174,8 @@ class GTFormer(nn.Module):
         self.layers = nn.ModuleList(
             GTLayer(cfg, mode2mode=True, gt=(k > 0 and cfg.gt_reasoning), occ=(k > 0 and cfg.gt_mode2occ))
             for k in range(cfg.num_levels))
-        self.decoders = nn.ModuleList(GMMDecoder(d, cfg.future_steps) for _ in range(cfg.num_levels))
+        self.decoders = nn.ModuleList(GMMDecoder(d, cfg.future_steps, cfg.offset_scale_m)
+                                      for _ in range(cfg.num_levels))
         if cfg.gt_reasoning:
             self.gt_fusion = nn.ModuleList(
                 MarginalFusion(cfg, cfg.num_occ_frames, per_step=False, score_scaling=cfg.gt_score_scaling)

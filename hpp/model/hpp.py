@@ -88,7 +88,7 @@ class HPP(nn.Module):
         if not cfg.occ_include_ego:
             joint_valid = torch.cat((torch.zeros_like(joint_valid[:, :1]), joint_valid[:, 1:]), dim=1)
         occ = self.occformer(q_b, q_agent, agent_valid, joint_valid, q,
-                             traj.index_select(3, self.occ_index), score)
+                             traj.index_select(3, self.occ_index), score, last[..., 6:8])
         ctx["h_occ"] = self.occ_fusion(torch.sigmoid(occ["joint_logits_decode"]),
                                        self.occformer.grid_pe, occ["q_occ"])
         for k in range(1, cfg.num_levels):

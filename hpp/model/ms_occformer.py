@@ -30,6 +30,8 @@ structure):
 """
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -58,11 +60,12 @@ def _heads(dim: int, max_heads: int) -> int:
 
 
 class MSOccFormer(nn.Module):
-    """``forward(q_b, q_agent, agent_valid, joint_valid, q_modes, traj_occ, scores) -> dict``.
+    """``forward(q_b, q_agent, agent_valid, joint_valid, q_modes, traj_occ, scores, agent_size) -> dict``.
 
     Inputs: ``q_b (B, h, w, D)``; ``q_agent (B, N, D)``; ``agent_valid (B, N)``;
     ``joint_valid (B, N)`` agents that count in the joint occupancy; ``q_modes (B, N, M, D)``,
-    ``traj_occ (B, N, M, T_occ, 2)`` and ``scores (B, N, M)`` of GTFormer level 0.
+    ``traj_occ (B, N, M, T_occ, 2)`` and ``scores (B, N, M)`` of GTFormer level 0;
+    ``agent_size (B, N, 2)`` [length, width] (for the trajectory prior).
     Returns ``q_occ (B, h, w, D)``, ``agent_logits_decode (B, T_occ, h, w, N)`` (or None),
     ``joint_logits_decode (B, T_occ, h, w)``, ``agent_logits``/``joint_logits`` at ``H x W``
     and ``mask_logits`` (list per scale, coarsest first, ``(B, T_occ, h_l, w_l, N)``).
@@ -100,13 +103,32 @@ class MSOccFormer(nn.Module):
             self.occ_mlp = MLP(d, d, dims[-1])
         else:
             self.joint_head = nn.Linear(dims[-1], 1)
+        if cfg.occ_trajectory_prior:
+            self.register_buffer("cell_xy", grid_cell_positions(cfg, (cfg.grid_height, cfg.grid_width)),
+                                 persistent=False)
+            self.prior_weight = nn.Parameter(torch.ones(()))
+            self.prior_bias = nn.Parameter(torch.zeros(()))
+
+    def trajectory_prior(self, traj_occ: torch.Tensor, scores: torch.Tensor, agent_size: torch.Tensor) -> torch.Tensor:
+        """``log(eps + sum_m p_m exp(-|c - y_m,t|^2 / (2 s^2)))`` per cell ``c`` of the full grid:
+        ``(B, T_occ, H, W, N)``; ``s`` = half the geometric mean of the agent's length and width
+        (at least 0.5 m), so the bump covers about the agent's box. Trajectories and scores are
+        detached: the prior conditions the occupancy, it does not train the trajectories."""
+        prob = scores.detach().softmax(-1).log()                                   # (B, N, M)
+        spread = (0.5 * (agent_size[..., 0] * agent_size[..., 1]).clamp(min=0).sqrt()).clamp(min=0.5)
+        delta = self.cell_xy[None, None, None, None] - traj_occ.detach()[..., None, None, :]
+        log_bump = -delta.pow(2).sum(-1) / (2 * spread[:, :, None, None, None, None] ** 2)  # (B, N, M, T, H, W)
+        mixture = torch.logsumexp(log_bump + prob[..., None, None, None], dim=2)          # (B, N, T, H, W)
+        mixture = torch.logaddexp(mixture, torch.full((), math.log(1e-4), dtype=mixture.dtype,
+                                                      device=mixture.device))
+        return mixture.permute(0, 2, 3, 4, 1)
 
     def _attn_mask(self, prob: torch.Tensor, agent_valid: torch.Tensor) -> torch.Tensor:
         valid = agent_valid[:, None, None, :]
         m = (prob.detach() > self.thr) & valid
         return m | (~m.any(dim=-1, keepdim=True) & valid)
 
-    def forward(self, q_b, q_agent, agent_valid, joint_valid, q_modes, traj_occ, scores):
+    def forward(self, q_b, q_agent, agent_valid, joint_valid, q_modes, traj_occ, scores, agent_size=None):
         cfg = self.cfg
         b = q_b.shape[0]
         L = cfg.occ_scales
@@ -162,6 +184,10 @@ class MSOccFormer(nn.Module):
             up = F.interpolate(logits.permute(0, 1, 4, 2, 3).reshape(b, t_occ * n, h, w), size=full,
                                mode="bilinear", align_corners=False)
             up = up.view(b, t_occ, n, *full).permute(0, 1, 3, 4, 2)
+            if cfg.occ_trajectory_prior:
+                if agent_size is None:
+                    raise ValueError("occ_trajectory_prior needs agent_size (B, N, 2)")
+                up = up + self.prior_weight * self.trajectory_prior(traj_occ, scores, agent_size) + self.prior_bias
             empty = torch.full((), EMPTY_LOGIT, dtype=logits.dtype, device=logits.device)
             out["agent_logits_decode"] = logits
             out["agent_logits"] = up
