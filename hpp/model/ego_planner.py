@@ -48,7 +48,10 @@ class EgoPlanner(nn.Module):
                                             score_scaling=cfg.gt_score_scaling)
         self.layers = nn.ModuleList(GTLayer(cfg, mode2mode=False, gt=cfg.planner_motion, occ=cfg.planner_occ)
                                     for _ in range(cfg.planner_layers))
-        self.decoder = MLP(d, d, cfg.plan_steps * 3)
+        # The decoder also sees the plan context H_E directly (a skip past the L_p layers): our
+        # choice, it keeps the plan tied to the goal/route even while the interaction layers are
+        # still uninformative early in training.
+        self.decoder = MLP(2 * d, d, cfg.plan_steps * 3)
         shrink_last_layer(self.decoder)
 
     def context(self, inputs: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -84,5 +87,5 @@ class EgoPlanner(nn.Module):
             ref = to_grid_coords(ego_traj.index_select(1, self.occ_index), self.cfg).view(b, 1, 1, -1, 2)
         for layer in self.layers:
             q_e = layer(q_e, ctx, gt_tokens, gt_mask, ref)
-        plan = self.decoder(q_e.view(b, d)).view(b, self.cfg.plan_steps, 3)
+        plan = self.decoder(torch.cat((q_e.view(b, d), h_e), dim=-1)).view(b, self.cfg.plan_steps, 3)
         return torch.cat((plan[..., :2] * self.cfg.offset_scale_m + base, plan[..., 2:]), dim=-1)
