@@ -48,10 +48,10 @@ class EgoPlanner(nn.Module):
                                             score_scaling=cfg.gt_score_scaling)
         self.layers = nn.ModuleList(GTLayer(cfg, mode2mode=False, gt=cfg.planner_motion, occ=cfg.planner_occ)
                                     for _ in range(cfg.planner_layers))
-        # The decoder also sees the plan context H_E directly (a skip past the L_p layers): our
-        # choice, it keeps the plan tied to the goal/route even while the interaction layers are
-        # still uninformative early in training.
-        self.decoder = MLP(2 * d, d, cfg.plan_steps * 3)
+        # The decoder is linear and also sees the plan context H_E directly (a skip past the L_p
+        # layers): our choice. With a ReLU hidden layer here, training on every-agent-ego samples
+        # drove all hidden units dead within ~100 steps and the plan froze at its base.
+        self.decoder = MLP(2 * d, d, cfg.plan_steps * 3, num_layers=1)
         shrink_last_layer(self.decoder)
 
     def context(self, inputs: dict[str, torch.Tensor]) -> torch.Tensor:

@@ -1,0 +1,51 @@
+"""Training curves from a run's CSV log (``RUN/logs/metrics.csv`` written by `hpp train`)."""
+from __future__ import annotations
+
+import csv
+import os
+from pathlib import Path
+
+from hpp.viz import save_figure
+
+LOSS_TERMS = ("loss", "imitation", "interaction", "occupancy", "attention_mask", "plan")
+VAL_KEYS = ("val/loss", "val/motion/minADE", "val/motion/minFDE", "val/planning/l2_1s", "val/planning/l2_3s",
+            "val/occupancy/auc_observed")
+
+
+def plot_training_curves(metrics_csv: str | os.PathLike, out_png: str | os.PathLike, smooth: int = 25,
+                         baseline: dict[str, float] | None = None) -> Path:
+    """Left: every training loss term per step (moving average over ``smooth`` steps); right:
+    the validation metrics per epoch, with optional constant-velocity reference lines
+    (``baseline`` maps a ``VAL_KEYS`` name to its value)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    with open(metrics_csv, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    fig, (ax_train, ax_val) = plt.subplots(1, 2, figsize=(13, 4.8))
+    for term in LOSS_TERMS:
+        key = f"train/{term}_step"
+        points = [(int(r["step"]), float(r[key])) for r in rows if r.get(key)]
+        if not points:
+            continue
+        steps, values = map(np.asarray, zip(*points))
+        kernel = np.ones(min(smooth, len(values))) / min(smooth, len(values))
+        ax_train.plot(steps[len(kernel) - 1:], np.convolve(values, kernel, mode="valid"), label=term)
+    ax_train.set_yscale("log")
+    ax_train.set_xlabel("step")
+    ax_train.set_title(f"training losses (moving average of {smooth} steps)")
+    ax_train.legend(fontsize=8)
+    for key in VAL_KEYS:
+        points = [(int(float(r["epoch"])), float(r[key])) for r in rows if r.get(key)]
+        if not points:
+            continue
+        epochs, values = zip(*points)
+        line, = ax_val.plot(epochs, values, "o-", label=key.removeprefix("val/"))
+        if baseline and key in baseline:
+            ax_val.axhline(baseline[key], color=line.get_color(), ls=":", lw=1)
+    ax_val.set_xlabel("epoch")
+    ax_val.set_title("validation (dotted: constant velocity)" if baseline else "validation")
+    ax_val.legend(fontsize=8)
+    return save_figure(fig, out_png, dpi=100)
