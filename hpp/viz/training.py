@@ -33,7 +33,7 @@ def plot_training_curves(metrics_csv: str | os.PathLike, out_png: str | os.PathL
         steps, values = map(np.asarray, zip(*points))
         kernel = np.ones(min(smooth, len(values))) / min(smooth, len(values))
         ax_train.plot(steps[len(kernel) - 1:], np.convolve(values, kernel, mode="valid"), label=term)
-    ax_train.set_yscale("log")
+    ax_train.set_yscale("symlog", linthresh=0.1)  # the Gaussian NLL can go negative
     ax_train.set_xlabel("step")
     ax_train.set_title(f"training losses (moving average of {smooth} steps)")
     ax_train.legend(fontsize=8)
