@@ -188,6 +188,10 @@ class HPPDataModuleResumable(pl.LightningDataModule if pl is not None else objec
         self.max_train_samples = max_train_samples
         self.max_val_samples = max_val_samples
         self.train_set = self.val_set = None
+        #: loader state (see ResumableDataLoader.state_dict) to apply to the next training loader:
+        #: set by `train(resume=True)` from last.ckpt, because Lightning may start iterating the
+        #: loader before it restores its own copy of that state.
+        self.resume_loader_state: dict[str, Any] | None = None
 
     def setup(self, stage: str | None = None) -> None:
         if self.train_set is not None:
@@ -217,7 +221,11 @@ class HPPDataModuleResumable(pl.LightningDataModule if pl is not None else objec
                                    collate_fn=collate, persistent_workers=self.num_workers > 0)
 
     def train_dataloader(self) -> ResumableDataLoader:
-        return self._loader(self.train_set, shuffle=True)
+        loader = self._loader(self.train_set, shuffle=True)
+        if self.resume_loader_state is not None:
+            loader.load_state_dict(self.resume_loader_state)
+            self.resume_loader_state = None
+        return loader
 
     def val_dataloader(self) -> ResumableDataLoader:
         return self._loader(self.val_set, shuffle=False)
@@ -276,6 +284,10 @@ def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices
     module = HPPLightningModule(cfg)
     datamodule = HPPDataModuleResumable(cfg.preset, data, cfg.batch_size, cfg.num_workers, cfg.seed,
                                         cfg.every_agent_ego, max_train_samples, max_val_samples)
+    if resume:
+        saved_loops = torch.load(last, map_location="cpu", weights_only=False).get("loops", {})
+        loader_states = saved_loops.get("fit_loop", {}).get("state_dict", {}).get("combined_loader", [])
+        datamodule.resume_loader_state = loader_states[0] if loader_states else None
     if not resume and cfg.anchor_samples > 0:  # on resume the anchors come back with the weights
         datamodule.setup("fit")
         endpoints, types = training_endpoints(datamodule.train_set, cfg.anchor_samples, cfg.seed)

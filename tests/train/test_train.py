@@ -78,7 +78,7 @@ def test_same_seed_gives_bit_identical_steps(shared_data, tmp_path):
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
-def test_kill_minus_nine_then_resume_restores_the_training_state(shared_data, tmp_path):
+def test_kill_minus_nine_then_resume_matches_an_uninterrupted_run(shared_data, tmp_path):
     data = shared_data / "womd" / "scenarionet"
     # Uninterrupted reference: 2 epochs x 6 batches.
     ref = tmp_path / "ref"
@@ -104,9 +104,11 @@ def test_kill_minus_nine_then_resume_restores_the_training_state(shared_data, tm
         time.sleep(0.2)
     proc.wait(timeout=60)
     assert killed_at is not None and 4 <= killed_at < 12, "the run was not killed mid-training"
-    state = torch.load(last, weights_only=False)
+    state = torch.load(last, weights_only=False)  # what is on disk (a newer step may have landed before the kill)
+    step = state["global_step"]
+    assert 4 <= step < 12
     loader_state = state["loops"]["fit_loop"]["state_dict"]["combined_loader"][0]
-    assert loader_state["batches_done"] == killed_at % 6 and loader_state["epoch"] == killed_at // 6
+    assert loader_state["epoch"] * 6 + loader_state["batches_done"] == step
     assert state["optimizer_states"][0]["state"], "optimiser moments were saved"
     subprocess.run(_small_args(data, run, "--epochs", "2", "--checkpoint-every", "2", "--resume"), check=True,
                    env=_env(), cwd=tmp_path, capture_output=True, timeout=600)
@@ -114,14 +116,7 @@ def test_kill_minus_nine_then_resume_restores_the_training_state(shared_data, tm
     reference = torch.load(ref / "checkpoints" / "last.ckpt", weights_only=False)
     assert final["global_step"] == reference["global_step"] == 12
     assert final["lr_schedulers"][0]["last_epoch"] == reference["lr_schedulers"][0]["last_epoch"]
-    return final, reference
-
-
-@pytest.mark.xfail(strict=True, reason="known bug: after kill -9 + resume the weights differ from an uninterrupted "
-                   "run by up to ~3e-4 after 12 steps (a few Adam steps' worth), so some state is not restored "
-                   "exactly; open in issue 4")
-def test_resumed_run_is_bit_identical_to_an_uninterrupted_run(shared_data, tmp_path):
-    final, reference = test_kill_minus_nine_then_resume_restores_the_training_state(shared_data, tmp_path)
+    # The resumed run continues on the next unseen batch: the weights equal an uninterrupted run's.
     for key, value in reference["state_dict"].items():
         torch.testing.assert_close(final["state_dict"][key], value, rtol=1e-5, atol=1e-6, msg=key)
 
