@@ -13,6 +13,7 @@ import numpy as np
 from hpp.config import DataConfig
 from hpp.data.raster import BEV_CHANNEL_NAMES, rasterize_sample, world_to_ego
 from hpp.data.scenario import HEADING, LENGTH, WIDTH, X, Y, MapKind, ObjectType, Scenario
+from hpp.sim.collision import box_corners
 from hpp.viz import save_figure
 
 #: Box colours per :class:`ObjectType` (the ego is drawn in ``_EGO_COLOUR``).
@@ -42,16 +43,6 @@ def nearest_agent_rows(scenario: Scenario, current_index: int, ego_row: int, num
     rows[0] = ego_row
     rows[1:1 + len(order)] = order
     return rows
-
-
-def _box_corners(center: np.ndarray, heading: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
-    """``(K, 4, 2)`` corners of boxes given ``(K, 2)`` centres, ``(K,)`` headings and sizes."""
-    signs = np.array([[0.5, 0.5], [0.5, -0.5], [-0.5, -0.5], [-0.5, 0.5]])
-    along = signs[None, :, 0] * length[:, None]
-    across = signs[None, :, 1] * width[:, None]
-    cos, sin = np.cos(heading)[:, None], np.sin(heading)[:, None]
-    return np.stack([center[:, None, 0] + cos * along - sin * across,
-                     center[:, None, 1] + sin * along + cos * across], axis=-1)
 
 
 def _to_plot(xy: np.ndarray) -> np.ndarray:
@@ -131,7 +122,7 @@ def render_scenario(scenario: Scenario, cfg: DataConfig, current_index: int, out
     state = scenario.states[now, current_index]
     centre = world_to_ego(state[:, [X, Y]], ego_pose)
     heading = state[:, HEADING] - ego_pose[2]
-    corners = _box_corners(centre, heading, state[:, LENGTH], state[:, WIDTH])
+    corners = box_corners(np.stack([centre[:, 0], centre[:, 1], heading, state[:, LENGTH], state[:, WIDTH]], -1))
     colours = [_EGO_COLOUR if row == ego_row else _TYPE_COLOURS.get(int(scenario.object_types[row]), _OTHER_COLOUR)
                for row in now]
     ax_map.add_collection(PolyCollection(list(_to_plot(corners)), facecolor=colours, edgecolor="black",
