@@ -231,6 +231,23 @@ class HPPDataModuleResumable(pl.LightningDataModule if pl is not None else objec
         return self._loader(self.val_set, shuffle=False)
 
 
+def _atomic_checkpoint_io():
+    """A CheckpointIO that writes ``path.tmp`` and renames it over ``path``, so a process killed
+    while saving (``kill -9``, a pre-empted node) never leaves a truncated ``last.ckpt`` behind.
+    Lightning's own save writes the file in place."""
+    from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+    class AtomicTorchCheckpointIO(TorchCheckpointIO):
+        def save_checkpoint(self, checkpoint, path, storage_options=None) -> None:
+            path = Path(path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(path.name + ".tmp")
+            torch.save(checkpoint, tmp)
+            os.replace(tmp, path)
+
+    return AtomicTorchCheckpointIO()
+
+
 def training_endpoints(dataset, max_samples: int, seed: int = 0):
     """Endpoints of the agents' logged futures in each agent's own frame at the current step,
     with their types, from up to ``max_samples`` random training samples: ``((K, 2), (K,))``.
@@ -305,6 +322,6 @@ def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices
         logger=[CSVLogger(out_dir, name="logs", version=""), TensorBoardLogger(out_dir, name="tb", version="")],
         callbacks=[step_ckpt, best_ckpt, LearningRateMonitor("step")],
         limit_val_batches=limit_val_batches, val_check_interval=val_check_interval, log_every_n_steps=1,
-        limit_train_batches=cfg.train_batches_per_epoch or 1.0)
+        limit_train_batches=cfg.train_batches_per_epoch or 1.0, plugins=[_atomic_checkpoint_io()])
     trainer.fit(module, datamodule=datamodule, ckpt_path=str(last) if resume else None)
     return out_dir / "checkpoints" / "best.ckpt"
