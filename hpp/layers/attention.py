@@ -61,10 +61,16 @@ class MultiHeadAttention(nn.Module):
         self.v_proj = nn.Linear(kdim, dim)
         self.out_proj = nn.Linear(dim, dim)
 
-    def forward(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor | None = None,
-                mask: torch.Tensor | None = None) -> torch.Tensor:
-        v = k if v is None else v
-        out, keep = multihead_sdpa(self.q_proj(q), self.k_proj(k), self.v_proj(v), self.num_heads,
+    def project_kv(self, k: torch.Tensor, v: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Key/value projections ``(..., Lk, D)`` of ``k`` (and ``v``, default ``k``), for callers
+        that attend to the same memory many times (project once, pass as ``projected_kv``)."""
+        return self.k_proj(k), self.v_proj(k if v is None else v)
+
+    def forward(self, q: torch.Tensor, k: torch.Tensor | None, v: torch.Tensor | None = None,
+                mask: torch.Tensor | None = None,
+                projected_kv: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        kp, vp = self.project_kv(k, v) if projected_kv is None else projected_kv
+        out, keep = multihead_sdpa(self.q_proj(q), kp, vp, self.num_heads,
                                    mask, self.dropout if self.training else 0.0)
         out = self.out_proj(out)
         if keep is not None:
@@ -95,8 +101,9 @@ class AttentionBlock(nn.Module):
         self.drop = nn.Dropout(dropout)
         self.norm = nn.LayerNorm(dim)
 
-    def forward(self, q: torch.Tensor, kv: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        return self.norm(q + self.drop(self.attn(q, kv, mask=mask)))
+    def forward(self, q: torch.Tensor, kv: torch.Tensor | None, mask: torch.Tensor | None = None,
+                projected_kv: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        return self.norm(q + self.drop(self.attn(q, kv, mask=mask, projected_kv=projected_kv)))
 
 
 class TransformerEncoderLayer(nn.Module):
@@ -115,7 +122,8 @@ class TransformerEncoderLayer(nn.Module):
 class TransformerDecoderLayer(nn.Module):
     """Vanilla post-norm decoder layer: self-attention, masked cross-attention, FFN.
 
-    ``forward(q (B, Lq, D), memory (B, Lk, Dk), cross_mask broadcastable to (B, Lq, Lk))``.
+    ``forward(q (B, Lq, D), memory (B, Lk, Dk), cross_mask broadcastable to (B, Lq, Lk))``;
+    ``memory_kv`` = :meth:`project_memory` of it, when the caller has it already.
     """
 
     def __init__(self, dim: int, num_heads: int, ffn_dim: int, kdim: int | None = None,
@@ -125,8 +133,13 @@ class TransformerDecoderLayer(nn.Module):
         self.cross_attn = AttentionBlock(dim, num_heads, kdim=kdim, dropout=dropout)
         self.ffn = FFN(dim, ffn_dim, dropout)
 
-    def forward(self, q: torch.Tensor, memory: torch.Tensor,
-                cross_mask: torch.Tensor | None = None) -> torch.Tensor:
+    def project_memory(self, memory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Cross-attention keys/values of ``memory (..., Lk, Dk)`` -> two ``(..., Lk, D)``."""
+        return self.cross_attn.attn.project_kv(memory)
+
+    def forward(self, q: torch.Tensor, memory: torch.Tensor | None,
+                cross_mask: torch.Tensor | None = None,
+                memory_kv: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         q = self.self_attn(q, q)
-        q = self.cross_attn(q, memory, cross_mask)
+        q = self.cross_attn(q, memory, cross_mask, projected_kv=memory_kv)
         return self.ffn(q)

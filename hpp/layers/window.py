@@ -124,7 +124,9 @@ class SWMCABlock(nn.Module):
     marginal agent features ``H^t_traj`` (keys/values, masked per cell by the rolled learnable
     attention mask ``M``).
 
-    ``forward(x (B, h, w, C), agents (B, N, Da), agent_mask (B, h, w, N) bool, shifted)``.
+    ``forward(x (B, h, w, C), agents (B, N, Da), agent_mask (B, h, w, N) bool, shifted,
+    agent_kv=None)``; ``agent_kv`` = :meth:`project_agents` of ``agents``, when the caller has
+    it already (MS-OccFormer projects all frames at once).
     """
 
     def __init__(self, dim: int, agent_dim: int, num_heads: int, ffn_dim: int,
@@ -141,15 +143,20 @@ class SWMCABlock(nn.Module):
         self.norm = nn.LayerNorm(dim)
         self.ffn = FFN(dim, ffn_dim, dropout)
 
-    def forward(self, x: torch.Tensor, agents: torch.Tensor, agent_mask: torch.Tensor,
-                shifted: bool) -> torch.Tensor:
+    def project_agents(self, agents: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Agent keys and values ``(..., N, C)`` each of ``agents (..., N, Da)``."""
+        ka, va = self.kv_agent(agents).chunk(2, dim=-1)
+        return ka, va
+
+    def forward(self, x: torch.Tensor, agents: torch.Tensor | None, agent_mask: torch.Tensor,
+                shifted: bool, agent_kv: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         b = x.shape[0]
-        n = agents.shape[1]
+        ka, va = self.project_agents(agents) if agent_kv is None else agent_kv  # (B, N, C)
+        n = ka.shape[1]
         xw = self.win.to_windows(x, shifted)                       # (B nW, L, C)
         nw = xw.shape[0] // b
         mw = self.win.to_windows(agent_mask.to(x.dtype), shifted) > 0.5  # (B nW, L, N)
         kc, vc = self.kv_cell(xw).chunk(2, dim=-1)
-        ka, va = self.kv_agent(agents).chunk(2, dim=-1)             # (B, N, C)
         ka = ka.unsqueeze(1).expand(b, nw, n, ka.shape[-1]).reshape(b * nw, n, -1)
         va = va.unsqueeze(1).expand(b, nw, n, va.shape[-1]).reshape(b * nw, n, -1)
         k = torch.cat((kc, ka), dim=1)

@@ -30,8 +30,6 @@ structure):
 """
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -104,24 +102,33 @@ class MSOccFormer(nn.Module):
         else:
             self.joint_head = nn.Linear(dims[-1], 1)
         if cfg.occ_trajectory_prior:
-            self.register_buffer("cell_xy", grid_cell_positions(cfg, (cfg.grid_height, cfg.grid_width)),
-                                 persistent=False)
+            cell_xy = grid_cell_positions(cfg, (cfg.grid_height, cfg.grid_width))
+            # x depends on the row only and y on the column only (hpp.config's convention), so
+            # the Gaussian bumps factor into a row term times a column term.
+            self.register_buffer("row_x", cell_xy[:, 0, 0].contiguous(), persistent=False)
+            self.register_buffer("col_y", cell_xy[0, :, 1].contiguous(), persistent=False)
             self.prior_weight = nn.Parameter(torch.ones(()))
             self.prior_bias = nn.Parameter(torch.zeros(()))
 
     def trajectory_prior(self, traj_occ: torch.Tensor, scores: torch.Tensor, agent_size: torch.Tensor) -> torch.Tensor:
         """``log(eps + sum_m p_m exp(-|c - y_m,t|^2 / (2 s^2)))`` per cell ``c`` of the full grid:
-        ``(B, T_occ, H, W, N)``; ``s`` = half the geometric mean of the agent's length and width
-        (at least 0.5 m), so the bump covers about the agent's box. Trajectories and scores are
-        detached: the prior conditions the occupancy, it does not train the trajectories."""
-        prob = scores.detach().softmax(-1).log()                                   # (B, N, M)
+        ``(B, T_occ, N, H, W)`` (agents before the grid), eps = 1e-4; ``s`` = half the geometric mean of the agent's
+        length and width (at least 0.5 m), so the bump covers about the agent's box. Trajectories
+        and scores are detached: the prior conditions the occupancy, it does not train the
+        trajectories.
+
+        The isotropic Gaussian separates, ``exp(-dx^2/2s^2) exp(-dy^2/2s^2)``, so the mixture is
+        one batched ``(H x M) @ (M x W)`` product per agent and frame instead of an
+        ``(N, M, T, H, W)`` tensor of squared distances (about 30x fewer element-wise ops)."""
+        prob = scores.detach().softmax(-1)                                           # (B, N, M)
         spread = (0.5 * (agent_size[..., 0] * agent_size[..., 1]).clamp(min=0).sqrt()).clamp(min=0.5)
-        delta = self.cell_xy[None, None, None, None] - traj_occ.detach()[..., None, None, :]
-        log_bump = -delta.pow(2).sum(-1) / (2 * spread[:, :, None, None, None, None] ** 2)  # (B, N, M, T, H, W)
-        mixture = torch.logsumexp(log_bump + prob[..., None, None, None], dim=2)          # (B, N, T, H, W)
-        mixture = torch.logaddexp(mixture, torch.full((), math.log(1e-4), dtype=mixture.dtype,
-                                                      device=mixture.device))
-        return mixture.permute(0, 2, 3, 4, 1)
+        inv_two_var = (0.5 / spread.pow(2))[:, :, None, None, None]                  # (B, N, 1, 1, 1)
+        traj = traj_occ.detach().transpose(2, 3)                                     # (B, N, T, M, 2)
+        row_term = torch.exp(-(self.row_x - traj[..., 0:1]).pow(2) * inv_two_var)    # (B, N, T, M, H)
+        col_term = torch.exp(-(self.col_y - traj[..., 1:2]).pow(2) * inv_two_var)    # (B, N, T, M, W)
+        row_term = row_term * prob[:, :, None, :, None]
+        mixture = torch.einsum("bntmh,bntmw->btnhw", row_term, col_term)             # (B, T, N, H, W)
+        return mixture.add_(1e-4).log_()      # in place: nothing upstream requires a gradient
 
     def _attn_mask(self, prob: torch.Tensor, agent_valid: torch.Tensor) -> torch.Tensor:
         valid = agent_valid[:, None, None, :]
@@ -141,11 +148,16 @@ class MSOccFormer(nn.Module):
         h_traj = self.fusion(q_modes, traj_occ, scores, q_agent)                      # (B, T, N, D)
         mask_keys = [mlp(h_traj) for mlp in self.mask_mlps] if cfg.occ_attention_mask else None
         occ_keys = self.occ_mlp(h_traj) if cfg.occ_agent_conditioned else None
+        # Agent-side keys/values of every stage, for all frames in one projection each.
+        global_kv = self.global_layer.project_memory(h_traj) if cfg.occ_global_integration else None
+        local_kv = [layer.project_agents(h_traj) for layer in self.local_layers] \
+            if cfg.occ_local_integration else None
         plain_mask = agent_valid[:, None, None, :].expand(b, 1, 1, agent_valid.shape[1])
-        mask_logits: list[list[torch.Tensor]] = [[] for _ in range(L)]
-        occ_logits = []
+        # Per scale and frame: the coarsest scale's mask logits, the finer scales' mask
+        # probabilities (turned into logits once, after the loop) and the finest states.
+        mask_terms: list[list[torch.Tensor]] = [[] for _ in range(L)]
+        finest = []
         for t in range(cfg.num_occ_frames):
-            h_t = h_traj[:, t]
             prob = None
             for l in range(L):
                 q = states[l]
@@ -155,45 +167,53 @@ class MSOccFormer(nn.Module):
                     logit = torch.einsum("bhwc,bnc->bhwn", q, mask_keys[l][:, t])
                     if prob is None:
                         prob = torch.sigmoid(logit)
-                        mask_logits[l].append(logit)
+                        mask_terms[l].append(logit)
                     else:
                         prob = self.lam * _resize(prob, self.hw[l]) + (1 - self.lam) * torch.sigmoid(logit)
-                        mask_logits[l].append(torch.logit(prob, eps=1e-6))
+                        mask_terms[l].append(prob)
                     attn_mask = self._attn_mask(prob, agent_valid)
                 else:
                     attn_mask = plain_mask.expand(b, self.hw[l][0], self.hw[l][1], agent_valid.shape[1])
                 if l == 0:
                     if cfg.occ_global_integration:
                         hh, ww = self.hw[0]
-                        q = self.global_layer(q.reshape(b, hh * ww, -1), h_t,
-                                              attn_mask.reshape(b, hh * ww, -1)).view(b, hh, ww, -1)
+                        q = self.global_layer(q.reshape(b, hh * ww, -1), None,
+                                              attn_mask.reshape(b, hh * ww, -1),
+                                              memory_kv=tuple(x[:, t] for x in global_kv)).view(b, hh, ww, -1)
                 elif cfg.occ_local_integration:
-                    q = self.local_layers[l - 1](q, h_t, attn_mask, shifted=bool(t % 2))
+                    q = self.local_layers[l - 1](q, None, attn_mask, shifted=bool(t % 2),
+                                                 agent_kv=tuple(x[:, t] for x in local_kv[l - 1]))
                 states[l] = q
-            if cfg.occ_agent_conditioned:
-                occ_logits.append(torch.einsum("bhwc,bnc->bhwn", states[-1], occ_keys[:, t]))
-            else:
-                occ_logits.append(self.joint_head(states[-1])[..., 0])
-        out = {"q_occ": q_occ,
-               "mask_logits": [torch.stack(m, dim=1) for m in mask_logits] if cfg.occ_attention_mask else []}
+            finest.append(states[-1])
+        mask_logits = []
+        if cfg.occ_attention_mask:
+            mask_logits = [torch.stack(m, dim=1) for m in mask_terms]              # (B, T, h_l, w_l, N)
+            mask_logits[1:] = [torch.logit(p, eps=1e-6) for p in mask_logits[1:]]
+        out = {"q_occ": q_occ, "mask_logits": mask_logits}
         full = (cfg.grid_height, cfg.grid_width)
-        logits = torch.stack(occ_logits, dim=1)
+        finest = torch.stack(finest, dim=1)                                        # (B, T, h, w, C)
         if cfg.occ_agent_conditioned:
-            t_occ, h, w, n = logits.shape[1:]
-            count = joint_valid[:, None, None, None, :]
-            up = F.interpolate(logits.permute(0, 1, 4, 2, 3).reshape(b, t_occ * n, h, w), size=full,
-                               mode="bilinear", align_corners=False)
-            up = up.view(b, t_occ, n, *full).permute(0, 1, 3, 4, 2)
+            # Eq. 3 for all frames at once. The tail works in (B, T, N, h|H, w|W) so that the
+            # upsampling, the prior and the max over agents run on contiguous memory; the
+            # (B, T, h|H, w|W, N) outputs are views.
+            logits = torch.einsum("bthwc,btnc->btnhw", finest, occ_keys)            # (B, T, N, h, w)
+            t_occ, n, h, w = logits.shape[1:]
+            # The prior's bias goes in before the upsampling (bilinear weights sum to one).
+            src = logits + self.prior_bias if cfg.occ_trajectory_prior else logits
+            up = F.interpolate(src.view(b, t_occ * n, h, w), size=full,
+                               mode="bilinear", align_corners=False).view(b, t_occ, n, *full)
             if cfg.occ_trajectory_prior:
                 if agent_size is None:
                     raise ValueError("occ_trajectory_prior needs agent_size (B, N, 2)")
-                up = up + self.prior_weight * self.trajectory_prior(traj_occ, scores, agent_size) + self.prior_bias
+                up = torch.addcmul(up, self.trajectory_prior(traj_occ, scores, agent_size), self.prior_weight)
             empty = torch.full((), EMPTY_LOGIT, dtype=logits.dtype, device=logits.device)
-            out["agent_logits_decode"] = logits
-            out["agent_logits"] = up
-            out["joint_logits_decode"] = torch.where(count, logits, empty).amax(dim=-1)
-            out["joint_logits"] = torch.where(count, up, empty).amax(dim=-1)
+            count = joint_valid[:, None, :, None, None]
+            out["agent_logits_decode"] = logits.permute(0, 1, 3, 4, 2)
+            out["agent_logits"] = up.permute(0, 1, 3, 4, 2)
+            out["joint_logits_decode"] = torch.where(count, logits, empty).amax(dim=2)
+            out["joint_logits"] = torch.where(count, up, empty).amax(dim=2)
         else:
+            logits = self.joint_head(finest)[..., 0]                               # (B, T, h, w)
             out["agent_logits_decode"] = None
             out["agent_logits"] = None
             out["joint_logits_decode"] = logits
