@@ -7,8 +7,10 @@ the same script), parameter count, peak memory (CPU: peak RSS increase over the 
 RSS, sampled every 1 ms; CUDA: ``max_memory_allocated``) and a per-module breakdown (latency
 from forward hooks, FLOPs from the counter's module tree).
 
-Inputs are random batches of the preset's shapes (``tests/model/conftest.py``) until the data
-layer produces real ones; the network's cost does not depend on the values.
+Inputs are random batches of the preset's shapes (``tests/model/conftest.py``): the network's
+cost does not depend on the values. On a shared machine the load changes during a run, so the
+ceiling is measured again right before each row and that row's fraction uses it (the JSON keeps
+both the start-of-run and the per-row ceilings).
 
     .venv/bin/python benchmarks/bench_model.py --json /tmp/bench_model.json
     .venv/bin/python benchmarks/bench_model.py --presets womd_planning --batch-sizes 1
@@ -206,17 +208,21 @@ def main(argv=None) -> int:
                     "load_average_at_start": os.getloadavg()}
     print(f"CPU ({args.threads} threads) 2048^2 fp32 matmul ceiling: {ceiling:.1f} GFLOP/s (best rep "
           f"{ceiling_best:.1f}); load average {os.getloadavg()}")
-    hdr = f"{'preset':14s} {'B':>2s} {'ms':>8s} {'min ms':>8s} {'GFLOP':>7s} {'GFLOP/s':>8s} {'ceil%':>6s} {'best%':>6s} {'params':>9s} {'peakMB':>7s}"
+    hdr = (f"{'preset':14s} {'B':>2s} {'ms':>8s} {'min ms':>8s} {'GFLOP':>7s} {'GFLOP/s':>8s} {'ceil':>6s} "
+           f"{'ceil%':>6s} {'best%':>6s} {'params':>9s} {'peakMB':>7s}")
     print(hdr)
     for preset in args.presets:
         result[preset] = {}
         for bs in args.batch_sizes:
+            row_ceiling = matmul_ceiling()
+            row_ceiling_best = max(matmul_ceiling(best=True), row_ceiling)
             r = bench_one(preset, bs, args.reps)
-            r["fraction_of_ceiling"] = r["gflops"] / ceiling
-            r["fraction_of_ceiling_best"] = r["gflop"] / (r["latency_min_ms"] / 1000) / ceiling_best
+            r["ceiling_gflops"] = row_ceiling
+            r["fraction_of_ceiling"] = r["gflops"] / row_ceiling
+            r["fraction_of_ceiling_best"] = r["gflop"] / (r["latency_min_ms"] / 1000) / row_ceiling_best
             result[preset][f"batch{bs}"] = r
             print(f"{preset:14s} {bs:2d} {r['latency_ms']:8.1f} {r['latency_min_ms']:8.1f} {r['gflop']:7.2f} {r['gflops']:8.1f} "
-                  f"{100 * r['fraction_of_ceiling']:5.1f}% {100 * r['fraction_of_ceiling_best']:5.1f}% {r['params'] / 1e6:8.2f}M {r['peak_mem_mb']:7.0f}")
+                  f"{row_ceiling:6.1f} {100 * r['fraction_of_ceiling']:5.1f}% {100 * r['fraction_of_ceiling_best']:5.1f}% {r['params'] / 1e6:8.2f}M {r['peak_mem_mb']:7.0f}")
             for mod, v in r["modules"].items():
                 print(f"    {mod:24s} {v['ms']:8.1f} ms {v['gflop']:7.2f} GFLOP")
             sys.stdout.flush()
