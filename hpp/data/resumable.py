@@ -69,15 +69,19 @@ class ResumableDataLoader(DataLoader):
         super().__init__(dataset, batch_size=batch_size, sampler=sampler, **kwargs)
         self._batches_done = 0
         self._resume_batches = 0
+        self._resume_epoch = 0
 
     def __iter__(self):
         sampler: ResumableSampler = self.sampler  # type: ignore[assignment]
-        if self._resume_batches:
+        # The saved position belongs to the saved epoch only: a checkpoint written after the
+        # last batch of an epoch resumes with the next epoch (Lightning never iterates the
+        # finished one again), which must start from its beginning.
+        if self._resume_batches and sampler.epoch == self._resume_epoch:
             sampler.start = self._resume_batches * self.batch_size
             self._batches_done = self._resume_batches
-            self._resume_batches = 0
         else:
             self._batches_done = 0
+        self._resume_batches = 0
         for batch in super().__iter__():
             self._batches_done += 1
             yield batch
@@ -90,4 +94,5 @@ class ResumableDataLoader(DataLoader):
         sampler: ResumableSampler = self.sampler  # type: ignore[assignment]
         sampler.epoch = int(state["epoch"])
         sampler.seed = int(state["seed"])
+        self._resume_epoch = sampler.epoch
         self._resume_batches = int(state["batches_done"])

@@ -37,3 +37,20 @@ def test_loader_resumes_on_the_next_unseen_batch():
     # The following epoch starts from its beginning again.
     fresh.sampler.set_epoch(2)
     assert sum(len(b[0]) for b in fresh) == 23
+
+
+def test_a_checkpoint_at_the_end_of_an_epoch_resumes_with_the_whole_next_epoch():
+    # The intermittent kill/resume failure: the kill landed just after the checkpoint of the
+    # epoch's last batch; Lightning resumes with the next epoch, which must not be skipped.
+    dataset = TensorDataset(torch.arange(24))
+    loader = ResumableDataLoader(dataset, ResumableSampler(24, seed=5), batch_size=4)
+    loader.sampler.set_epoch(0)
+    assert len(list(loader)) == 6
+    state = loader.state_dict()
+    assert state == {"epoch": 0, "batches_done": 6, "seed": 5}
+    fresh = ResumableDataLoader(dataset, ResumableSampler(24, seed=0), batch_size=4)
+    fresh.load_state_dict(state)
+    fresh.sampler.set_epoch(1)
+    reference = ResumableSampler(24, seed=5)
+    reference.set_epoch(1)
+    assert [i for b in fresh for i in b[0].tolist()] == list(reference)

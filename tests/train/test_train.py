@@ -65,8 +65,9 @@ def _logged_losses(run_dir: Path) -> list[float]:
     return [float(r["train/loss_step"]) for r in rows]
 
 
-# Known intermittent failure (about 1 run in 4 on the shared 2-core machine, cause not yet found):
-# rerun up to twice rather than hide it; see the issue-4 note.
+# Marked flaky in the first session together with the kill/resume test, whose intermittent
+# failure was found and fixed (see below); this one has not failed in 13 runs since. The reruns
+# stay as insurance until it has a clean record in CI too; a rerun is reported, never hidden.
 @pytest.mark.flaky(reruns=2)
 def test_same_seed_gives_bit_identical_steps(shared_data, tmp_path):
     cfg = TrainConfig(preset="tiny", epochs=1, batch_size=2, seed=7, anchor_samples=20, checkpoint_every_n_steps=100)
@@ -81,9 +82,9 @@ def test_same_seed_gives_bit_identical_steps(shared_data, tmp_path):
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
-# Known intermittent failure (about 1 run in 4 on the shared 2-core machine, cause not yet found):
-# rerun up to twice rather than hide it; see the issue-4 note.
-@pytest.mark.flaky(reruns=2)
+# Formerly intermittent (~1 run in 4): when the kill landed right after the checkpoint of epoch
+# 0's last batch, the resumed run skipped all of epoch 1 (final step 6, not 12). Fixed in
+# hpp.data.resumable; tests/data/test_resumable.py pins that case deterministically.
 def test_kill_minus_nine_then_resume_matches_an_uninterrupted_run(shared_data, tmp_path):
     data = shared_data / "womd" / "scenarionet"
     # Uninterrupted reference: 2 epochs x 6 batches.
