@@ -4,7 +4,7 @@ For each preset and batch size: forward latency (median of ``--reps`` after warm
 ``torch.inference_mode``), FLOPs (``torch.utils.flop_counter``: matmuls/convs/attention), the
 achieved GFLOP/s and its fraction of the machine's ceiling (a 2048^2 fp32 matmul measured by
 the same script), parameter count, peak memory (CPU: peak RSS increase over the pre-forward
-RSS, sampled every 1 ms; CUDA: ``max_memory_allocated``) and a per-module breakdown (latency
+RSS during the first forward, sampled every 1 ms; CUDA: ``max_memory_allocated``) and a per-module breakdown (latency
 from forward hooks, FLOPs from the counter's module tree).
 
 Inputs are random batches of the preset's shapes (``tests/model/conftest.py``): the network's
@@ -69,8 +69,21 @@ def _rss_bytes() -> int:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
+def _release_free_heap() -> None:
+    """Give memory freed by earlier rows back to the OS (glibc ``malloc_trim``), so that the next
+    forward's RSS increase measures what it allocates rather than what the heap already holds."""
+    import gc
+    gc.collect()
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc: the measurement is a lower bound
+        pass
+
+
 class _PeakRSS:
     def __enter__(self):
+        _release_free_heap()
         self.base = _rss_bytes()
         self.peak = self.base
         self._stop = threading.Event()
@@ -163,17 +176,19 @@ def bench_one(preset: str, batch_size: int, reps: int, device: str = "cpu", auto
     ctx = (torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16) if autocast
            else torch.autocast(device_type="cpu", enabled=False))
     with ctx:
+        if device == "cpu":
+            # The first forward: later ones reuse memory the allocator already holds, so their
+            # RSS barely moves.
+            with torch.inference_mode(), _PeakRSS() as rss:
+                model(inputs)
+            peak_mb = (rss.peak - rss.base) / 2 ** 20
         flops, per_flops = module_flops(model, inputs)
         with torch.inference_mode():
             for _ in range(2):
                 model(inputs)
             _sync(device)
             times = []
-            if device == "cpu":
-                with _PeakRSS() as rss:
-                    model(inputs)
-                peak_mb = (rss.peak - rss.base) / 2 ** 20
-            else:
+            if device != "cpu":
                 torch.cuda.reset_peak_memory_stats()
                 base = torch.cuda.memory_allocated()
                 model(inputs)

@@ -153,7 +153,10 @@ class OccupancyFusion(nn.Module):
 
     def forward(self, occ_prob: torch.Tensor, grid_pe: torch.Tensor, q_occ: torch.Tensor) -> torch.Tensor:
         c = F.linear(grid_pe, self.proj.weight)                                   # (h, w, D)
-        x = (occ_prob.unsqueeze(-1) * c).amax(dim=1) + self.proj.bias + q_occ      # (B, h, w, D)
+        # max_t (O_t c) = c max_t O_t where c >= 0 and c min_t O_t where c < 0 (exactly, as
+        # rounding is monotonic), without the (B, T, h, w, D) product.
+        peak = torch.where(c >= 0, occ_prob.amax(dim=1).unsqueeze(-1) * c, occ_prob.amin(dim=1).unsqueeze(-1) * c)
+        x = peak + self.proj.bias + q_occ                                         # (B, h, w, D)
         x = x.permute(0, 3, 1, 2)
         return F.relu(x + self.conv2(F.relu(self.conv1(x))))
 
