@@ -2,6 +2,9 @@
 a realistic occupancy grid, batch 1 and 32, on 2 CPU threads; agreement with scipy; and the
 before/after PNG of the avoidance scene.
 
+Timings are the median (and min) of repeated calls of ``refine_plan`` (setup included); the
+machine's load average before and after is recorded, as other work on the machine skews them.
+
     .venv/bin/python benchmarks/bench_refine.py [--json PATH] [--png PATH] [--repeats N]
 """
 from __future__ import annotations
@@ -19,7 +22,8 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from hpp.refine import GridGeometry, RefineConfig, levenberg_marquardt, refine_plan  # noqa: E402
+from hpp.refine import (GridGeometry, RefineConfig, levenberg_marquardt_normal,  # noqa: E402
+                        refine_plan)
 from hpp.refine.refine import build_problem  # noqa: E402
 
 T, NUM_AGENTS, NUM_MODES, DT = 50, 11, 6, 0.1
@@ -69,6 +73,7 @@ def make_scenes(B: int, seed: int = 0) -> dict:
 
 def time_refine(B: int, cfg: RefineConfig, repeats: int) -> dict:
     scenes = make_scenes(B)
+    load_before = os.getloadavg()
     with torch.no_grad():
         refine_plan(**scenes, cfg=cfg, grid=GRID)                     # warm-up
         times = []
@@ -79,16 +84,18 @@ def time_refine(B: int, cfg: RefineConfig, repeats: int) -> dict:
     med = statistics.median(times)
     occupied = int((scenes["occupancy"] > cfg.occupancy_threshold).sum() / (B * 10))
     return {"ms_per_scene": 1000 * med / B, "ms_per_batch": 1000 * med,
+            "ms_per_scene_min": 1000 * min(times) / B, "repeats": repeats,
             "iterations": int(res.iterations.max()), "mean_iterations": float(res.iterations.float().mean()),
             "fallbacks": res.num_fallback, "cost_reduction": float((1 - res.final_cost / res.initial_cost).mean()),
-            "occupied_cells_per_frame": occupied}
+            "occupied_cells_per_frame": occupied,
+            "loadavg_before": load_before, "loadavg_after": os.getloadavg()}
 
 
 def scipy_agreement(cfg: RefineConfig, num: int = 1) -> dict:
     """Same float64 problems, our LM (converged, and capped at 20 iterations) vs scipy trf."""
     from scipy.optimize import least_squares
 
-    diffs, diffs20, t_scipy = [], [], []
+    diffs, diffs20, t_scipy, statuses, nfevs = [], [], [], [], []
     for seed in range(num):
         sc = {k: (v.double() if v.is_floating_point() else v) for k, v in make_scenes(1, seed + 1).items()}
         problem, _, _ = build_problem(sc["plan"], sc["predictions"], sc["scores"], sc["agent_valid"],
@@ -96,10 +103,14 @@ def scipy_agreement(cfg: RefineConfig, num: int = 1) -> dict:
                                       sc["route_speed_limit"], sc["route_stop_s"],
                                       sc["route_stop_valid"], sc["ego_status"], cfg, GRID)
         x0 = problem.initial_variables()
-        ours = levenberg_marquardt(problem.residuals_and_jacobian, x0, lower=problem.lower,
-                                   upper=problem.upper, max_iterations=300, tolerance=1e-14)
-        ours20 = levenberg_marquardt(problem.residuals_and_jacobian, x0, lower=problem.lower,
-                                     upper=problem.upper, max_iterations=20, tolerance=cfg.tolerance)
+        # Ours: the solver refine_plan runs (normal equations from the structured derivatives);
+        # scipy gets the dense residual Jacobian.
+        ours = levenberg_marquardt_normal(problem.normal_equations, x0, lower=problem.lower,
+                                          upper=problem.upper, max_iterations=300,
+                                          tolerance=1e-14)
+        ours20 = levenberg_marquardt_normal(problem.normal_equations, x0, lower=problem.lower,
+                                            upper=problem.upper, max_iterations=20,
+                                            tolerance=cfg.tolerance)
         cache = {}
 
         def ev(x):
@@ -113,12 +124,17 @@ def scipy_agreement(cfg: RefineConfig, num: int = 1) -> dict:
         t0 = time.perf_counter()
         ref = least_squares(lambda x: ev(x)[0].copy(), x0[0].numpy(), jac=lambda x: ev(x)[1].copy(),
                             bounds=(problem.lower[0].numpy(), problem.upper[0].numpy()),
-                            method="trf", ftol=1e-15, xtol=1e-15, gtol=1e-15, max_nfev=300)
+                            method="trf", ftol=1e-15, xtol=1e-15, gtol=1e-15, max_nfev=1000)
         t_scipy.append(time.perf_counter() - t0)
+        # The reference must itself have converged (status > 0: a tolerance was met; 0: it ran
+        # out of evaluations, e.g. 372 were needed here where 300 used to be allowed).
+        statuses.append(int(ref.status))
+        nfevs.append(int(ref.nfev))
         diffs.append(abs(float(ours.cost[0]) - ref.cost) / max(ref.cost, 1e-12))
         diffs20.append((float(ours20.cost[0]) - ref.cost) / max(ref.cost, 1e-12))
     return {"rel_cost_diff_converged": max(diffs), "rel_cost_excess_20_iterations": max(diffs20),
-            "scipy_ms_per_problem": 1000 * statistics.median(t_scipy)}
+            "scipy_ms_per_problem": 1000 * statistics.median(t_scipy),
+            "scipy_status": statuses, "scipy_nfev": nfevs}
 
 
 def avoidance_png(path: str) -> None:
@@ -163,8 +179,8 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     cfg = RefineConfig(problem="motion", max_iterations=20)
-    results = {"batch1": time_refine(1, cfg, args.repeats),
-               "batch32": time_refine(32, cfg, 2)}
+    results = {"batch1": time_refine(1, cfg, max(args.repeats, 15)),
+               "batch32": time_refine(32, cfg, 3)}
     agree = scipy_agreement(cfg)
     try:
         import theseus  # noqa: F401
@@ -177,10 +193,15 @@ def main() -> None:
           f" {'cost red.':>9}")
     for name, r in results.items():
         print(f"{name[5:]:>6} {r['ms_per_scene']:9.2f} {r['ms_per_batch']:9.2f} {r['iterations']:7d}"
-              f" {r['mean_iterations']:8.1f} {r['fallbacks']:9d} {r['cost_reduction']:9.3f}")
+              f" {r['mean_iterations']:8.1f} {r['fallbacks']:9d} {r['cost_reduction']:9.3f}"
+              f"   (min {r['ms_per_scene_min']:.2f} ms/scene; load {r['loadavg_before'][0]:.2f}"
+              f" -> {r['loadavg_after'][0]:.2f})")
     print(f"scipy trf: rel cost diff (ours converged) {agree['rel_cost_diff_converged']:.2e}, "
           f"excess at 20 iterations {agree['rel_cost_excess_20_iterations']:.2e}, "
-          f"scipy {agree['scipy_ms_per_problem']:.1f} ms/problem")
+          f"scipy {agree['scipy_ms_per_problem']:.1f} ms/problem "
+          f"(status {agree['scipy_status']}, {agree['scipy_nfev']} evaluations)")
+    if min(agree["scipy_status"]) <= 0:
+        print("WARNING: scipy did not converge; the agreement number is not meaningful")
     avoidance_png(args.png)
     print(f"wrote {args.png}")
     if args.json:

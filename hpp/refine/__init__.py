@@ -4,8 +4,8 @@ from hpp.refine.config import WEIGHT_NAMES, RefineConfig
 from hpp.refine.frenet import FrenetFrame, FrenetProjection
 from hpp.refine.refine import (GridGeometry, RefineCounter, RefineResult, refine_batch,
                                refine_plan)
-from hpp.refine.solver import SolverResult, levenberg_marquardt
+from hpp.refine.solver import SolverResult, levenberg_marquardt, levenberg_marquardt_normal
 
 __all__ = ["WEIGHT_NAMES", "RefineConfig", "FrenetFrame", "FrenetProjection", "GridGeometry",
            "RefineCounter", "RefineResult", "refine_batch", "refine_plan", "SolverResult",
-           "levenberg_marquardt"]
+           "levenberg_marquardt", "levenberg_marquardt_normal"]

@@ -13,12 +13,17 @@ Two kinds of sources, both per plan step t:
   mode only (``"most_likely"``). Steps past the prediction horizon have no source.
 
 A source only counts when it is within D1 (cells) / D2 (modes) of the *input* plan point of
-the same step; the mask is computed once, so the cost is smooth during the optimisation.
-The field at a plan point p is ``c_t = sum_k w_k exp(-|p - o_k|^2 / (2 sigma_k^2))``.
-Non-finite predictions, scores or probabilities are ignored (weight 0), never propagated.
+the same step; the mask is computed once, so the cost is smooth during the optimisation. The
+live sources are then compacted per step (K = the busiest step's count), which bounds the work
+of every solver iteration. The field at a plan point p is
+``c_t = sum_k w_k exp(-|p - o_k|^2 / (2 sigma_k^2))`` (the solver floors the exponent at -80,
+i.e. contributions below ~2e-35 w_k).
+Non-finite predictions, scores or probabilities are ignored (weight 0), never propagated; the
+checks cost one pass over the inputs when they are finite.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -56,47 +61,98 @@ def occupancy_frame_for_steps(occupancy_frames: Sequence[int], num_steps: int,
     return (steps[:, None] - frames[None]).abs().argmin(dim=1)
 
 
-def occupancy_sources(occupancy: torch.Tensor, occupancy_frames: Sequence[int], num_steps: int,
-                      pixels_per_meter: float, ego_row: int, ego_col: int, top_k: int,
-                      threshold: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Occupied cells as coordinates.
+@functools.lru_cache(maxsize=64)
+def _frame_index(occupancy_frames: tuple[int, ...], num_steps: int, device: torch.device
+                 ) -> torch.Tensor:
+    # Cached constant (a normal tensor even if first asked for under inference_mode).
+    with torch.inference_mode(False):
+        return occupancy_frame_for_steps(occupancy_frames, num_steps, device)
+
+
+def occupied_cells(occupancy: torch.Tensor, top_k: int, threshold: float
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The occupied cells of each frame: the ``top_k`` most probable, those above ``threshold``.
 
     Args:
         occupancy: ``(B, T_occ, H, W)`` probabilities.
     Returns:
-        positions ``(B, T, K, 2)``, probabilities ``(B, T, K)`` (0 at or below ``threshold``)
-        and ``sanitized (B,)`` (non-finite probabilities were zeroed).
+        flat cell index ``(B, T_occ, K)`` int64, probability ``(B, T_occ, K)`` (clamped to
+        [0, 1]; 0 where at or below the threshold) and ``sanitized (B,)`` (non-finite
+        probabilities were zeroed). K <= top_k is the largest count of occupied cells of any
+        frame (the rest of the top-k list is empty everywhere and dropped).
+
+    Non-finite values are zeroed first, but only when one pass finds any (a sum is finite iff
+    its terms are, barring overflow, which then just takes the exact path).
+    """
+    B, T_occ, H, W = occupancy.shape
+    device = occupancy.device
+    flat = occupancy.flatten(2)                                                # (B, T_occ, HW)
+    sanitized = torch.zeros(B, dtype=torch.bool, device=device)
+    if not bool(torch.isfinite(flat.sum((1, 2))).all()):
+        finite = torch.isfinite(flat)
+        sanitized = ~finite.flatten(1).all(1)
+        flat = torch.where(finite, flat, torch.zeros_like(flat))
+    prob, index = torch.topk(flat, min(top_k, H * W), dim=2)      # sorted, most probable first
+    occupied = prob > threshold
+    K = int(occupied.sum(-1).max()) if occupied.numel() else 0
+    prob = torch.where(occupied, prob.clamp(0.0, 1.0), torch.zeros_like(prob))
+    return index[..., :K], prob[..., :K], sanitized
+
+
+def _cell_xy(index: torch.Tensor, W: int, pixels_per_meter: float, ego_row: int, ego_col: int,
+             dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ego-frame (x, y) of flat cell indices (grid convention of :mod:`hpp.config`)."""
+    cell = index.to(dtype)
+    row = torch.floor(cell / W)                         # exact for grids below 2^24 cells
+    col = cell - row * W
+    return (ego_row - row) / pixels_per_meter, (ego_col - col) / pixels_per_meter
+
+
+def occupancy_sources(occupancy: torch.Tensor, occupancy_frames: Sequence[int], num_steps: int,
+                      pixels_per_meter: float, ego_row: int, ego_col: int, top_k: int,
+                      threshold: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Occupied cells as coordinates, per plan step.
+
+    Args:
+        occupancy: ``(B, T_occ, H, W)`` probabilities.
+    Returns:
+        positions ``(B, T, K, 2)``, probabilities ``(B, T, K)`` (0 in the padding) and
+        ``sanitized (B,)`` (non-finite probabilities were zeroed); see :func:`occupied_cells`.
     """
     B, T_occ, H, W = occupancy.shape
     if len(occupancy_frames) != T_occ:
         raise ValueError(f"occupancy has {T_occ} frames but occupancy_frames lists "
                          f"{len(occupancy_frames)}")
-    finite = torch.isfinite(occupancy)
-    sanitized = ~finite.flatten(1).all(dim=1)
-    occ = torch.where(finite, occupancy, torch.zeros_like(occupancy)).clamp(0.0, 1.0)
-    k = min(top_k, H * W)
-    probs, flat_index = torch.topk(occ.flatten(2), k, dim=2)               # (B, T_occ, k)
-    probs = torch.where(probs > threshold, probs, torch.zeros_like(probs))
-    row = torch.div(flat_index, W, rounding_mode="floor").to(occ.dtype)
-    col = (flat_index % W).to(occ.dtype)
-    xy = torch.stack(((ego_row - row) / pixels_per_meter, (ego_col - col) / pixels_per_meter), -1)
-    frame = occupancy_frame_for_steps(occupancy_frames, num_steps, occupancy.device)
-    return xy[:, frame], probs[:, frame], sanitized
+    index, prob, sanitized = occupied_cells(occupancy, top_k, threshold)
+    x, y = _cell_xy(index, W, pixels_per_meter, ego_row, ego_col, occupancy.dtype)
+    frame = _frame_index(tuple(occupancy_frames), num_steps, occupancy.device)
+    return torch.stack((x, y), -1)[:, frame], prob[:, frame], sanitized
 
 
 def mode_probabilities(scores: torch.Tensor, scores_are_logits: bool | None) -> torch.Tensor:
-    """``scores (B, N_A, M)`` -> probabilities; ``None`` auto-detects per agent."""
+    """``scores (B, N_A, M)`` -> probabilities; ``None`` auto-detects per agent (probabilities
+    when they are in [0, 1] and sum to 1). Agents with a non-finite score get all zeros."""
     finite = torch.isfinite(scores)
     clean = torch.where(finite, scores, torch.full_like(scores, -1e4))
-    soft = torch.softmax(clean, dim=-1)
+    return _mode_probabilities(clean, scores_are_logits, finite)
+
+
+def _mode_probabilities(clean: torch.Tensor, scores_are_logits: bool | None,
+                        finite: torch.Tensor | None) -> torch.Tensor:
+    """:func:`mode_probabilities` of finite-cleaned scores (``finite=None``: all finite)."""
     if scores_are_logits is True:
-        probs = soft
+        probs = torch.softmax(clean, dim=-1)
     elif scores_are_logits is False:
-        probs = torch.where(finite, scores, torch.zeros_like(scores)).clamp_min(0.0)
+        probs = clean.clamp_min(0.0)
     else:
-        looks_like_probs = ((scores >= 0) & (scores <= 1) & finite).all(-1) & \
-            ((scores.sum(-1) - 1).abs() < 1e-3)
-        probs = torch.where(looks_like_probs[..., None], clean.clamp_min(0.0), soft)
+        looks_like_probs = ((clean >= 0) & (clean <= 1)).all(-1) & \
+            ((clean.sum(-1) - 1).abs() < 1e-3)
+        if finite is not None:
+            looks_like_probs &= finite.all(-1)
+        probs = torch.where(looks_like_probs[..., None], clean.clamp_min(0.0),
+                            torch.softmax(clean, dim=-1))
+    if finite is None:
+        return probs
     return torch.where(finite.all(-1, keepdim=True), probs, torch.zeros_like(probs))
 
 
@@ -118,20 +174,28 @@ def motion_sources(predictions: torch.Tensor, scores: torch.Tensor, agent_valid:
     if scores.shape != (B, N_A, M) or agent_valid.shape != (B, N_A):
         raise ValueError(f"scores {tuple(scores.shape)} / agent_valid {tuple(agent_valid.shape)} "
                          f"do not match predictions {tuple(predictions.shape)}")
-    pred = predictions[:, 1:]
-    prob = mode_probabilities(scores[:, 1:], scores_are_logits)             # (B, N_A-1, M)
-    if guidance == "most_likely":
-        best = prob.argmax(dim=-1, keepdim=True)
-        prob = torch.zeros_like(prob).scatter_(-1, best, 1.0)
+    pred, sc = predictions[:, 1:], scores[:, 1:]
     valid = agent_valid[:, 1:].bool()
-    point_finite = torch.isfinite(pred).all(-1)                             # (B, N_A-1, M, T)
-    sanitized = (~point_finite & valid[..., None, None]).flatten(1).any(1) | \
-        (~torch.isfinite(scores[:, 1:]) & valid[..., None]).flatten(1).any(1)
-    pred = torch.where(point_finite[..., None], pred, torch.zeros_like(pred))
-    weight = prob[..., None] * (valid[..., None, None] & point_finite).to(pred.dtype)
     T_use = min(num_steps, T_pred)
+    # Fast path when everything is finite (one check: a sum is finite iff its terms are,
+    # barring overflow, which just takes the exact path).
+    all_finite = bool(torch.isfinite(pred.sum() + sc.sum()))
+    prob = _mode_probabilities(sc, scores_are_logits, None) if all_finite else \
+        mode_probabilities(sc, scores_are_logits)                          # (B, N_A-1, M)
+    if guidance == "most_likely":
+        prob = torch.zeros_like(prob).scatter_(-1, prob.argmax(dim=-1, keepdim=True), 1.0)
+    if all_finite:
+        sanitized = torch.zeros(B, dtype=torch.bool, device=pred.device)
+        weight = (prob * valid[..., None])[..., None].expand(-1, -1, -1, T_use)
+    else:
+        point_finite = torch.isfinite(pred).all(-1)                        # (B, N_A-1, M, T)
+        sanitized = (~point_finite & valid[..., None, None]).flatten(1).any(1) | \
+            (~torch.isfinite(sc) & valid[..., None]).flatten(1).any(1)
+        pred = torch.where(point_finite[..., None], pred, torch.zeros_like(pred))
+        weight = prob[..., None] * (valid[..., None, None] & point_finite).to(pred.dtype)
+        weight = weight[:, :, :, :T_use]
     pos = pred[:, :, :, :T_use].permute(0, 3, 1, 2, 4).reshape(B, T_use, -1, 2)
-    w = weight[:, :, :, :T_use].permute(0, 3, 1, 2).reshape(B, T_use, -1)
+    w = weight.permute(0, 3, 1, 2).reshape(B, T_use, -1)
     if T_use < num_steps:  # past the prediction horizon: no source
         pad = num_steps - T_use
         pos = torch.cat((pos, pos.new_zeros(B, pad, pos.shape[2], 2)), 1)
@@ -145,21 +209,31 @@ def build_field_sources(plan_xy: torch.Tensor, cfg: RefineConfig,
                         occupancy_frames: Sequence[int] | None, pixels_per_meter: float,
                         ego_row: int, ego_col: int) -> FieldSources:
     """All sources for the plan ``plan_xy (B, T, 2)``, masked by D1/D2 around it and compacted
-    to the largest number of live sources of any (sample, step)."""
+    to the largest number of live sources of any (sample, step), in their original order
+    (occupancy cells first, then the modes)."""
     B, T, _ = plan_xy.shape
     dtype, device = plan_xy.dtype, plan_xy.device
-    positions, weights, gammas = [], [], []
+    px, py = plan_xy[..., 0, None], plan_xy[..., 1, None]                      # (B, T, 1)
+    parts = []
     sanitized = torch.zeros(B, dtype=torch.bool, device=device)
+
+    def add(x: torch.Tensor, y: torch.Tensor, w: torch.Tensor, reach: float, sigma: float):
+        # Only sources within `reach` of the input plan point of the same step count.
+        near = (x - px).square_() + (y - py).square_() < reach * reach
+        parts.append(torch.stack((x, y, w * near, torch.full_like(w, 0.5 / sigma ** 2)), -1))
+
     if cfg.use_occupancy and occupancy is not None and occupancy.numel() > 0:
         if occupancy_frames is None:
             raise ValueError("occupancy needs occupancy_frames")
-        pos, prob, bad = occupancy_sources(occupancy.to(dtype), occupancy_frames, T,
-                                           pixels_per_meter, ego_row, ego_col,
-                                           cfg.occupancy_top_k, cfg.occupancy_threshold)
-        near = (pos - plan_xy[:, :, None]).norm(dim=-1) < cfg.d1_occupancy
-        positions.append(pos)
-        weights.append(cfg.alpha_occupancy * prob * near.to(dtype))
-        gammas.append(torch.full_like(prob, 0.5 / cfg.sigma_occupancy ** 2))
+        if len(occupancy_frames) != occupancy.shape[1]:
+            raise ValueError(f"occupancy has {occupancy.shape[1]} frames but occupancy_frames "
+                             f"lists {len(occupancy_frames)}")
+        index, prob, bad = occupied_cells(occupancy.to(dtype), cfg.occupancy_top_k,
+                                          cfg.occupancy_threshold)
+        x, y = _cell_xy(index, occupancy.shape[-1], pixels_per_meter, ego_row, ego_col, dtype)
+        frame = _frame_index(tuple(occupancy_frames), T, device)
+        add(x[:, frame], y[:, frame], cfg.alpha_occupancy * prob[:, frame], cfg.d1_occupancy,
+            cfg.sigma_occupancy)
         sanitized |= bad
     if cfg.motion_guidance != "none" and predictions is not None and predictions.shape[1] > 1 \
             and predictions.shape[2] > 0:
@@ -167,22 +241,19 @@ def build_field_sources(plan_xy: torch.Tensor, cfg: RefineConfig,
             raise ValueError("predictions need scores and agent_valid")
         pos, prob, bad = motion_sources(predictions.to(dtype), scores.to(dtype), agent_valid, T,
                                         cfg.motion_guidance, cfg.scores_are_logits)
-        near = (pos - plan_xy[:, :, None]).norm(dim=-1) < cfg.d2_motion
-        positions.append(pos)
-        weights.append(cfg.alpha_motion * prob * near.to(dtype))
-        gammas.append(torch.full_like(prob, 0.5 / cfg.sigma_motion ** 2))
+        add(pos[..., 0], pos[..., 1], cfg.alpha_motion * prob, cfg.d2_motion, cfg.sigma_motion)
         sanitized |= bad
-    if not positions:
-        empty = plan_xy.new_zeros(B, T, 0)
-        return FieldSources(plan_xy.new_zeros(B, T, 0, 2), empty, empty, sanitized)
-    pos = torch.cat(positions, 2)
-    w = torch.cat(weights, 2)
-    gamma = torch.cat(gammas, 2)
-    # Compact: keep only as many sources per step as the busiest (sample, step) needs.
-    live = int((w > 0).sum(-1).max().item()) if w.numel() else 0
-    order = torch.argsort((w > 0).to(torch.int8), dim=2, descending=True, stable=True)[..., :live]
-    pos = torch.gather(pos, 2, order[..., None].expand(B, T, live, 2))
-    return FieldSources(pos, torch.gather(w, 2, order), torch.gather(gamma, 2, order), sanitized)
+    values = torch.cat(parts, 2) if parts else plan_xy.new_zeros(B, T, 0, 4)     # (B,T,N,4)
+    # Compact: keep only as many sources per step as the busiest (sample, step) needs, the
+    # live ones of each step in their original order (occupancy cells first, then modes).
+    live = values[..., 2] > 0
+    b, t, k = live.nonzero(as_tuple=True)                        # ordered by (sample, step, k)
+    counts = live.sum(-1).flatten()                                                # (B * T,)
+    K = int(counts.max()) if counts.numel() else 0
+    slot = torch.arange(k.shape[0], device=device) - (torch.cumsum(counts, 0) - counts)[b * T + t]
+    out = values.new_zeros(B, T, K, 4)
+    out[b, t, slot] = values[b, t, k]
+    return FieldSources(out[..., :2], out[..., 2], out[..., 3], sanitized)
 
 
 def field_value_and_grad(xy: torch.Tensor, sources: FieldSources

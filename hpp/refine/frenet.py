@@ -9,9 +9,15 @@ segment,
 so the Cartesian -> Frenet map is continuous across points (no gaps on the outside of a bend,
 unlike per-segment normals) and both directions are exact inverses of each other: the inverse
 solves a quadratic in w in closed form. Before the first and after the last valid segment the
-end patches are extrapolated. Everything is vectorised over batch, points and segments and is
-differentiable by autograd; :meth:`FrenetFrame.project` also returns the analytic derivatives
-that the Gauss-Newton solver uses.
+end patches are extrapolated.
+
+The patch of a point is found from its nearest route point and the side of that point's normal
+line (:meth:`FrenetFrame.locate`), so only one patch is inverted per point. Everything is
+vectorised over batch and points, has no host synchronisation, and is differentiable by
+autograd; :meth:`FrenetFrame.derivatives` gives the analytic derivatives the Gauss-Newton
+solver uses. The refinement calls :meth:`~FrenetFrame.locate` once per evaluation with
+precomputed per-segment tables (:meth:`FrenetFrame._build_tables`); :meth:`~FrenetFrame.project`
+is the same computation returned as a :class:`FrenetProjection`.
 
 Shapes: ``B`` batch, ``R`` route points, ``S = R - 1`` segments, ``P`` query points.
 """
@@ -41,6 +47,25 @@ def _gather(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     extra = values.shape[2:]
     idx = index.reshape(index.shape + (1,) * len(extra)).expand(index.shape + extra)
     return torch.gather(values, 1, idx)
+
+
+@dataclass
+class FrenetLocation:
+    """Result of :meth:`FrenetFrame.locate` for ``P`` query points.
+
+    Attributes:
+        seg: ``(B, P)`` int64 segment index.
+        blended: ``(B, P)`` bool, the point lies on the segment's bilinear patch (else: the
+            segment's linear fallback frame is used).
+        w: ``(B, P)`` coordinate along the segment (0 at its start, 1 at its end).
+        d: ``(B, P)`` signed lateral offset (not masked by ``has_route``).
+        table: ``(B, 39, P)`` the segment's constants (rows ``FrenetFrame._R0`` ...).
+    """
+    seg: torch.Tensor
+    blended: torch.Tensor
+    w: torch.Tensor
+    d: torch.Tensor
+    table: torch.Tensor
 
 
 @dataclass
@@ -141,90 +166,192 @@ class FrenetFrame:
                              torch.zeros_like(speed_limit))
             self.speed_limit = sl[:, :-1].clamp_min(0.0)
 
+        self._build_tables()
+
+    # ------------------------------------------------------------------ precomputed tables
+    #: Rows of the per-segment table (see :meth:`_build_tables`); 2-vectors take two rows.
+    _R0, _V, _LTN, _M2A, _TN, _TDN, _W_LO, _W_HI = 0, 2, 10, 11, 12, 13, 14, 15
+    _LT, _RLT, _DN, _RDN, _RN0, _RRT, _N0, _T0, _DT, _RDT = range(16, 36, 2)
+    _L, _S0, _LIMIT = 36, 37, 38
+
+    def _build_tables(self) -> None:
+        """Everything :meth:`locate` needs that does not depend on the query point.
+
+        * ``_point_affine (B, 2, 2R)`` and ``_point_const (B, 1, 2R)``: two quantities per route
+          point that are affine in the query point p, evaluated for all points by one
+          ``baddbmm``: ``|r_i|^2 - 2 p . r_i`` (= |p - r_i|^2 - |p|^2, for the nearest point;
+          ``+inf`` for points on no valid segment) and ``(p - r_i) x n_i`` (the side of the
+          normal line through r_i that p is on).
+        * ``_table (B, 39, S)``: per-segment constants of the patch inversion and of the
+          outputs (rows ``_R0`` ...; 2-vectors as two rows, ``rot(v)`` = v turned +90 deg),
+          gathered once per query point.
+        """
+        r, nrm = self.points, self.normal
+        rx, ry = r.unbind(-1)
+        nx, ny = nrm.unbind(-1)
+        # A point is a candidate if it belongs to a valid segment.
+        no = torch.zeros_like(self.seg_valid[:, :1])
+        on_route = torch.cat((self.seg_valid, no), 1) | torch.cat((no, self.seg_valid), 1)
+        self._point_affine = torch.cat((torch.stack((-2 * rx, -2 * ry), 1),
+                                        torch.stack((ny, -nx), 1)), 2)              # (B, 2, 2R)
+        self._point_const = torch.cat((
+            torch.where(on_route, rx * rx + ry * ry, torch.full_like(rx, float("inf"))),
+            ry * nx - rx * ny), 1)[:, None]                                        # (B, 1, 2R)
+        r0, n0 = self.points[:, :-1], self.normal[:, :-1]
+        dn = self.normal[:, 1:] - n0
+        t, L = self.seg_dir, self.seg_len
+        tn = _cross(t, n0)
+        tdn = _cross(t, dn)
+        S = L.shape[1]
+        seg_index = torch.arange(S, device=L.device)
+        tol = 1e-6
+        inf_s = torch.full_like(L, float("inf"))
+        # Admissible patch coordinate: w in [0, 1] (with a small tolerance); the end patches
+        # extrapolate (no bound on that side); invalid segments never qualify (lower = +inf).
+        w_lo = torch.where(seg_index == self.first_segment[:, None], -inf_s,
+                           torch.full_like(L, -tol))
+        w_lo = torch.where(self.seg_valid, w_lo, inf_s)
+        w_hi = torch.where(seg_index == self.last_segment[:, None], inf_s,
+                           torch.full_like(L, 1 + tol))
+        tan0 = self.tangent[:, :-1]
+        dtan = self.tangent[:, 1:] - tan0
+        # q . V_m for the four maps m of the inversion, V (2, 4): b0 = q x dn, c2 = 2 q x n0,
+        # h = t x q, u = q . t / L  (u x v = u . (v_y, -v_x), t x q = q . rot(t)).
+        # V is (B, S, 2, 4), flattened to 8 rows in (component, map) order. tn = 1 on invalid
+        # segments keeps d = h / (tn + w tdn) finite there (never used; no 0/0 for autograd).
+        V = torch.stack((_rot90(dn) * -1, _rot90(n0) * -2, _rot90(t), t / L[..., None]), -1)
+        rows = [r0, V.flatten(-2)] + [v[..., None] for v in (
+            L * tn, 2 * L * tdn, torch.where(self.seg_valid, tn, torch.ones_like(tn)), tdn,
+            w_lo, w_hi)]
+        Lt = L[..., None] * t
+        rows += [Lt, _rot90(Lt), dn, _rot90(dn), _rot90(n0), -t, n0, tan0, dtan, _rot90(dtan)]
+        rows += [v[..., None] for v in (L, self.seg_start_s, self.speed_limit *
+                                        self.has_route[:, None])]
+        self._table = torch.cat(rows, -1).transpose(1, 2).contiguous()              # (B, 39, S)
+        self._first = self.first_segment[:, None]
+        self._last = self.last_segment[:, None]
+        # Valid segments form one block per sample (the usual padded route): then clamping to
+        # [first, last] always lands on a valid segment (decided once, one host sync).
+        inside = (seg_index >= self._first) & (seg_index <= self._last)
+        self._gapless = bool((self.seg_valid | ~inside | ~self.has_route[:, None]).all())
+        like = self.seg_len
+        self._zero = torch.zeros((), dtype=like.dtype, device=like.device)
+        self._one = torch.ones((), dtype=like.dtype, device=like.device)
+        self._tiny = torch.full((), 1e-6, dtype=like.dtype, device=like.device)
+        self._det_min = torch.full((), 1e-9, dtype=like.dtype, device=like.device)
+        self._one_long = torch.ones((), dtype=torch.long, device=like.device)
+
     # ------------------------------------------------------------------ Cartesian -> Frenet
+    # (hot path of the motion problem: constants are 0-dim tensors, not Python numbers, since a
+    # Python scalar operand costs an extra tensor construction per op)
+    def locate(self, xy: torch.Tensor) -> "FrenetLocation":
+        """Patch search for the points ``xy (B, 2, P)`` (x row, y row): the segment each point
+        projects onto and its patch coordinates (the first half of :meth:`project`).
+
+        The patches are bounded by the normal lines through the route points, so a point near
+        the route lies on one of the two patches next to its nearest route point r_k: the
+        segment ahead of r_k if the point is ahead of r_k's normal line, else the one behind
+        (an invalid one is replaced by the other; the ends extrapolate). This is the patch that
+        contains the point wherever the patches do not overlap (everywhere closer to the
+        route than its radius of curvature, unless the route comes back near itself). On that
+        segment the quadratic of the bilinear patch gives (w, d); if it has no admissible root
+        (far from the route, beyond the centre of a bend) the linear (un-blended) frame of that
+        segment is used. One ``(B, P, 2R)`` product, everything else is ``(B, P)``, and no
+        host synchronisation.
+        """
+        B, _, P = xy.shape
+        R = self.points.shape[1]
+        Q = torch.baddbmm(self._point_const, xy.transpose(1, 2), self._point_affine)  # (B,P,2R)
+        nearest = Q[..., :R].argmin(-1, keepdim=True)                                 # (B,P,1)
+        ahead = torch.gather(Q[..., R:], 2, nearest)[..., 0] >= self._zero
+        k = nearest[..., 0]
+        behind = k - self._one_long
+        seg = torch.where(ahead, k, behind).clamp_(self._first, self._last)
+        if not self._gapless:
+            other = torch.where(ahead, behind, k).clamp_(self._first, self._last)
+            seg = torch.where(torch.gather(self.seg_valid, 1, seg), seg, other)
+        table = torch.gather(self._table, 2, seg[:, None, :].expand(-1, self._table.shape[1], -1))
+        q = xy - table[:, self._R0:self._R0 + 2]
+        b0, c2, h, u = (q[:, :, None] * table[:, self._V:self._V + 8].view(B, 2, 4, P)).sum(1) \
+            .unbind(1)
+        Ltn, m2a, tn, tdn, w_lo, w_hi = table[:, self._LTN:self._W_HI + 1].unbind(1)
+        # (q - w L t) x (n0 + w dn) = 0  ->  a w^2 + b w + c = 0, stable root near c / (L t x n0).
+        b = b0 - Ltn
+        disc = torch.addcmul(b * b, m2a, c2)                                       # b^2 - 4ac
+        den = disc.clamp_min(0.0).sqrt() - b
+        ok = (disc >= self._zero) & (den > self._tiny)
+        w = c2 / torch.where(ok, den, self._one)
+        # p = r0 + w L t + d N(w)  ->  t x q = d (t x N(w)).
+        d = h / torch.addcmul(tn, w, tdn)
+        blended = ok & (w >= w_lo) & (w <= w_hi)
+        return FrenetLocation(seg=seg, blended=blended, w=torch.where(blended, w, u),
+                              d=torch.where(blended, d, h), table=table)
+
+    def derivatives(self, loc: "FrenetLocation") -> tuple[torch.Tensor, torch.Tensor,
+                                                            torch.Tensor]:
+        """Derivatives of (s, d, heading) w.r.t. the point's (x, y) at a :meth:`locate` result,
+        the segment held fixed: ``(ds_dxy, dd_dxy, dheading_dxy)``, each ``(B, 2, P)`` (not
+        masked by :attr:`has_route`).
+
+        ``dp = m1 dw + m2 dd`` with ``m1 = L t + d dn``, ``m2 = N(w)`` on a bilinear patch and
+        ``m1 = L t``, ``m2 = n`` in the linear fallback frame, so ``dw/dp = -rot(m2) / det``,
+        ``dd/dp = rot(m1) / det`` with ``det = m1 x m2 = -m1 . rot(m2)``.
+        """
+        tab = loc.table
+        blended = loc.blended[:, None]
+        d_blend = torch.where(blended, loc.d[:, None], self._zero)
+        rot_m1 = torch.addcmul(tab[:, self._RLT:self._RLT + 2], tab[:, self._RDN:self._RDN + 2],
+                               d_blend)
+        m1 = torch.addcmul(tab[:, self._LT:self._LT + 2], tab[:, self._DN:self._DN + 2], d_blend)
+        rot_m2 = torch.where(blended, torch.addcmul(tab[:, self._RN0:self._RN0 + 2],
+                                                    tab[:, self._RDN:self._RDN + 2],
+                                                    loc.w[:, None]),
+                             tab[:, self._RRT:self._RRT + 2])
+        det = (m1 * rot_m2).sum(1, keepdim=True)                                      # -det
+        det = torch.where(det.abs() <= self._det_min, -self._det_min, det)
+        inv = det.reciprocal()                                                       # -1/det
+        dw = rot_m2 * inv
+        dd = rot_m1 * -inv
+        # heading = atan2(T) with T = tan0 + w dtan: dheading/dw = (T x dtan) / |T|^2.
+        T = self.tangent_at(loc)
+        dh_dw = (T * tab[:, self._RDT:self._RDT + 2]).sum(1, keepdim=True).neg_() / \
+            (T * T).sum(1, keepdim=True).clamp_min(_EPS)
+        return dw * tab[:, self._L:self._L + 1], dd, dw * dh_dw
+
+    def arc_length(self, loc: "FrenetLocation") -> torch.Tensor:
+        """``(B, P)`` arc length s at a :meth:`locate` result (not masked by has_route)."""
+        return torch.addcmul(loc.table[:, self._S0], loc.w, loc.table[:, self._L])
+
+    def speed_limit_at(self, loc: "FrenetLocation") -> torch.Tensor:
+        """``(B, P)`` speed limit of the segment (0 = unknown or no route)."""
+        return loc.table[:, self._LIMIT]
+
+    def tangent_at(self, loc: "FrenetLocation") -> torch.Tensor:
+        """Blended (unnormalised) route tangent ``T = tan_i + w (tan_{i+1} - tan_i)``,
+        ``(B, 2, P)``: the reference heading is ``atan2(T_y, T_x)``."""
+        return torch.addcmul(loc.table[:, self._T0:self._T0 + 2],
+                             loc.table[:, self._DT:self._DT + 2], loc.w[:, None])
+
     def project(self, xy: torch.Tensor) -> FrenetProjection:
         """Frenet coordinates of ``xy (B, P, 2)`` (see :class:`FrenetProjection`)."""
-        B, P = xy.shape[:2]
-        r0 = self.points[:, :-1]                 # (B, S, 2)
-        n0 = self.normal[:, :-1]
-        dn = self.normal[:, 1:] - n0
-        t = self.seg_dir
-        L = self.seg_len
-        q = xy[:, :, None, :] - r0[:, None]      # (B, P, S, 2)
-        tn = _cross(t, n0)[:, None]              # (B, 1, S)
-        tdn = _cross(t, dn)[:, None]
-        Lb = L[:, None]
-        # (q - w L t) x (n0 + w dn) = 0  ->  a w^2 + b w + c = 0, stable root near c / (L t x n0).
-        a = -Lb * tdn
-        b = _cross(q, dn[:, None]) - Lb * tn
-        c = _cross(q, n0[:, None])
-        disc = b * b - 4.0 * a * c
-        den = -b + torch.sqrt(disc.clamp_min(0.0))
-        ok = (disc >= 0) & (den > 1e-6)
-        w = 2.0 * c / torch.where(ok, den, torch.ones_like(den))
-        N = n0[:, None] + w[..., None] * dn[:, None]          # (B, P, S, 2)
-        e = q - (w * Lb)[..., None] * t[:, None]
-        d = (e * N).sum(-1) / (N * N).sum(-1).clamp_min(_EPS)
-        seg_index = torch.arange(L.shape[1], device=xy.device)
-        tol = 1e-6
-        lower_ok = (w >= -tol) | (seg_index == self.first_segment[:, None])[:, None]
-        upper_ok = (w <= 1 + tol) | (seg_index == self.last_segment[:, None])[:, None]
-        cand = ok & lower_ok & upper_ok & self.seg_valid[:, None]
-        key = torch.where(cand, d.abs(), torch.full_like(d, float("inf")))
-        best = key.argmin(dim=-1)                               # (B, P)
-        any_cand = cand.any(dim=-1)
-        # Fallback far from the route (no patch contains the point): nearest segment by the
-        # clamped Euclidean projection, linear (un-blended) frame there.
-        w_lin = (q * t[:, None]).sum(-1) / Lb
-        foot = w_lin.clamp(0, 1)[..., None] * (Lb[..., None] * t[:, None])
-        dist2 = ((q - foot) ** 2).sum(-1)
-        dist2 = torch.where(self.seg_valid[:, None], dist2, torch.full_like(dist2, float("inf")))
-        nearest = dist2.argmin(dim=-1)
-        seg = torch.where(any_cand, best, nearest)
-
-        def pick(v: torch.Tensor) -> torch.Tensor:  # (B, P, S[, F]) at seg -> (B, P[, F])
-            i = seg.reshape(B, P, 1, *([1] * (v.dim() - 3)))
-            i = i.expand(B, P, 1, *v.shape[3:])
-            return torch.gather(v, 2, i).squeeze(2)
-
-        t_s = _gather(t, seg)                    # (B, P, 2)
-        L_s = _gather(L, seg)
-        dn_s = _gather(dn, seg)
-        q_s = pick(q)
-        w_bl, d_bl, N_s = pick(w), pick(d), pick(N)
-        w_ln = (q_s * t_s).sum(-1) / L_s
-        d_ln = _cross(t_s, q_s)
-        w_s = torch.where(any_cand, w_bl, w_ln)
-        d_s = torch.where(any_cand, d_bl, d_ln)
-        # Derivatives: dp = (L t + d dn) dw + N dd (bilinear), or dp = L t dw + n dd (linear).
-        n_lin = _rot90(t_s)
-        m1 = L_s[..., None] * t_s + torch.where(any_cand[..., None], d_s[..., None] * dn_s,
-                                                torch.zeros_like(dn_s))
-        m2 = torch.where(any_cand[..., None], N_s, n_lin)
-        det = _cross(m1, m2)
-        det = torch.where(det.abs() > 1e-9, det, torch.full_like(det, 1e-9))
-        dw_dxy = torch.stack((m2[..., 1], -m2[..., 0]), -1) / det[..., None]
-        dd_dxy = torch.stack((-m1[..., 1], m1[..., 0]), -1) / det[..., None]
-        s = _gather(self.seg_start_s, seg) + w_s * L_s
-        # Reference heading: direction of the blended point tangent.
-        tan0 = _gather(self.tangent[:, :-1], seg)
-        dtan = _gather(self.tangent[:, 1:], seg) - tan0
-        T = tan0 + w_s[..., None] * dtan
-        heading = torch.atan2(T[..., 1], T[..., 0])
-        dheading_dw = _cross(T, dtan) / (T * T).sum(-1).clamp_min(_EPS)
+        loc = self.locate(xy.transpose(1, 2))
+        T = self.tangent_at(loc)
+        ds, dd, dh = self.derivatives(loc)
+        # Samples without a route: zeros everywhere.
         has = self.has_route[:, None]
-        zero = torch.zeros_like(s)
-        zero2 = torch.zeros_like(dw_dxy)
+        zero = torch.zeros_like(loc.w)
+
+        def scalar(v: torch.Tensor) -> torch.Tensor:
+            return torch.where(has, v, zero)
+
+        def vector(v: torch.Tensor) -> torch.Tensor:
+            return torch.where(has[..., None], v.transpose(1, 2), zero[..., None])
+
         return FrenetProjection(
-            s=torch.where(has, s, zero),
-            d=torch.where(has, d_s, zero),
-            heading=torch.where(has, heading, zero),
-            speed_limit=torch.where(has, _gather(self.speed_limit, seg), zero),
-            segment=seg,
-            ds_dxy=torch.where(has[..., None], L_s[..., None] * dw_dxy, zero2),
-            dd_dxy=torch.where(has[..., None], dd_dxy, zero2),
-            dheading_dxy=torch.where(has[..., None], dheading_dw[..., None] * dw_dxy, zero2),
-        )
+            s=scalar(self.arc_length(loc)), d=scalar(loc.d),
+            heading=scalar(torch.atan2(T[:, 1], T[:, 0])),
+            speed_limit=scalar(self.speed_limit_at(loc)), segment=loc.seg,
+            ds_dxy=vector(ds), dd_dxy=vector(dd), dheading_dxy=vector(dh))
 
     def to_frenet(self, xy: torch.Tensor) -> torch.Tensor:
         """``xy (B, P, 2)`` -> ``(B, P, 2)`` [s, d]."""

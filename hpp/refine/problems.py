@@ -1,27 +1,46 @@
-"""The two least-squares problems of eq. 15 with analytic, structured Jacobians.
+"""The two least-squares problems of eq. 15 with analytic, structured derivatives.
 
 Both problems have residuals of two kinds:
 
 * *local* residuals ``r_{k,t}`` that depend only on the step-t quantities ``z_t`` (path: the
-  point; motion: state [x, y, psi, v] and control [a, delta]). Their Jacobian is ``(B, K, T,
-  n_z)``; for the motion problem it is chained with the analytic rollout Jacobian
-  ``d state / d controls``.
+  point; motion: state [x, y, psi, v] and control [a, delta]);
 * *linear* residuals (differences over time: jerk, steering rate, path smoothness) with
   constant Jacobians.
 
-``residuals(x)`` is plain differentiable torch (used for the cost, the fallback test and the
-implicit backward); ``residuals_and_jacobian(x)`` adds the Jacobian ``(B, N_r, n_x)`` with no
-autograd at all, which keeps a Gauss-Newton iteration at a few dozen tensor ops.
+What the solver needs is :meth:`normal_equations`: the cost, ``g = J^T r`` and ``H = J^T J``,
+formed from the structure without ever building the dense Jacobian:
+
+* the local residuals' Jacobian w.r.t. z_t, ``Jl (B, K, n_z, T)``, is tiny; its per-step Gram
+  matrices ``M_t = Jl_t^T Jl_t`` and gradients ``Jl_t^T r_t`` are cheap elementwise products;
+* for the motion problem ``z_t = G_t u`` to first order, with ``G (B, 6, T, n)`` the rollout
+  Jacobian (lower triangular in time) stacked over the control selection. ``M_t`` is block
+  diagonal ([x, y, psi] | [v, a, delta]), so ``M_t G_t`` is six broadcast multiply-adds, and
+  ``[H_local | g_local] = G^T [M G | gz]`` is one ``(n, 6T) @ (6T, n + 1)`` product; for the path
+  problem ``H_local`` is block diagonal (2x2 per step);
+* the linear residuals' ``J^T J`` is a constant computed once.
+
+Layout: per-step quantities are ``(B, ..., T)`` with time innermost and x/y as leading rows, so
+that reductions and broadcasts run over contiguous rows (small trailing dimensions make every op
+several times slower on CPU). For small batches these problems are bound by the per-op cost of
+eager PyTorch (a few microseconds), so the motion problem also keeps constant tensors cached
+(:func:`_motion_constants`), 0-dim tensors for scalar constants, and scratch buffers for the
+Jacobian pieces that are overwritten in place (``normal_equations`` never runs under autograd).
+
+``residuals(x)`` is plain differentiable torch (the fallback test and the implicit backward);
+``residuals_and_jacobian(x)`` returns the dense ``(B, N_r, n_x)`` Jacobian, built from the
+same pieces (used by the implicit backward and to cross-check the solver against scipy).
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import torch
 
 from hpp.refine import bicycle
 from hpp.refine.config import RefineConfig
-from hpp.refine.fields import FieldSources, field_value_and_grad
+from hpp.refine.fields import FieldSources
 from hpp.refine.frenet import FrenetFrame
 
 
@@ -33,29 +52,137 @@ def _difference_matrix(T: int, order: int, dtype, device) -> torch.Tensor:
     return first if order == 1 else first @ first
 
 
+def _interleaved_kron(D: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """``(B, 2, T, 2T)`` Jacobian of two channels ``c`` with ``r_c = scale_c * D @ v_c``, where
+    the variables are interleaved ``[v_0(t=1), v_1(t=1), v_0(t=2), ...]``.
+
+    Args:
+        D: ``(T, T)``; scale: ``(B, 2)``.
+    """
+    T = D.shape[0]
+    eye2 = torch.eye(2, dtype=D.dtype, device=D.device)
+    J = D[None, :, :, None] * eye2[:, None, None, :]                         # (2, T, T, 2)
+    return (scale[:, :, None, None, None] * J).reshape(scale.shape[0], 2, T, 2 * T)
+
+
+@functools.lru_cache(maxsize=32)
+def _motion_constants(T: int, dt: float, wheelbase: float, box: tuple[float, float, float],
+                      dtype: torch.dtype, device: torch.device) -> SimpleNamespace:
+    """Constant tensors of :class:`MotionProblem` for a horizon, cached across problems
+    (built as normal tensors even under inference_mode; never modified in place)."""
+    min_accel, max_accel, max_steer = box
+    n = 2 * T
+    with torch.inference_mode(False):
+        def scalar(value: float) -> torch.Tensor:
+            return torch.tensor(value, dtype=dtype, device=device)
+
+        c = SimpleNamespace(dt=scalar(dt), k=scalar(dt / wheelbase), two=scalar(2.0),
+                            zero=scalar(0.0))
+        c.lower = torch.tensor([min_accel, -max_steer], dtype=dtype, device=device).repeat(T)
+        c.upper = torch.tensor([max_accel, max_steer], dtype=dtype, device=device).repeat(T)
+        c.tri = torch.ones(T, T, dtype=dtype, device=device).tril()           # [j <= t]
+        c.dt_tri = dt * c.tri
+        c.cols = torch.arange(T, device=device)
+        c.rot_dt = torch.tensor([-dt, dt], dtype=dtype, device=device)[None, :, None]
+        # G (6, T, T, 2) template: the control rows are the selection u_t.
+        G = torch.zeros(6, T, T, 2, dtype=dtype, device=device)
+        idx = torch.arange(T, device=device)
+        G[4, idx, idx, 0] = 1.0
+        G[5, idx, idx, 1] = 1.0
+        c.G = G
+        # Jerk / steering-rate Jacobian per unit scale (2, T, n) and its Gram per channel.
+        D1 = _difference_matrix(T, 1, dtype, device)
+        c.J_lin_unit = _interleaved_kron(D1, torch.ones(1, 2, dtype=dtype, device=device))[0]
+        Jc = c.J_lin_unit.reshape(2, T, n)
+        c.H_lin_unit = Jc.transpose(1, 2) @ Jc                                 # (2, n, n)
+        # Where the constant entries of the local Jacobian sit: (row, z) of anchor x / y,
+        # progress, accel, steer (d/d their own variable) and heading (d/dpsi).
+        mask = torch.zeros(11, 6, 1, dtype=dtype, device=device)
+        for row, col in ((1, 0), (2, 1), (3, 3), (4, 4), (5, 5), (8, 2)):
+            mask[row, col] = 1.0
+        c.jac_mask = mask
+    return c
+
+
+class _Sources:
+    """Field sources as ``sxy (B, 2, T, K)`` (x row, y row), ``w`` and ``neg_gamma``
+    (``-1 / (2 sigma^2)``) each ``(B, T, K)``."""
+
+    def __init__(self, sources: FieldSources):
+        self.sxy = sources.positions.permute(0, 3, 1, 2).contiguous()
+        self.w = sources.weights
+        self.neg_gamma = -sources.gamma
+        self.neg_2gamma = 2.0 * self.neg_gamma
+
+    def value(self, xy: torch.Tensor):
+        """Field ``c (B, T)`` at the points ``xy (B, 2, T)``, plus what :meth:`gradient`
+        needs."""
+        diff = xy[..., None] - self.sxy                                            # (B,2,T,K)
+        # The exponent is floored at -80 (exp(-80) ~ 2e-35, already a zero contribution):
+        # far and padded sources would otherwise underflow, and exp's underflow path is
+        # several times slower than the whole rest of the field.
+        e = torch.exp(((diff * diff).sum(1) * self.neg_gamma).clamp_min(-80.0)) * self.w
+        return e.sum(-1), (diff, e)
+
+    def gradient(self, cache) -> torch.Tensor:
+        """``dc/dxy (B, 2, T)``: ``-2 gamma e (p - o)`` summed over the sources."""
+        diff, e = cache
+        return (diff * (self.neg_2gamma * e)[:, None]).sum(-1)
+
+
+def _gram(Jl: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-step Gram matrices and gradients of the local residuals.
+
+    Args:
+        Jl: ``(B, K, Z, T)`` Jacobian of the K local residuals w.r.t. z_t.
+        r: ``(B, K, T)`` residuals.
+    Returns:
+        ``M (B, Z, Z, T)`` = ``Jl_t^T Jl_t`` and ``gz (B, Z, T)`` = ``Jl_t^T r_t``.
+    """
+    M = (Jl[:, :, :, None] * Jl[:, :, None]).sum(1)
+    gz = (Jl * r[:, :, None]).sum(1)
+    return M, gz
+
+
 class PathProblem:
     """Optimise the plan's xy directly: safety field + anchor to the network plan + smoothness.
 
     Variables ``x (B, 2T)`` = plan xy flattened. ``anchor (B, T, 2)`` is the network plan,
     ``initial_speed (B,)`` fixes the point before step 1 for the second differences
     (the ego at the origin moving along +x).
+
+    ``H`` is block diagonal (2x2 per step, from the field and the anchor) plus the constant
+    smoothness block ``w_smooth^2 D2^T D2`` per channel.
     """
     num_local = 3
 
-    def __init__(self, anchor: torch.Tensor, sources: FieldSources, weights: dict[str, torch.Tensor],
-                 initial_speed: torch.Tensor, cfg: RefineConfig):
+    def __init__(self, anchor: torch.Tensor, sources: FieldSources,
+                 weights: dict[str, torch.Tensor], initial_speed: torch.Tensor,
+                 cfg: RefineConfig):
         self.anchor = anchor
         self.sources = sources
         self.w = weights
         self.B, self.T = anchor.shape[:2]
         self.cfg = cfg
+        B, T = self.B, self.T
         dtype, device = anchor.dtype, anchor.device
-        self.D2 = _difference_matrix(self.T, 2, dtype, device)
+        self._src = _Sources(sources)
         # Points before step 1: p_0 = origin, p_-1 = one step back at the current speed, so
         # step 1's second difference is p_1 - 2 p_0 + p_-1 = p_1 + (-v0 dt, 0).
-        before = torch.zeros(self.B, self.T, 2, dtype=dtype, device=device)
-        before[:, 0, 0] = -initial_speed * cfg.dt
-        self.smooth_offset = before                     # added to D2 @ plan
+        prev = torch.zeros(B, 2, 2, dtype=dtype, device=device)     # (B, [p_-1, p_0], xy)
+        prev[:, 0, 0] = -initial_speed * cfg.dt
+        self._prev = prev
+        self._anchor = anchor.permute(0, 2, 1)                     # (B, 2, T)
+        # Jacobian rows of the anchor residuals: d(x - ax)/d(x, y) = (1, 0), d(y - ay) = (0, 1).
+        self._anchor_rows = torch.tensor([1.0, 0.0, 0.0, 1.0], dtype=dtype,
+                                         device=device)[None, :, None]
+        self._w_local = torch.stack((weights["safety"], weights["anchor"], weights["anchor"]),
+                                    1)[..., None]                   # (B, 3, 1)
+        self._w_smooth = weights["smooth"][:, None, None]
+        D2 = _difference_matrix(T, 2, dtype, device)
+        self._J_lin = _interleaved_kron(D2, weights["smooth"][:, None].expand(B, 2))
+        J = self._J_lin.reshape(B, 2 * T, 2 * T)
+        self._H_lin = J.transpose(1, 2) @ J                          # (B, 2T, 2T)
         self.lower = None
         self.upper = None
 
@@ -74,42 +201,49 @@ class PathProblem:
         heading = torch.atan2(disp[..., 1], disp[..., 0] + 1e-12)
         return torch.cat((xy, heading[..., None]), -1)
 
-    def _linear(self, xy: torch.Tensor) -> torch.Tensor:
-        return self.w["smooth"][:, None, None] * (torch.einsum("ts,bsc->btc", self.D2, xy)
-                                                  + self.smooth_offset)
+    def _forward(self, x: torch.Tensor):
+        xy = x.reshape(self.B, self.T, 2)
+        planar = xy.transpose(1, 2)                                                # (B, 2, T)
+        field, cache = self._src.value(planar)
+        r_local = (torch.cat((field[:, None], planar - self._anchor), 1)) * self._w_local
+        r_lin = self._w_smooth * torch.diff(xy, n=2, dim=1, prepend=self._prev)  # (B, T, 2)
+        return r_local, r_lin, cache
 
     def residuals(self, x: torch.Tensor) -> torch.Tensor:
-        xy = x.reshape(self.B, self.T, 2)
-        field, _ = field_value_and_grad(xy, self.sources)
-        w = self.w
-        local = torch.stack((w["safety"][:, None] * field,
-                             w["anchor"][:, None] * (xy[..., 0] - self.anchor[..., 0]),
-                             w["anchor"][:, None] * (xy[..., 1] - self.anchor[..., 1])), 1)
-        lin = self._linear(xy).permute(0, 2, 1)                              # (B, 2, T)
-        return torch.cat((local, lin), 1).reshape(self.B, -1)
+        r_local, r_lin, _ = self._forward(x)
+        return torch.cat((r_local, r_lin.permute(0, 2, 1)), 1).reshape(self.B, -1)
+
+    def _local_jacobian(self, cache) -> torch.Tensor:
+        """``(B, 3, 2, T)`` Jacobian of [safety, anchor x, anchor y] w.r.t. the point."""
+        B, T = self.B, self.T
+        gf = self._src.gradient(cache)                                             # (B, 2, T)
+        return torch.cat((gf, self._anchor_rows.expand(B, 4, T)), 1).view(B, 3, 2, T) * \
+            self._w_local[..., None]
+
+    def normal_equations(self, x: torch.Tensor):
+        """``(cost (B,), g (B, 2T), H (B, 2T, 2T), None)`` for the solver."""
+        B, T = self.B, self.T
+        r_local, r_lin, cache = self._forward(x)
+        cost = 0.5 * ((r_local * r_local).sum((1, 2)) + (r_lin * r_lin).sum((1, 2)))
+        M, gz = _gram(self._local_jacobian(cache), r_local)          # (B, 2, 2, T), (B, 2, T)
+        H = self._H_lin.clone()
+        # The (t, t) 2x2 blocks of H, as a (B, 2, 2, T) view.
+        H.view(B, T, 2, T, 2).diagonal(dim1=1, dim2=3).add_(M)
+        # Smoothness gradient: J_s^T r_s = w_smooth * D2^T r_s (D2^T: forward differences).
+        g_lin = self._w_smooth * torch.diff(r_lin, n=2, dim=1, append=r_lin.new_zeros(B, 2, 2))
+        g = (gz.transpose(1, 2) + g_lin).reshape(B, -1)
+        return cost, g, H, None
 
     def residuals_and_jacobian(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         with torch.no_grad():
             B, T = self.B, self.T
-            xy = x.reshape(B, T, 2)
-            field, grad = field_value_and_grad(xy, self.sources)
-            w = self.w
-            ws, wa, wm = w["safety"][:, None], w["anchor"][:, None], w["smooth"][:, None, None]
-            local = torch.stack((ws * field, wa * (xy[..., 0] - self.anchor[..., 0]),
-                                 wa * (xy[..., 1] - self.anchor[..., 1])), 1)
-            lin = self._linear(xy).permute(0, 2, 1)
-            r = torch.cat((local, lin), 1).reshape(B, -1)
-            Jl = torch.zeros(B, 3, T, 2, dtype=x.dtype, device=x.device)
-            Jl[:, 0] = ws[..., None] * grad
-            Jl[:, 1, :, 0] = wa
-            Jl[:, 2, :, 1] = wa
+            r_local, r_lin, cache = self._forward(x)
+            r = torch.cat((r_local, r_lin.permute(0, 2, 1)), 1).reshape(B, -1)
+            Jl = self._local_jacobian(cache)                                      # (B,3,2,T)
             eye = torch.eye(T, dtype=x.dtype, device=x.device)
-            J_local = Jl[:, :, :, None, :] * eye[None, None, :, :, None]       # (B, 3, T, T, 2)
-            J_lin = torch.zeros(B, 2, T, T, 2, dtype=x.dtype, device=x.device)
-            J_lin[:, 0, :, :, 0] = wm[:, :, :] * self.D2
-            J_lin[:, 1, :, :, 1] = wm[:, :, :] * self.D2
-            J = torch.cat((J_local, J_lin), 1).reshape(B, 5 * T, 2 * T)
-        return r, J
+            J_local = Jl.permute(0, 1, 3, 2)[:, :, :, None, :] * eye[:, :, None]  # (B,3,T,T,2)
+            J = torch.cat((J_local.reshape(B, 3, T, 2 * T), self._J_lin), 1)
+        return r, J.reshape(B, 5 * T, 2 * T)
 
 
 @dataclass
@@ -123,6 +257,8 @@ class MotionContext:
         plan_speed: ``(B, T)`` network plan speed (progress target where no limit is known).
         frenet: the route's frame or ``None``.
         stop_s: ``(B,)`` red-light stop line arc length; stop_valid ``(B,)`` bool.
+        plan_states: optional ``(B, T, 4)`` :func:`hpp.refine.bicycle.states_from_positions` of
+            the anchor (reused for the warm start when given).
     """
     initial_state: torch.Tensor
     initial_accel: torch.Tensor
@@ -132,6 +268,25 @@ class MotionContext:
     frenet: FrenetFrame | None
     stop_s: torch.Tensor
     stop_valid: torch.Tensor
+    plan_states: torch.Tensor | None = None
+
+
+@dataclass
+class _MotionForward:
+    """Intermediate values of one evaluation of :class:`MotionProblem` kept for the
+    derivatives (``(B, T)`` unless noted)."""
+    v: torch.Tensor
+    tan: torch.Tensor
+    vt: torch.Tensor             # v tan(delta)
+    heading: torch.Tensor        # (B, 2, T) [cos psi, sin psi]
+    run_min: torch.Tensor
+    run_arg: torch.Tensor
+    field_cache: tuple
+    loc: object                  # FrenetLocation or None
+    over: torch.Tensor
+    past: torch.Tensor
+    r_local: torch.Tensor        # (B, 11, T)
+    r_lin: torch.Tensor          # (B, T, 2)
 
 
 class MotionProblem:
@@ -142,8 +297,13 @@ class MotionProblem:
     lateral accel, lane centre (d), heading error, speed above limit, stop line; linear
     groups: jerk, steering rate. Rule costs are evaluated on the Frenet projection of the
     rolled-out positions; samples without a route get zero rule residuals.
+
+    Scalar constants of the per-iteration code are 0-dim tensors made once here: a Python
+    number as an operand costs a tensor construction per op, about as much as the op.
     """
     num_local = 11
+    #: Local state/control vector z_t = [x, y, psi, v, a, delta] per step.
+    _Z = 6
 
     def __init__(self, ctx: MotionContext, sources: FieldSources,
                  weights: dict[str, torch.Tensor], cfg: RefineConfig):
@@ -152,17 +312,59 @@ class MotionProblem:
         self.w = weights
         self.cfg = cfg
         self.B, self.T = ctx.anchor.shape[:2]
+        B, T, n = self.B, self.T, 2 * self.T
         dtype, device = ctx.anchor.dtype, ctx.anchor.device
-        self.D1 = _difference_matrix(self.T, 1, dtype, device)
-        lo = torch.tensor([cfg.min_accel, -cfg.max_steer], dtype=dtype, device=device)
-        hi = torch.tensor([cfg.max_accel, cfg.max_steer], dtype=dtype, device=device)
-        self.lower = lo.repeat(self.T)[None].expand(self.B, -1)
-        self.upper = hi.repeat(self.T)[None].expand(self.B, -1)
+        c = _motion_constants(T, float(cfg.dt), float(cfg.wheelbase),
+                              (float(cfg.min_accel), float(cfg.max_accel), float(cfg.max_steer)),
+                              dtype, device)
+        self.lower = c.lower[None].expand(B, -1)
+        self.upper = c.upper[None].expand(B, -1)
         if ctx.frenet is not None:
             self.has_route = ctx.frenet.has_route.to(dtype)
         else:
             self.has_route = torch.zeros(self.B, dtype=dtype, device=device)
         self.stop_on = (ctx.stop_valid.bool() & (self.has_route > 0)).to(dtype)
+        w = weights
+        # Everything below is constant during the solve. Scalar constants of the per-iteration
+        # code are 0-dim tensors: a Python number operand costs a tensor construction per op.
+        self._src = _Sources(sources)
+        self._dt, self._k, self._two, self._zero = c.dt, c.k, c.two, c.zero
+        self._tri, self._dt_tri, self._cols, self._rot_dt = c.tri, c.dt_tri, c.cols, c.rot_dt
+        x0, y0, psi0, v0 = ctx.initial_state.unbind(-1)
+        self._v0 = v0.clamp_min(0.0)[:, None]
+        self._psi0 = psi0[:, None]
+        self._xy0 = torch.stack((x0, y0), 1)[..., None]                     # (B, 2, 1)
+        # Residual r = W * (value - offset) per local group, masks folded into W.
+        self._W = torch.stack((w["safety"], w["anchor"], w["anchor"], w["progress"], w["accel"],
+                               w["steer"], w["lat_accel"] / cfg.wheelbase,
+                               w["lane"] * self.has_route, w["heading"] * self.has_route,
+                               w["speed_limit"], w["stop"] * self.stop_on), 1)[..., None]
+        self._offset = torch.cat((torch.zeros_like(ctx.anchor[:, None, :, 0]),
+                                  ctx.anchor.permute(0, 2, 1),
+                                  ctx.anchor.new_zeros(B, self.num_local - 3, T)), 1)
+        self._stop_line = (ctx.stop_s - cfg.stop_margin_m)[:, None]
+        self._u_prev = torch.stack((ctx.initial_accel, ctx.initial_steer), -1)[:, None]  # (B,1,2)
+        self._lin_scale = torch.stack((w["jerk"], w["steer_rate"]), -1)[:, None] / cfg.dt
+        scale = self._lin_scale[:, 0]                                                  # (B, 2)
+        self._J_lin = scale[:, :, None, None] * c.J_lin_unit                     # (B, 2, T, n)
+        self._H_lin = (scale.square()[:, :, None, None] * c.H_lin_unit).sum(1)   # (B, n, n)
+        # Data-dependent simplifications decided once (one host sync at setup).
+        self._has_stop = bool(self.stop_on.any())
+        self._has_sources = sources.num_sources > 0
+        # Scratch buffers of the derivatives (normal_equations runs without autograd): the
+        # constant entries are written here once, the others are overwritten in place by each
+        # evaluation, which saves the copies of assembling them with cat/stack.
+        Wd = self._W[..., 0].detach()                                          # (B, 11)
+        self._jw = {k: Wd[:, k, None, None] for k in (0, 7, 10)}               # 2-vector rows
+        self._jw.update({k: Wd[:, k, None] for k in (6, 9)})
+        self._jw[8] = -Wd[:, 8, None, None]
+        self._jw_lat2 = 2.0 * Wd[:, 6, None]
+        self._Jl = (Wd[:, :, None, None] * c.jac_mask).expand(B, -1, -1, T).contiguous()
+        # G (B, 6, T, T, 2) = d z_t / d u_{j, c}: the control rows are a constant selection,
+        # d v / d delta = 0; the rest is rewritten per evaluation (see _rollout_jacobian).
+        self._G = c.G.expand(B, -1, -1, -1, -1).contiguous()
+        # [M_t G_t | J_local^T r] stacked over (z, t): the right factor of one matmul for H, g.
+        self._MG = torch.empty(B, self._Z * T, n + 1, dtype=dtype, device=device)
 
     @property
     def num_variables(self) -> int:
@@ -171,8 +373,10 @@ class MotionProblem:
     def initial_variables(self) -> torch.Tensor:
         """Controls from inverse dynamics of the network plan, projected onto the limits."""
         with torch.no_grad():
-            states = bicycle.states_from_positions(self.ctx.anchor, self.ctx.initial_state,
-                                                   self.cfg.dt)
+            states = self.ctx.plan_states
+            if states is None:
+                states = bicycle.states_from_positions(self.ctx.anchor, self.ctx.initial_state,
+                                                       self.cfg.dt)
             u = bicycle.inverse_dynamics(states, self.ctx.initial_state, self.cfg.dt,
                                          self.cfg.wheelbase)
             u = torch.nan_to_num(u, nan=0.0, posinf=0.0, neginf=0.0)
@@ -190,92 +394,124 @@ class MotionProblem:
         return self.states(x)[..., :3]
 
     # -- residuals ------------------------------------------------------------------------
-    def _terms(self, u: torch.Tensor, S: torch.Tensor, with_jacobian: bool):
-        """Local residuals ``(B, 11, T)`` and, optionally, their Jacobian ``(B, 11, T, 6)``
-        w.r.t. z_t = [x, y, psi, v, a, delta]."""
-        cfg, ctx, w = self.cfg, self.ctx, self.w
+    def _forward(self, x: torch.Tensor) -> _MotionForward:
+        """Rollout (as :func:`hpp.refine.bicycle.rollout`) and all residuals."""
+        ctx = self.ctx
         B, T = self.B, self.T
-        xy, psi, v = S[..., :2], S[..., 2], S[..., 3]
-        a, delta = u[..., 0], u[..., 1]
-        field, field_grad = field_value_and_grad(xy, self.sources)
-        if ctx.frenet is not None:
-            proj = ctx.frenet.project(xy)
-            d, s, ref_heading, limit = proj.d, proj.s, proj.heading, proj.speed_limit
+        u = x.reshape(B, T, 2)
+        a, delta = u.unbind(-1)
+        # v_t = max(0, v_{t-1} + a_t dt) in closed form (see bicycle._reflected_speed).
+        free = torch.cumsum(a, 1).mul_(self._dt).add_(self._v0)
+        run_min, run_arg = torch.cummin(free, 1)
+        v = free - run_min.clamp_max(0.0)
+        tan = torch.tan(delta)
+        vt = v * tan
+        psi = torch.cumsum(vt, 1).mul_(self._k).add_(self._psi0)
+        heading = torch.stack((torch.cos(psi), torch.sin(psi)), 1)                  # (B, 2, T)
+        xy = torch.cumsum(heading * v[:, None], 2).mul_(self._dt).add_(self._xy0)  # (B, 2, T)
+        if self._has_sources:
+            field, field_cache = self._src.value(xy)
         else:
-            zero = torch.zeros_like(v)
-            d = s = ref_heading = limit = zero
-            proj = None
-        known = (limit > 0).to(v.dtype)
-        target = torch.where(limit > 0, limit, ctx.plan_speed)
-        tan_d = torch.tan(delta)
-        L = cfg.wheelbase
-        route = self.has_route[:, None]
-        heading_err = bicycle.wrap_angle(psi - ref_heading)
-        over = v - limit
-        past = s - (ctx.stop_s[:, None] - cfg.stop_margin_m)
-        W = {k: val[:, None] for k, val in w.items()}
-        r = torch.stack((
-            W["safety"] * field,
-            W["anchor"] * (xy[..., 0] - ctx.anchor[..., 0]),
-            W["anchor"] * (xy[..., 1] - ctx.anchor[..., 1]),
-            W["progress"] * (v - target),
-            W["accel"] * a,
-            W["steer"] * delta,
-            W["lat_accel"] * v * v * tan_d / L,
-            W["lane"] * route * d,
-            W["heading"] * route * heading_err,
-            W["speed_limit"] * known * torch.relu(over),
-            W["stop"] * self.stop_on[:, None] * torch.relu(past),
-        ), 1)
-        if not with_jacobian:
-            return r, None
-        Jl = torch.zeros(B, self.num_local, T, 6, dtype=u.dtype, device=u.device)
-        Jl[:, 0, :, 0:2] = W["safety"][..., None] * field_grad
-        Jl[:, 1, :, 0] = W["anchor"]
-        Jl[:, 2, :, 1] = W["anchor"]
-        Jl[:, 3, :, 3] = W["progress"]
-        Jl[:, 4, :, 4] = W["accel"]
-        Jl[:, 5, :, 5] = W["steer"]
-        Jl[:, 6, :, 3] = W["lat_accel"] * 2 * v * tan_d / L
-        Jl[:, 6, :, 5] = W["lat_accel"] * v * v * (1 + tan_d * tan_d) / L
-        if proj is not None:
-            Jl[:, 7, :, 0:2] = (W["lane"] * route)[..., None] * proj.dd_dxy
-            Jl[:, 8, :, 0:2] = -(W["heading"] * route)[..., None] * proj.dheading_dxy
-            Jl[:, 10, :, 0:2] = (W["stop"] * self.stop_on[:, None] * (past > 0))[..., None] \
-                * proj.ds_dxy
-        Jl[:, 8, :, 2] = W["heading"] * route
-        Jl[:, 9, :, 3] = W["speed_limit"] * known * (over > 0)
-        return r, Jl
-
-    def _linear(self, u: torch.Tensor) -> torch.Tensor:
-        """Jerk and steering-rate residuals ``(B, 2, T)``."""
-        ctx, dt = self.ctx, self.cfg.dt
-        du = torch.einsum("ts,bsc->bct", self.D1, u)
-        du[:, 0, 0] -= ctx.initial_accel
-        du[:, 1, 0] -= ctx.initial_steer
-        scale = torch.stack((self.w["jerk"], self.w["steer_rate"]), 1)[..., None] / dt
-        return scale * du
+            field, field_cache = torch.zeros_like(v), None
+        frenet = ctx.frenet
+        if frenet is not None:
+            loc = frenet.locate(xy)
+            lateral, limit = loc.d, frenet.speed_limit_at(loc)
+            T_ref = frenet.tangent_at(loc)
+            # wrap(psi - atan2(T)) = atan2(T x h, T . h) with h = (cos psi, sin psi).
+            T_rot = torch.stack((-T_ref[:, 1], T_ref[:, 0]), 1)
+            heading_err = torch.atan2((T_rot * heading).sum(1), (T_ref * heading).sum(1))
+        else:
+            loc = None
+            lateral = heading_err = limit = torch.zeros_like(v)
+        known = limit > self._zero
+        over = torch.where(known, (v - limit).relu(), self._zero)
+        if self._has_stop:
+            past = (frenet.arc_length(loc) - self._stop_line).relu()
+        else:
+            past = torch.zeros_like(v)
+        values = torch.cat((field[:, None], xy, (v - torch.where(known, limit, ctx.plan_speed))
+                            [:, None], u.transpose(1, 2), torch.stack(
+                                (vt * v, lateral, heading_err, over, past), 1)), 1)  # (B,11,T)
+        r_local = (values - self._offset) * self._W
+        r_lin = torch.diff(u, dim=1, prepend=self._u_prev) * self._lin_scale       # (B, T, 2)
+        return _MotionForward(v, tan, vt, heading, run_min, run_arg, field_cache, loc, over, past,
+                              r_local, r_lin)
 
     def residuals(self, x: torch.Tensor) -> torch.Tensor:
-        u = x.reshape(self.B, self.T, 2)
-        S = bicycle.rollout(self.ctx.initial_state, u, self.cfg.dt, self.cfg.wheelbase)
-        r, _ = self._terms(u, S, with_jacobian=False)
-        return torch.cat((r, self._linear(u)), 1).reshape(self.B, -1)
+        f = self._forward(x)
+        return torch.cat((f.r_local, f.r_lin.permute(0, 2, 1)), 1).reshape(self.B, -1)
+
+    def _local_jacobian(self, f: _MotionForward, v_sec2: torch.Tensor) -> torch.Tensor:
+        """``(B, 11, 6, T)`` Jacobian of the local residuals w.r.t. z_t = [x, y, psi, v, a,
+        delta] (weights included), written into the scratch buffer (constant entries were set
+        at construction). ``v_sec2 = v (1 + tan^2 delta)``."""
+        Jl, w = self._Jl, self._jw
+        if self._has_sources:
+            torch.mul(self._src.gradient(f.field_cache), w[0], out=Jl[:, 0, 0:2])   # safety
+        torch.mul(f.vt, self._jw_lat2, out=Jl[:, 6, 3])              # lateral accel: d/dv
+        torch.mul(v_sec2 * f.v, w[6], out=Jl[:, 6, 5])               #   d/ddelta
+        torch.mul(f.over > self._zero, w[9], out=Jl[:, 9, 3])        # speed limit: d/dv
+        if f.loc is not None:
+            ds, dd, dh = self.ctx.frenet.derivatives(f.loc)                          # (B,2,T)
+            torch.mul(dd, w[7], out=Jl[:, 7, 0:2])                                   # lane
+            torch.mul(dh, w[8], out=Jl[:, 8, 0:2])                    # heading (w[8] < 0)
+            if self._has_stop:
+                torch.mul(ds, w[10] * (f.past > self._zero)[:, None], out=Jl[:, 10, 0:2])
+        return Jl
+
+    def _rollout_jacobian(self, f: _MotionForward, v_sec2: torch.Tensor) -> torch.Tensor:
+        """``G (B, 6, T, n)``: d z_t / d u in component-major layout (the analytic rollout
+        Jacobian of :func:`hpp.refine.bicycle.rollout_jacobian` stacked over the control
+        selection), written into the scratch buffer."""
+        B, T = self.B, self.T
+        G = self._G                                                      # (B, 6, T, T, 2)
+        # dv_t/da_j = dt [j <= t], minus dt [j <= argmin_t] while the speed is reflected at 0.
+        below = (self._cols <= f.run_arg[..., None]) & (f.run_min < self._zero)[..., None]
+        dv_da = torch.where(below, self._zero, self._dt_tri, out=G[:, 3, :, :, 0])
+        # psi_t = psi_{t-1} + k v_t tan(delta_t).
+        torch.mul(dv_da, (self._k * f.tan)[..., None], out=G[:, 2, :, :, 0]).cumsum_(1)
+        torch.mul(self._tri, (self._k * v_sec2)[:, None, :], out=G[:, 2, :, :, 1])
+        # p_t = p_{t-1} + dt v_t [cos psi_t, sin psi_t]: increments of d p / d u, summed over t.
+        h = f.heading
+        normal = h.flip(1) * (self._rot_dt * f.v[:, None])              # dt v (-sin, cos)
+        torch.mul((self._dt * h)[..., None, None], G[:, 3:4], out=G[:, 0:2]).addcmul_(
+            normal[..., None, None], G[:, 2:3]).cumsum_(2)
+        return G.view(B, self._Z, T, 2 * T)
+
+    def normal_equations(self, x: torch.Tensor):
+        """``(cost (B,), g (B, 2T), H (B, 2T, 2T), None)`` for the solver (see module doc)."""
+        B, T, n, Z = self.B, self.T, 2 * self.T, self._Z
+        f = self._forward(x)
+        r, r_lin = f.r_local, f.r_lin
+        cost = 0.5 * ((r * r).sum((1, 2)) + (r_lin * r_lin).sum((1, 2)))
+        v_sec2 = f.v * torch.addcmul(torch.ones_like(f.tan), f.tan, f.tan)
+        M, gz = _gram(self._local_jacobian(f, v_sec2), r)             # (B, 6, 6, T), (B, 6, T)
+        G = self._rollout_jacobian(f, v_sec2)                          # (B, 6, T, n)
+        # M_t G_t. M_t is block diagonal ([x, y, psi] | [v, a, delta]: no residual couples the
+        # two), so each block row is three broadcast multiply-adds; a batched (T, 6, 6) matmul
+        # is an order of magnitude slower on CPU for such small matrices.
+        rhs = self._MG                                                 # (B, 6T, n + 1)
+        MG = rhs[..., :n].view(B, Z, T, n)
+        for rows in (slice(0, 3), slice(3, 6)):
+            c0 = rows.start
+            out = torch.mul(M[:, rows, c0, :, None], G[:, c0, None], out=MG[:, rows])
+            for c in (c0 + 1, c0 + 2):
+                out.addcmul_(M[:, rows, c, :, None], G[:, c, None])
+        rhs[..., n] = gz.view(B, Z * T)
+        Hg = G.view(B, Z * T, n).transpose(1, 2) @ rhs                 # (B, n, n + 1)
+        # Jerk / steering rate: J_lin^T r_lin = -scale * forward differences of r_lin.
+        g_lin = torch.diff(r_lin, dim=1, append=torch.zeros_like(r_lin[:, :1])) * \
+            (-self._lin_scale)
+        return cost, Hg[..., n] + g_lin.reshape(B, n), Hg[..., :n] + self._H_lin, None
 
     def residuals_and_jacobian(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         with torch.no_grad():
-            B, T, cfg = self.B, self.T, self.cfg
-            u = x.reshape(B, T, 2)
-            S = bicycle.rollout(self.ctx.initial_state, u, cfg.dt, cfg.wheelbase)
-            r_local, Jl = self._terms(u, S, with_jacobian=True)
-            r = torch.cat((r_local, self._linear(u)), 1).reshape(B, -1)
-            dS = bicycle.rollout_jacobian(self.ctx.initial_state, u, S, cfg.dt, cfg.wheelbase)
-            J_local = torch.einsum("bktc,btcjn->bktjn", Jl[..., :4], dS)
-            t_idx = torch.arange(T, device=x.device)
-            J_local[:, :, t_idx, t_idx, :] += Jl[..., 4:]
-            scale = torch.stack((self.w["jerk"], self.w["steer_rate"]), 1) / cfg.dt  # (B, 2)
-            J_lin = torch.zeros(B, 2, T, T, 2, dtype=x.dtype, device=x.device)
-            J_lin[:, 0, :, :, 0] = scale[:, 0, None, None] * self.D1
-            J_lin[:, 1, :, :, 1] = scale[:, 1, None, None] * self.D1
-            J = torch.cat((J_local, J_lin), 1).reshape(B, (self.num_local + 2) * T, 2 * T)
+            B, T, n = self.B, self.T, 2 * self.T
+            f = self._forward(x)
+            r = torch.cat((f.r_local, f.r_lin.permute(0, 2, 1)), 1).reshape(B, -1)
+            v_sec2 = f.v * torch.addcmul(torch.ones_like(f.tan), f.tan, f.tan)
+            J_local = torch.einsum("bkct,bctn->bktn", self._local_jacobian(f, v_sec2),
+                                   self._rollout_jacobian(f, v_sec2))
+            J = torch.cat((J_local, self._J_lin), 1).reshape(B, (self.num_local + 2) * T, n)
         return r, J

@@ -4,6 +4,10 @@ Pipeline: field sources from the hybrid predictions (:mod:`hpp.refine.fields`) -
 motion least-squares problem (:mod:`hpp.refine.problems`) -> batched Levenberg-Marquardt
 (:mod:`hpp.refine.solver`) -> never-worse check and fallback -> implicit gradient.
 
+Cost: when nothing requires grad the whole refinement runs under ``torch.inference_mode`` (the
+returned tensors are ordinary ones); the solver itself never builds the dense Jacobian, which is
+formed only for the implicit backward.
+
 Differentiability: the solver runs without autograd; when any input or weight requires grad,
 the solution is re-attached by one Newton step at the optimum, ``x_out = x* + (dx - dx.detach())``
 with ``dx = -H^-1 grad_x C(x*, theta)`` (H detached): its value is x* and its gradient is the
@@ -23,7 +27,7 @@ from hpp.refine.config import WEIGHT_NAMES, RefineConfig
 from hpp.refine.fields import build_field_sources
 from hpp.refine.frenet import FrenetFrame
 from hpp.refine.problems import MotionContext, MotionProblem, PathProblem
-from hpp.refine.solver import levenberg_marquardt
+from hpp.refine.solver import levenberg_marquardt_normal
 
 
 @dataclass(frozen=True)
@@ -89,15 +93,21 @@ class RefineResult:
 
 def _weights(cfg: RefineConfig, overrides: Mapping[str, torch.Tensor | float] | None, B: int,
              dtype: torch.dtype, device: torch.device) -> dict[str, torch.Tensor]:
-    out = {}
+    """``(B,)`` tensor per weight name: the configured values, replaced by ``overrides``."""
     overrides = dict(overrides or {})
     unknown = set(overrides) - set(WEIGHT_NAMES)
     if unknown:
         raise KeyError(f"unknown weights {sorted(unknown)}; choose from {WEIGHT_NAMES}")
-    for name in WEIGHT_NAMES:
-        value = overrides.get(name, cfg.weight(name))
-        w = torch.as_tensor(value, dtype=dtype, device=device)
-        out[name] = w.expand(B) if w.dim() == 0 else w.reshape(B)
+    # The plain numbers in one tensor (one op instead of one per weight).
+    numbers = [float(overrides.get(name, cfg.weight(name)))
+               if not isinstance(overrides.get(name), torch.Tensor) else 0.0
+               for name in WEIGHT_NAMES]
+    rows = torch.tensor(numbers, dtype=dtype, device=device)[:, None].expand(-1, B).unbind(0)
+    out = dict(zip(WEIGHT_NAMES, rows))
+    for name, value in overrides.items():
+        if isinstance(value, torch.Tensor):
+            w = value.to(dtype=dtype, device=device)
+            out[name] = w.expand(B) if w.dim() == 0 else w.reshape(B)
     return out
 
 
@@ -199,7 +209,7 @@ def build_problem(plan: torch.Tensor, predictions: torch.Tensor | None,
                                                                                       dtype=dtype))
         plan_states = bicycle.states_from_positions(plan_xy.detach(), initial_state, cfg.dt)
         ctx = MotionContext(initial_state, accel0, steer0, plan_xy, plan_states[..., 3], frenet,
-                            stop_s, stop_valid)
+                            stop_s, stop_valid, plan_states)
         problem = MotionProblem(ctx, sources, w, cfg)
     return problem, sources, w
 
@@ -248,25 +258,50 @@ def refine_plan(plan: torch.Tensor,
         raise ValueError("plan contains non-finite values; there is no plan to fall back to")
     if not plan.is_floating_point():
         plan = plan.float()
+    inputs = (plan, predictions, scores, occupancy, route, ego_status,
+              *((weights or {}).values()))
+    wants_grad = torch.is_grad_enabled() and any(
+        isinstance(t, torch.Tensor) and t.requires_grad for t in inputs)
+    if wants_grad:
+        result = _refine(plan, predictions, scores, agent_valid, occupancy, route, route_valid,
+                         route_speed_limit, route_stop_s, route_stop_valid, ego_status, cfg, grid,
+                         weights, needs_grad=cfg.implicit_grad != "none")
+    else:
+        # Nothing can carry a gradient: skip autograd bookkeeping altogether (cheaper per op),
+        # then hand back ordinary tensors (inference tensors reject later in-place updates).
+        with torch.inference_mode():
+            result = _refine(plan, predictions, scores, agent_valid, occupancy, route,
+                             route_valid, route_speed_limit, route_stop_s, route_stop_valid,
+                             ego_status, cfg, grid, weights, needs_grad=False)
+        result = RefineResult(**{k: None if v is None else v.clone()
+                                 for k, v in vars(result).items()})
+    if counter is not None:
+        counter.calls += 1
+        counter.samples += plan.shape[0]
+        counter.fallbacks += int(result.fallback.sum().item())
+    return result
+
+
+def _refine(plan, predictions, scores, agent_valid, occupancy, route, route_valid,
+            route_speed_limit, route_stop_s, route_stop_valid, ego_status, cfg, grid, weights,
+            needs_grad: bool) -> RefineResult:
+    """Body of :func:`refine_plan` (arguments as there; ``plan`` already validated)."""
     B, T, C = plan.shape
-    dtype, device = plan.dtype, plan.device
     problem, sources, w = build_problem(plan, predictions, scores, agent_valid, occupancy, route,
                                         route_valid, route_speed_limit, route_stop_s,
                                         route_stop_valid, ego_status, cfg, grid, weights)
     x0 = problem.initial_variables()
-    sol = levenberg_marquardt(problem.residuals_and_jacobian, x0, lower=problem.lower,
-                              upper=problem.upper, max_iterations=cfg.max_iterations,
-                              tolerance=cfg.tolerance, damping_init=cfg.damping_init,
-                              damping_min=cfg.damping_min, damping_max=cfg.damping_max,
-                              damping_up=cfg.damping_up, damping_down=cfg.damping_down)
+    sol = levenberg_marquardt_normal(problem.normal_equations, x0, lower=problem.lower,
+                                     upper=problem.upper, max_iterations=cfg.max_iterations,
+                                     tolerance=cfg.tolerance, damping_init=cfg.damping_init,
+                                     damping_min=cfg.damping_min, damping_max=cfg.damping_max,
+                                     damping_up=cfg.damping_up, damping_down=cfg.damping_down)
     x_star = sol.x
-    needs_grad = torch.is_grad_enabled() and cfg.implicit_grad != "none" and (
-        plan.requires_grad or any(t.requires_grad for t in w.values())
-        or any(t is not None and t.requires_grad for t in
-               (predictions, scores, occupancy, route, ego_status)))
     x_out = x_star
     if needs_grad:
-        x_out = x_star + _implicit_step(problem, x_star, sol.jacobian, cfg.implicit_grad)
+        # The dense Jacobian is only needed here (training), never inside the solver.
+        _, jacobian = problem.residuals_and_jacobian(x_star)
+        x_out = x_star + _implicit_step(problem, x_star, jacobian, cfg.implicit_grad)
     refined = problem.plan(x_out)                                           # (B, T, 3)
     out_ok = torch.isfinite(refined.detach()).flatten(1).all(-1)
     # Never worse, never NaN: keep the network plan unless the solve is finite and no worse.
@@ -282,10 +317,6 @@ def refine_plan(plan: torch.Tensor,
                                torch.nan_to_num(u))
     initial_cost = torch.nan_to_num(sol.initial_cost, nan=float("inf"))
     final_cost = torch.where(fallback, initial_cost, sol.cost)
-    if counter is not None:
-        counter.calls += 1
-        counter.samples += B
-        counter.fallbacks += int(fallback.sum().item())
     return RefineResult(plan=plan_out, controls=controls, initial_cost=initial_cost,
                         final_cost=final_cost, iterations=sol.iterations,
                         converged=sol.converged, fallback=fallback, sanitized=sources.sanitized)

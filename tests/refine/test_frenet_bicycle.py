@@ -131,3 +131,29 @@ def test_wrap_angle():
     w = bicycle.wrap_angle(a)
     assert (w <= math.pi).all() and (w > -math.pi).all()
     assert torch.allclose(torch.cos(w), torch.cos(a), atol=1e-6)
+
+
+def test_frenet_route_with_a_gap_and_invalid_tail():
+    """Invalid points inside the route (a gap) and after it: points near valid segments still
+    round-trip, and everything stays finite."""
+    route, valid = curved_route(B=2, R=90, radius=40.0)
+    valid[0, 45] = False              # a gap: segments 44 and 45 are invalid
+    valid[1, 70:] = False             # padding after the end
+    frame = FrenetFrame(route, valid)
+    assert not frame._gapless
+    g = torch.Generator().manual_seed(4)
+    s = torch.cat((torch.rand(2, 60, generator=g, dtype=torch.float64) * 35 + 2,
+                   torch.rand(2, 60, generator=g, dtype=torch.float64) * 20 + 44), 1)
+    sd = torch.stack((s, torch.rand(2, 120, generator=g, dtype=torch.float64) * 4 - 2), -1)
+    xy = frame.to_cartesian(sd)
+    back = frame.to_frenet(xy)
+    assert torch.isfinite(back).all()
+    near_gap = (sd[..., 0] > 36.0) & (sd[..., 0] < 43.0)        # around sample 0's gap
+    ok = torch.ones_like(near_gap)
+    ok[0] = ~near_gap[0]
+    ok[1] = sd[1, :, 0] < 60.0                                  # sample 1 ends at s = 64
+    assert torch.allclose(back[ok], sd[ok], atol=1e-9), (back[ok] - sd[ok]).abs().max()
+    proj = frame.project(xy)
+    assert frame.seg_valid.gather(1, proj.segment).all()        # never an invalid segment
+    for v in (proj.ds_dxy, proj.dd_dxy, proj.dheading_dxy):
+        assert torch.isfinite(v).all()

@@ -71,17 +71,25 @@ def test_most_likely_mode_vs_full_guidance():
     assert torch.allclose(likely.plan, scene["plan"], atol=1e-5)   # mode 0 is out of reach
 
 
-def test_batch_is_independent_and_never_worse():
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_batch_is_independent_and_never_worse(dtype):
     g = torch.Generator().manual_seed(0)
-    scenes = [straight_scene(lead_y=float(y), lead_x0=float(x)) for y, x in
+    scenes = [straight_scene(lead_y=float(y), lead_x0=float(x), dtype=dtype) for y, x in
               zip(torch.rand(6, generator=g) * 2 - 1, torch.rand(6, generator=g) * 10 + 5)]
     batched = {k: torch.cat([s[k] for s in scenes]) for k in scenes[0]}
+    # float64: the same answer. float32: rounding differs with the batch size (vectorised
+    # kernels treat a row differently depending on where it falls), and the stopping test
+    # "relative decrease <= 1e-6" sits at float32 resolution, so a sample may stop one
+    # iteration earlier or later; in these flat valleys that moves the plan by ~1e-3 m.
+    atol = 1e-6 if dtype == torch.float64 else 3e-3
     for problem in ("path", "motion"):
         cfg = RefineConfig(problem=problem)
         res = refine_plan(**batched, cfg=cfg)
         assert (res.final_cost <= res.initial_cost + 1e-6).all()
-        single = refine_plan(**scenes[3], cfg=cfg)
-        assert torch.allclose(res.plan[3], single.plan[0], atol=1e-4)
+        for i in (0, 3, 5):
+            single = refine_plan(**scenes[i], cfg=cfg)
+            assert torch.allclose(res.plan[i], single.plan[0], atol=atol), i
+            assert torch.allclose(res.final_cost[i], single.final_cost[0], rtol=1e-5)
 
 
 def test_logit_scores_are_softmaxed():
@@ -150,3 +158,41 @@ def test_red_light_stop_line_is_respected():
                       route_stop_valid=torch.tensor([True]), cfg=RefineConfig())
     # Without the stop line the plan reaches x = 30 m; with it the ego stays near the line.
     assert float(res.plan[0, :, 0].max()) < 15.0
+
+
+def test_occupied_cells_are_the_top_k_above_threshold_and_garbage_is_ignored():
+    from hpp.refine.fields import occupied_cells
+
+    g = torch.Generator().manual_seed(3)
+    occ = torch.rand(2, 3, 16, 16, generator=g) ** 4                     # mostly small values
+    occ[1, 2, 0, :5] = torch.tensor([float("nan"), float("inf"), -float("inf"), 2.0, -1.0])
+    index, prob, sanitized = occupied_cells(occ, top_k=20, threshold=0.3)
+    assert sanitized.tolist() == [False, True]
+    clean = torch.where(torch.isfinite(occ), occ, torch.zeros_like(occ)).clamp(0, 1).flatten(2)
+    for b in range(2):
+        for f in range(3):
+            expected = clean[b, f][clean[b, f] > 0.3].sort(descending=True).values[:20]
+            got = prob[b, f][prob[b, f] > 0]
+            assert torch.allclose(got.sort(descending=True).values, expected)
+            assert torch.equal(clean[b, f][index[b, f][prob[b, f] > 0]], got)
+    # End to end: non-finite occupancy is flagged and never reaches the plan.
+    scene = straight_scene(B=2)
+    grid = GridGeometry(occupancy_frames=(10, 20, 30), pixels_per_meter=2.0, ego_row=8,
+                        ego_col=8)
+    res = refine_plan(**scene, occupancy=occ, grid=grid, cfg=RefineConfig())
+    assert res.sanitized.tolist() == [False, True]
+    assert torch.isfinite(res.plan).all() and not res.fallback.any()
+
+
+@pytest.mark.parametrize("T", [1, 2])
+@pytest.mark.parametrize("problem", ["path", "motion"])
+def test_tiny_horizons_without_route_or_sources(T, problem):
+    scene = straight_scene(B=2, T=T)
+    no_route = {k: v for k, v in scene.items()
+                if k not in ("route", "route_valid", "route_speed_limit")}
+    no_sources = dict(scene, predictions=scene["predictions"][:, :1],
+                      scores=scene["scores"][:, :1], agent_valid=scene["agent_valid"][:, :1])
+    for kw in (scene, no_route, no_sources):
+        res = refine_plan(**kw, cfg=RefineConfig(problem=problem))
+        assert res.plan.shape == (2, T, 2) and torch.isfinite(res.plan).all()
+        assert (res.final_cost <= res.initial_cost + 1e-6).all() and not res.fallback.any()

@@ -147,3 +147,65 @@ def test_gauss_newton_gradient_is_close_and_weights_learnable():
     # Pushing harder on safety moves the path further from the lead vehicle (y < 0 side).
     (g,) = torch.autograd.grad(res.plan[0, :, 1].sum(), w)
     assert float(g) < 0
+
+
+@pytest.mark.parametrize("kind", ["path", "motion"])
+def test_structured_derivatives_match_autograd(kind):
+    """The dense Jacobian (built from the structured pieces) equals autograd's, and the normal
+    equations the solver uses equal (1/2 |r|^2, J^T r, J^T J)."""
+    from hpp.refine.solver import levenberg_marquardt_normal
+
+    g = torch.Generator().manual_seed(11)
+    for seed in range(3):
+        scene = random_scene(seed, T=20)
+        problem = build_problem(kind, scene, RefineConfig(problem=kind))
+        x = problem.initial_variables() + 0.05 * torch.randn(1, 40, generator=g,
+                                                               dtype=torch.float64)
+        r, J = problem.residuals_and_jacobian(x)
+        J_auto = torch.autograd.functional.jacobian(problem.residuals, x)[0, :, 0]
+        assert torch.allclose(J[0], J_auto, atol=1e-10), (J[0] - J_auto).abs().max()
+        cost, grad, H, _ = problem.normal_equations(x)
+        assert torch.allclose(cost, 0.5 * (r * r).sum(-1), rtol=1e-12)
+        assert torch.allclose(grad[0], J[0].T @ r[0], atol=1e-9)
+        assert torch.allclose(H[0], J[0].T @ J[0], atol=1e-9)
+    # The normal-equation solver and the dense one take the same steps.
+    x0 = problem.initial_variables()
+    a = levenberg_marquardt(problem.residuals_and_jacobian, x0, lower=problem.lower,
+                            upper=problem.upper, max_iterations=15)
+    b = levenberg_marquardt_normal(problem.normal_equations, x0, lower=problem.lower,
+                                   upper=problem.upper, max_iterations=15)
+    assert torch.equal(a.iterations, b.iterations)
+    assert torch.allclose(a.x, b.x, atol=1e-9) and torch.allclose(a.cost, b.cost, rtol=1e-12)
+
+
+def test_solver_batch_mixes_finished_failed_and_held_samples():
+    """Per-sample control: a non-finite sample never moves, a free one converges, ones whose
+    optimum lies beyond a box limit stay on it (holding that variable, until the damping
+    stalls), all in one batch and each exactly as when solved alone."""
+    def fn(x):   # r = [x0 - c, 10 (x1 - x0^2)], c per sample
+        c = torch.tensor([2.0, 0.5, float("nan"), -3.0], dtype=x.dtype)
+        r = torch.stack((x[:, 0] - c, 10 * (x[:, 1] - x[:, 0] ** 2)), -1)
+        J = torch.zeros(x.shape[0], 2, 2, dtype=x.dtype)
+        J[:, 0, 0] = 1
+        J[:, 1, 0] = -20 * x[:, 0]
+        J[:, 1, 1] = 10
+        return r, J
+
+    lower = torch.tensor([-1.0, -10.0], dtype=torch.float64)
+    upper = torch.tensor([1.0, 10.0], dtype=torch.float64)
+    x0 = torch.zeros(4, 2, dtype=torch.float64)
+    res = levenberg_marquardt(fn, x0, lower=lower, upper=upper, max_iterations=100,
+                              tolerance=1e-12)
+    assert res.converged.tolist() == [False, True, False, False]
+    assert res.finite.tolist() == [True, True, False, True]
+    assert torch.equal(res.x[2], x0[2]) and int(res.iterations[2]) == 0   # never moved
+    assert torch.allclose(res.x[1], torch.tensor([0.5, 0.25], dtype=torch.float64))
+    for i, bound in ((0, 1.0), (3, -1.0)):                                # on the limit
+        assert float(res.x[i, 0]) == bound
+        assert torch.allclose(res.x[i, 1], torch.tensor(1.0, dtype=torch.float64), atol=1e-8)
+    for i in (0, 1, 3):
+        alone = levenberg_marquardt(lambda x, i=i: tuple(t[i:i + 1] for t in fn(
+            x.expand(4, 2))), x0[i:i + 1], lower=lower, upper=upper, max_iterations=100,
+            tolerance=1e-12)
+        assert torch.allclose(alone.x[0], res.x[i], atol=1e-12)
+        assert int(alone.iterations[0]) == int(res.iterations[i])
