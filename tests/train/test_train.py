@@ -39,7 +39,8 @@ def _env() -> dict[str, str]:
 
 @pytest.mark.xfail(strict=True, reason="target not reached: since the decoders start at the constant-velocity "
                    "forecast the initial loss is already low, and 10 AdamW steps cut it by ~35 % (28.0 -> 18.1), "
-                   "not the 50 % issue 4 asks for")
+                   "not the 50 % issue 4 asks for; ~68 % of the initial loss is the 5 x Dice terms of O^A and "
+                   "the attention masks, which fall only once the masks localise")
 def test_ten_steps_overfit_one_real_batch(shared_data):
     torch.manual_seed(0)
     preset = get_preset("tiny", dropout=0.0)
@@ -66,7 +67,7 @@ def _logged_losses(run_dir: Path) -> list[float]:
 
 
 # Marked flaky in the first session together with the kill/resume test, whose intermittent
-# failure was found and fixed (see below); this one has not failed in 13 runs since. The reruns
+# failure was found and fixed (see below); this one has not failed in 21 runs since. The reruns
 # stay as insurance until it has a clean record in CI too; a rerun is reported, never hidden.
 @pytest.mark.flaky(reruns=2)
 def test_same_seed_gives_bit_identical_steps(shared_data, tmp_path):
