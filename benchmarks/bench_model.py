@@ -42,8 +42,8 @@ from hpp.model import HPP, MODEL_INPUTS, get_model_config  # noqa: E402
 PRESETS = ("womd_planning", "carla", "nuscenes", "womd_occflow", "tiny")
 
 
-def matmul_ceiling(device: str = "cpu", reps: int = 10, dtype=torch.float32, best: bool = False) -> float:
-    """GFLOP/s of a 2048^2 matmul (median of ``reps``; the best rep with ``best``)."""
+def matmul_ceiling(device: str = "cpu", reps: int = 10, dtype=torch.float32) -> tuple[float, float]:
+    """GFLOP/s of a 2048^2 matmul: ``(median, best)`` over ``reps`` timed runs."""
     n = 2048
     a = torch.randn(n, n, device=device, dtype=dtype)
     b = torch.randn(n, n, device=device, dtype=dtype)
@@ -56,7 +56,8 @@ def matmul_ceiling(device: str = "cpu", reps: int = 10, dtype=torch.float32, bes
         a @ b
         _sync(device)
         times.append(time.perf_counter() - t)
-    return 2 * n ** 3 / (min(times) if best else statistics.median(times)) / 1e9
+    flop = 2 * n ** 3 / 1e9
+    return flop / statistics.median(times), flop / min(times)
 
 
 def _sync(device: str) -> None:
@@ -217,8 +218,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-cuda", action="store_true")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    ceiling = matmul_ceiling()
-    ceiling_best = matmul_ceiling(best=True)
+    ceiling, ceiling_best = matmul_ceiling()
     result: dict = {"ceiling_gflops": ceiling, "ceiling_gflops_best": ceiling_best, "threads": args.threads,
                     "load_average_at_start": os.getloadavg()}
     print(f"CPU ({args.threads} threads) 2048^2 fp32 matmul ceiling: {ceiling:.1f} GFLOP/s (best rep "
@@ -229,8 +229,7 @@ def main(argv=None) -> int:
     for preset in args.presets:
         result[preset] = {}
         for bs in args.batch_sizes:
-            row_ceiling = matmul_ceiling()
-            row_ceiling_best = max(matmul_ceiling(best=True), row_ceiling)
+            row_ceiling, row_ceiling_best = matmul_ceiling()
             r = bench_one(preset, bs, args.reps)
             r["ceiling_gflops"] = row_ceiling
             r["fraction_of_ceiling"] = r["gflops"] / row_ceiling
@@ -243,8 +242,8 @@ def main(argv=None) -> int:
             sys.stdout.flush()
     if torch.cuda.is_available() and not args.no_cuda:
         cuda: dict = {"device": torch.cuda.get_device_name(0),
-                      "ceiling_gflops_fp32": matmul_ceiling("cuda", 50),
-                      "ceiling_gflops_bf16": matmul_ceiling("cuda", 50, torch.bfloat16)}
+                      "ceiling_gflops_fp32": matmul_ceiling("cuda", 50)[0],
+                      "ceiling_gflops_bf16": matmul_ceiling("cuda", 50, torch.bfloat16)[0]}
         print(f"CUDA {cuda['device']}: ceiling fp32 {cuda['ceiling_gflops_fp32']:.0f}, "
               f"bf16 {cuda['ceiling_gflops_bf16']:.0f} GFLOP/s")
         for preset in args.presets:
