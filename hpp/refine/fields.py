@@ -225,15 +225,9 @@ def build_field_sources(plan_xy: torch.Tensor, cfg: RefineConfig,
     if cfg.use_occupancy and occupancy is not None and occupancy.numel() > 0:
         if occupancy_frames is None:
             raise ValueError("occupancy needs occupancy_frames")
-        if len(occupancy_frames) != occupancy.shape[1]:
-            raise ValueError(f"occupancy has {occupancy.shape[1]} frames but occupancy_frames "
-                             f"lists {len(occupancy_frames)}")
-        index, prob, bad = occupied_cells(occupancy.to(dtype), cfg.occupancy_top_k,
-                                          cfg.occupancy_threshold)
-        x, y = _cell_xy(index, occupancy.shape[-1], pixels_per_meter, ego_row, ego_col, dtype)
-        frame = _frame_index(tuple(occupancy_frames), T, device)
-        add(x[:, frame], y[:, frame], cfg.alpha_occupancy * prob[:, frame], cfg.d1_occupancy,
-            cfg.sigma_occupancy)
+        pos, prob, bad = occupancy_sources(occupancy.to(dtype), occupancy_frames, T, pixels_per_meter,
+                                           ego_row, ego_col, cfg.occupancy_top_k, cfg.occupancy_threshold)
+        add(pos[..., 0], pos[..., 1], cfg.alpha_occupancy * prob, cfg.d1_occupancy, cfg.sigma_occupancy)
         sanitized |= bad
     if cfg.motion_guidance != "none" and predictions is not None and predictions.shape[1] > 1 \
             and predictions.shape[2] > 0:
@@ -256,11 +250,27 @@ def build_field_sources(plan_xy: torch.Tensor, cfg: RefineConfig,
     return FieldSources(out[..., :2], out[..., 2], out[..., 3], sanitized)
 
 
-def field_value_and_grad(xy: torch.Tensor, sources: FieldSources
-                         ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Field ``c (B, T)`` at ``xy (B, T, 2)`` and its gradient ``(B, T, 2)``."""
-    diff = xy[:, :, None] - sources.positions                                # (B, T, K, 2)
-    e = sources.weights * torch.exp(-sources.gamma * (diff * diff).sum(-1))  # (B, T, K)
-    value = e.sum(-1)
-    grad = (-2.0 * (sources.gamma * e)[..., None] * diff).sum(2)
-    return value, grad
+class SourceField:
+    """The safety field of :class:`FieldSources`, laid out for evaluation: ``sxy (B, 2, T, K)``
+    (x row, y row), ``w`` and ``neg_gamma`` (``-1 / (2 sigma^2)``) each ``(B, T, K)``."""
+
+    def __init__(self, sources: FieldSources):
+        self.sxy = sources.positions.permute(0, 3, 1, 2).contiguous()
+        self.w = sources.weights
+        self.neg_gamma = -sources.gamma
+        self.neg_2gamma = 2.0 * self.neg_gamma
+
+    def value(self, xy: torch.Tensor):
+        """Field ``c (B, T)`` at the points ``xy (B, 2, T)``, plus what :meth:`gradient`
+        needs."""
+        diff = xy[..., None] - self.sxy                                            # (B,2,T,K)
+        # The exponent is floored at -80 (exp(-80) ~ 2e-35, already a zero contribution):
+        # far and padded sources would otherwise underflow, and exp's underflow path is
+        # several times slower than the whole rest of the field.
+        e = torch.exp(((diff * diff).sum(1) * self.neg_gamma).clamp_min(-80.0)) * self.w
+        return e.sum(-1), (diff, e)
+
+    def gradient(self, cache) -> torch.Tensor:
+        """``dc/dxy (B, 2, T)``: ``-2 gamma e (p - o)`` summed over the sources."""
+        diff, e = cache
+        return (diff * (self.neg_2gamma * e)[:, None]).sum(-1)

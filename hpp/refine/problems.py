@@ -40,7 +40,7 @@ import torch
 
 from hpp.refine import bicycle
 from hpp.refine.config import RefineConfig
-from hpp.refine.fields import FieldSources
+from hpp.refine.fields import FieldSources, SourceField
 from hpp.refine.frenet import FrenetFrame
 
 
@@ -104,32 +104,6 @@ def _motion_constants(T: int, dt: float, wheelbase: float, box: tuple[float, flo
     return c
 
 
-class _Sources:
-    """Field sources as ``sxy (B, 2, T, K)`` (x row, y row), ``w`` and ``neg_gamma``
-    (``-1 / (2 sigma^2)``) each ``(B, T, K)``."""
-
-    def __init__(self, sources: FieldSources):
-        self.sxy = sources.positions.permute(0, 3, 1, 2).contiguous()
-        self.w = sources.weights
-        self.neg_gamma = -sources.gamma
-        self.neg_2gamma = 2.0 * self.neg_gamma
-
-    def value(self, xy: torch.Tensor):
-        """Field ``c (B, T)`` at the points ``xy (B, 2, T)``, plus what :meth:`gradient`
-        needs."""
-        diff = xy[..., None] - self.sxy                                            # (B,2,T,K)
-        # The exponent is floored at -80 (exp(-80) ~ 2e-35, already a zero contribution):
-        # far and padded sources would otherwise underflow, and exp's underflow path is
-        # several times slower than the whole rest of the field.
-        e = torch.exp(((diff * diff).sum(1) * self.neg_gamma).clamp_min(-80.0)) * self.w
-        return e.sum(-1), (diff, e)
-
-    def gradient(self, cache) -> torch.Tensor:
-        """``dc/dxy (B, 2, T)``: ``-2 gamma e (p - o)`` summed over the sources."""
-        diff, e = cache
-        return (diff * (self.neg_2gamma * e)[:, None]).sum(-1)
-
-
 def _gram(Jl: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-step Gram matrices and gradients of the local residuals.
 
@@ -166,7 +140,7 @@ class PathProblem:
         self.cfg = cfg
         B, T = self.B, self.T
         dtype, device = anchor.dtype, anchor.device
-        self._src = _Sources(sources)
+        self._src = SourceField(sources)
         # Points before step 1: p_0 = origin, p_-1 = one step back at the current speed, so
         # step 1's second difference is p_1 - 2 p_0 + p_-1 = p_1 + (-v0 dt, 0).
         prev = torch.zeros(B, 2, 2, dtype=dtype, device=device)     # (B, [p_-1, p_0], xy)
@@ -327,7 +301,7 @@ class MotionProblem:
         w = weights
         # Everything below is constant during the solve. Scalar constants of the per-iteration
         # code are 0-dim tensors: a Python number operand costs a tensor construction per op.
-        self._src = _Sources(sources)
+        self._src = SourceField(sources)
         self._dt, self._k, self._two, self._zero = c.dt, c.k, c.two, c.zero
         self._tri, self._dt_tri, self._cols, self._rot_dt = c.tri, c.dt_tri, c.cols, c.rot_dt
         x0, y0, psi0, v0 = ctx.initial_state.unbind(-1)
