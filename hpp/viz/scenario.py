@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from hpp.config import DataConfig
+from hpp.data.features import select_agents
 from hpp.data.raster import BEV_CHANNEL_NAMES, rasterize_sample, world_to_ego
 from hpp.data.scenario import HEADING, LENGTH, WIDTH, X, Y, MapKind, ObjectType, Scenario
 from hpp.sim.collision import box_corners
@@ -28,21 +29,6 @@ _MAP_STYLE = {MapKind.LANE: dict(color="#9fb4c7", lw=0.6, ls="--"),
 _LAYER_RGB = {"lane_centers": (0.80, 0.85, 0.90), "road_lines": (0.65, 0.65, 0.65),
               "road_edges": (0.25, 0.25, 0.25), "crosswalks": (0.98, 0.93, 0.70),
               "occluded": (0.95, 0.45, 0.10), "now": (0.20, 0.65, 0.25), "ego": (0.84, 0.15, 0.16)}
-
-
-def nearest_agent_rows(scenario: Scenario, current_index: int, ego_row: int, num_agents: int) -> np.ndarray:
-    """``(num_agents,)`` track rows: the ego, then the nearest tracks valid at ``current_index``
-    (-1 padding). A simple stand-in for the features' agent selection, for pictures."""
-    valid = scenario.valid[:, current_index]
-    xy = scenario.states[:, current_index, :2]
-    dist = np.hypot(*(xy - xy[ego_row]).T)
-    dist[~valid] = np.inf
-    dist[ego_row] = np.inf
-    order = [int(i) for i in np.argsort(dist, kind="stable")[:num_agents - 1] if np.isfinite(dist[i])]
-    rows = np.full(num_agents, -1, dtype=np.int64)
-    rows[0] = ego_row
-    rows[1:1 + len(order)] = order
-    return rows
 
 
 def _to_plot(xy: np.ndarray) -> np.ndarray:
@@ -91,7 +77,7 @@ def render_scenario(scenario: Scenario, cfg: DataConfig, current_index: int, out
                          f"{scenario.scenario_id}")
     ego_state = scenario.states[ego_row, current_index]
     ego_pose = np.array([ego_state[X], ego_state[Y], ego_state[HEADING]])
-    agent_rows = nearest_agent_rows(scenario, current_index, ego_row, cfg.num_agents)
+    agent_rows, _ = select_agents(scenario, current_index, ego_row, cfg.num_agents)   # as the features
     rasters = rasterize_sample(scenario, current_index, ego_pose, agent_rows, cfg)
 
     ppm = cfg.pixels_per_meter

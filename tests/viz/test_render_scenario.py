@@ -7,7 +7,8 @@ import pytest
 from hpp.cli import main
 from hpp.config import get_data_config
 from hpp.data.readers import read_scenarionet
-from hpp.viz.scenario import nearest_agent_rows, render_scenario
+from hpp.data.features import select_agents
+from hpp.viz.scenario import render_scenario
 
 
 def _not_blank(path) -> None:
@@ -36,9 +37,9 @@ def test_render_scenario_rejects_a_bad_step(womd_pickles, tmp_path):
         render_scenario(scenario, get_data_config("womd_planning"), scenario.num_steps, tmp_path / "x.png")
 
 
-def test_nearest_agent_rows(womd_pickles):
+def test_rendered_agent_rows(womd_pickles):
     scenario = read_scenarionet(womd_pickles[0])
-    rows = nearest_agent_rows(scenario, scenario.current_index, scenario.sdc_index, 11)
+    rows, _ = select_agents(scenario, scenario.current_index, scenario.sdc_index, 11)
     assert rows.shape == (11,) and rows[0] == scenario.sdc_index
     used = rows[rows >= 0]
     assert len(set(used.tolist())) == len(used)
