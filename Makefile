@@ -10,11 +10,13 @@ $(PY):
 	$(PYTHON) -m venv $(VENV)
 
 # torch is pinned to the local CPU wheel first so the `torch>=2.11` requirement is already met
-# and pip never pulls a CUDA build.
+# and pip never pulls a CUDA build. The last step compiles the refinement's numba kernels once
+# (~20 s) into their cache, so no later run pays for it.
 $(STAMP): $(PY) pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e '.[dev,train,sim]'
+	$(PY) -c 'from hpp.refine import compiled; compiled.main()'
 	touch $(STAMP)
 
 install: $(STAMP)

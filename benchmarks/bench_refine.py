@@ -1,9 +1,11 @@
 """Benchmark of the refinement (issue 5): 50-step MPC, 20 iterations, 10 agents x 6 modes and
-a realistic occupancy grid, batch 1 and 32, on 2 CPU threads; agreement with scipy; and the
-before/after PNG of the avoidance scene.
+a realistic occupancy grid, batch 1 and 32, on 2 CPU threads, for both solver backends (the
+compiled numba kernel, the default on CPU, and the batched torch solver); agreement with scipy;
+and the before/after PNG of the avoidance scene.
 
 Timings are the median (and min) of repeated calls of ``refine_plan`` (setup included); the
 machine's load average before and after is recorded, as other work on the machine skews them.
+The JSON's top-level batch1/batch32 are the default backend's.
 
     .venv/bin/python benchmarks/bench_refine.py [--json PATH] [--png PATH] [--repeats N]
 """
@@ -24,7 +26,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from hpp.refine import (GridGeometry, RefineConfig, levenberg_marquardt_normal,  # noqa: E402
                         refine_plan)
-from hpp.refine.refine import build_problem  # noqa: E402
+from hpp.refine import compiled  # noqa: E402
+from hpp.refine.refine import build_problem, use_compiled_solver  # noqa: E402
 
 T, NUM_AGENTS, NUM_MODES, DT = 50, 11, 6, 0.1
 GRID = GridGeometry()   # WOMD planning preset: 128 x 128 at 2 px/m, frames 5..50
@@ -95,7 +98,7 @@ def scipy_agreement(cfg: RefineConfig, num: int = 1) -> dict:
     """Same float64 problems, our LM (converged, and capped at 20 iterations) vs scipy trf."""
     from scipy.optimize import least_squares
 
-    diffs, diffs20, t_scipy, statuses, nfevs = [], [], [], [], []
+    diffs, diffs20, diffs_kernel, t_scipy, statuses, nfevs = [], [], [], [], [], []
     for seed in range(num):
         sc = {k: (v.double() if v.is_floating_point() else v) for k, v in make_scenes(1, seed + 1).items()}
         problem, _, _ = build_problem(sc["plan"], sc["predictions"], sc["scores"], sc["agent_valid"],
@@ -111,6 +114,14 @@ def scipy_agreement(cfg: RefineConfig, num: int = 1) -> dict:
         ours20 = levenberg_marquardt_normal(problem.normal_equations, x0, lower=problem.lower,
                                             upper=problem.upper, max_iterations=20,
                                             tolerance=cfg.tolerance)
+        kernel = None
+        if compiled.available():
+            kernel = compiled.solve_motion(problem, x0, max_iterations=300, tolerance=1e-14,
+                                           damping_init=cfg.damping_init,
+                                           damping_min=cfg.damping_min,
+                                           damping_max=cfg.damping_max,
+                                           damping_up=cfg.damping_up,
+                                           damping_down=cfg.damping_down)
         cache = {}
 
         def ev(x):
@@ -132,7 +143,12 @@ def scipy_agreement(cfg: RefineConfig, num: int = 1) -> dict:
         nfevs.append(int(ref.nfev))
         diffs.append(abs(float(ours.cost[0]) - ref.cost) / max(ref.cost, 1e-12))
         diffs20.append((float(ours20.cost[0]) - ref.cost) / max(ref.cost, 1e-12))
-    return {"rel_cost_diff_converged": max(diffs), "rel_cost_excess_20_iterations": max(diffs20),
+        if kernel is not None:
+            diffs_kernel.append(abs(float(kernel.cost[0]) - ref.cost) / max(ref.cost, 1e-12))
+    return {"rel_cost_diff_converged": max(diffs + diffs_kernel),
+            "rel_cost_diff_converged_torch": max(diffs),
+            "rel_cost_diff_converged_compiled": max(diffs_kernel) if diffs_kernel else None,
+            "rel_cost_excess_20_iterations": max(diffs20),
             "scipy_ms_per_problem": 1000 * statistics.median(t_scipy),
             "scipy_status": statuses, "scipy_nfev": nfevs}
 
@@ -179,8 +195,14 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     cfg = RefineConfig(problem="motion", max_iterations=20)
-    results = {"batch1": time_refine(1, cfg, max(args.repeats, 15)),
-               "batch32": time_refine(32, cfg, 3)}
+    default = "compiled" if use_compiled_solver(cfg, torch.device("cpu")) else "torch"
+    backends = ["compiled", "torch"] if compiled.available() else ["torch"]
+    by_backend = {}
+    for backend in backends:
+        bcfg = cfg.with_(solver_backend=backend)
+        by_backend[backend] = {"batch1": time_refine(1, bcfg, max(args.repeats, 15)),
+                               "batch32": time_refine(32, bcfg, 3)}
+    results = by_backend[default]
     agree = scipy_agreement(cfg)
     try:
         import theseus  # noqa: F401
@@ -189,14 +211,18 @@ def main() -> None:
         theseus_ratio = None
     print(f"threads={torch.get_num_threads()}  T={T}  agents={NUM_AGENTS - 1}x{NUM_MODES} modes  "
           f"occupied cells/frame~{results['batch1']['occupied_cells_per_frame']}")
-    print(f"{'batch':>6} {'ms/scene':>9} {'ms/batch':>9} {'max it':>7} {'mean it':>8} {'fallbacks':>9}"
-          f" {'cost red.':>9}")
-    for name, r in results.items():
-        print(f"{name[5:]:>6} {r['ms_per_scene']:9.2f} {r['ms_per_batch']:9.2f} {r['iterations']:7d}"
-              f" {r['mean_iterations']:8.1f} {r['fallbacks']:9d} {r['cost_reduction']:9.3f}"
-              f"   (min {r['ms_per_scene_min']:.2f} ms/scene; load {r['loadavg_before'][0]:.2f}"
-              f" -> {r['loadavg_after'][0]:.2f})")
-    print(f"scipy trf: rel cost diff (ours converged) {agree['rel_cost_diff_converged']:.2e}, "
+    print(f"{'backend':>9} {'batch':>6} {'ms/scene':>9} {'ms/batch':>9} {'max it':>7} {'mean it':>8}"
+          f" {'fallbacks':>9} {'cost red.':>9}")
+    for backend, rows in by_backend.items():
+        for name, r in rows.items():
+            print(f"{backend:>9} {name[5:]:>6} {r['ms_per_scene']:9.2f} {r['ms_per_batch']:9.2f}"
+                  f" {r['iterations']:7d} {r['mean_iterations']:8.1f} {r['fallbacks']:9d}"
+                  f" {r['cost_reduction']:9.3f}   (min {r['ms_per_scene_min']:.2f} ms/scene; load"
+                  f" {r['loadavg_before'][0]:.2f} -> {r['loadavg_after'][0]:.2f})")
+    kernel_diff = agree["rel_cost_diff_converged_compiled"]
+    print(f"scipy trf: rel cost diff (ours converged: torch "
+          f"{agree['rel_cost_diff_converged_torch']:.2e}, compiled "
+          f"{'n/a' if kernel_diff is None else format(kernel_diff, '.2e')}), "
           f"excess at 20 iterations {agree['rel_cost_excess_20_iterations']:.2e}, "
           f"scipy {agree['scipy_ms_per_problem']:.1f} ms/problem "
           f"(status {agree['scipy_status']}, {agree['scipy_nfev']} evaluations)")
@@ -210,7 +236,8 @@ def main() -> None:
                "batch32": {"ms_per_scene": results["batch32"]["ms_per_scene"],
                            "iterations": results["batch32"]["iterations"]},
                "scipy_rel_cost_diff": agree["rel_cost_diff_converged"],
-               "theseus_ratio": theseus_ratio, "details": {**results, "scipy": agree}}
+               "theseus_ratio": theseus_ratio, "backend": default,
+               "details": {**results, "by_backend": by_backend, "scipy": agree}}
         with open(args.json, "w") as fh:
             json.dump(out, fh, indent=2)
         print(f"wrote {args.json}")

@@ -72,6 +72,12 @@ class RefineConfig:
         implicit_grad: ``"gauss_newton"`` backward through one Gauss-Newton step at the
             optimum (cheap, Theseus-style approximation); ``"exact"`` implicit function
             theorem with the exact Hessian; ``"none"`` no gradient through the solver.
+        solver_backend: who runs the solver's iterations. ``"torch"``: the batched torch
+            solver, on the inputs' device, in their dtype. ``"compiled"``: the numba kernel of
+            :mod:`hpp.refine.compiled` (motion problem only, on the CPU in float64; ~4x faster
+            at batch 1, where eager torch is bound by its per-op overhead). ``"auto"``
+            (default): compiled for the motion problem on CPU tensors when numba imports,
+            torch otherwise. Gradients are the same either way (the implicit step is torch).
     """
     problem: Literal["path", "motion"] = "motion"
     use_occupancy: bool = True
@@ -116,6 +122,7 @@ class RefineConfig:
     damping_up: float = 10.0
     damping_down: float = 0.3
     implicit_grad: Literal["gauss_newton", "exact", "none"] = "gauss_newton"
+    solver_backend: Literal["auto", "torch", "compiled"] = "auto"
 
     def __post_init__(self) -> None:
         if self.problem not in ("path", "motion"):
@@ -125,6 +132,11 @@ class RefineConfig:
                              f"got {self.motion_guidance!r}")
         if self.implicit_grad not in ("gauss_newton", "exact", "none"):
             raise ValueError(f"bad implicit_grad {self.implicit_grad!r}")
+        if self.solver_backend not in ("auto", "torch", "compiled"):
+            raise ValueError(f"solver_backend must be 'auto', 'torch' or 'compiled', got "
+                             f"{self.solver_backend!r}")
+        if self.solver_backend == "compiled" and self.problem != "motion":
+            raise ValueError("solver_backend='compiled' implements the motion problem only")
         if self.dt <= 0 or self.wheelbase <= 0:
             raise ValueError("dt and wheelbase must be positive")
         if self.sigma_occupancy <= 0 or self.sigma_motion <= 0:

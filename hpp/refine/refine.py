@@ -2,7 +2,9 @@
 
 Pipeline: field sources from the hybrid predictions (:mod:`hpp.refine.fields`) -> path or
 motion least-squares problem (:mod:`hpp.refine.problems`) -> batched Levenberg-Marquardt
-(:mod:`hpp.refine.solver`) -> never-worse check and fallback -> implicit gradient.
+(:mod:`hpp.refine.solver`; for the motion problem on the CPU its compiled counterpart
+:mod:`hpp.refine.compiled`, see ``RefineConfig.solver_backend``) -> never-worse check and
+fallback -> implicit gradient.
 
 Cost: when nothing requires grad the whole refinement runs under ``torch.inference_mode`` (the
 returned tensors are ordinary ones); the solver itself never builds the dense Jacobian, which is
@@ -22,7 +24,7 @@ from typing import Any, Mapping, Sequence
 
 import torch
 
-from hpp.refine import bicycle
+from hpp.refine import bicycle, compiled
 from hpp.refine.config import WEIGHT_NAMES, RefineConfig
 from hpp.refine.fields import build_field_sources
 from hpp.refine.frenet import FrenetFrame
@@ -171,6 +173,17 @@ def _implicit_step(problem, x_star: torch.Tensor, jacobian: torch.Tensor,
     return dx - dx.detach()
 
 
+def use_compiled_solver(cfg: RefineConfig, device: torch.device) -> bool:
+    """Whether :func:`refine_plan` runs the compiled solver (see
+    ``RefineConfig.solver_backend``); ``"compiled"`` without numba raises."""
+    if cfg.solver_backend == "compiled":
+        if not compiled.available():
+            raise RuntimeError("solver_backend='compiled' needs numba (pip install numba)")
+        return True
+    return (cfg.solver_backend == "auto" and cfg.problem == "motion" and device.type == "cpu"
+            and compiled.available())
+
+
 def build_problem(plan: torch.Tensor, predictions: torch.Tensor | None,
                   scores: torch.Tensor | None, agent_valid: torch.Tensor | None,
                   occupancy: torch.Tensor | None, route: torch.Tensor | None,
@@ -291,11 +304,15 @@ def _refine(plan, predictions, scores, agent_valid, occupancy, route, route_vali
                                         route_valid, route_speed_limit, route_stop_s,
                                         route_stop_valid, ego_status, cfg, grid, weights)
     x0 = problem.initial_variables()
-    sol = levenberg_marquardt_normal(problem.normal_equations, x0, lower=problem.lower,
-                                     upper=problem.upper, max_iterations=cfg.max_iterations,
-                                     tolerance=cfg.tolerance, damping_init=cfg.damping_init,
-                                     damping_min=cfg.damping_min, damping_max=cfg.damping_max,
-                                     damping_up=cfg.damping_up, damping_down=cfg.damping_down)
+    solver_args = dict(max_iterations=cfg.max_iterations, tolerance=cfg.tolerance,
+                       damping_init=cfg.damping_init, damping_min=cfg.damping_min,
+                       damping_max=cfg.damping_max, damping_up=cfg.damping_up,
+                       damping_down=cfg.damping_down)
+    if use_compiled_solver(cfg, x0.device):
+        sol = compiled.solve_motion(problem, x0, **solver_args)
+    else:
+        sol = levenberg_marquardt_normal(problem.normal_equations, x0, lower=problem.lower,
+                                         upper=problem.upper, **solver_args)
     x_star = sol.x
     x_out = x_star
     if needs_grad:

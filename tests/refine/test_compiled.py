@@ -1,0 +1,139 @@
+"""The compiled (numba) motion solver against the torch one: the same normal equations, the same
+iterations and optimum, and refine_plan gives the same plan with either backend."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from hpp.refine import RefineConfig, levenberg_marquardt_normal, refine_plan
+from hpp.refine import compiled
+from hpp.refine.refine import GridGeometry, build_problem
+
+from tests.refine.conftest import min_distance_to_agent, straight_scene
+
+pytestmark = pytest.mark.skipif(not compiled.available(), reason="numba is not installed")
+
+GRID = GridGeometry(occupancy_frames=(10, 20, 30), pixels_per_meter=1.0, ego_row=20, ego_col=20)
+SOLVER = dict(max_iterations=25, tolerance=1e-9, damping_init=1e-3, damping_min=1e-7,
+              damping_max=1e7, damping_up=10.0, damping_down=0.3)
+
+
+def mixed_batch(seed: int = 0) -> dict:
+    """Four float64 samples that between them take every branch of the kernel: a stop line
+    (sample 0), a route with a gap (1), no route at all (2), a slow ego that brakes to a
+    standstill (3, the reflected speed), occupancy and mode sources everywhere."""
+    g = torch.Generator().manual_seed(seed)
+    scene = straight_scene(B=4, T=30, dtype=torch.float64)
+    scene["predictions"][:, 1] += 0.4 * torch.randn(scene["predictions"][:, 1].shape, generator=g,
+                                                    dtype=torch.float64)
+    scene["scores"] = torch.softmax(torch.randn(4, 3, 6, generator=g, dtype=torch.float64), -1)
+    # A gently curving route (so the Frenet patches blend), with a gap in sample 1.
+    route = scene["route"]
+    route[..., 1] = 0.002 * route[..., 0].clamp_min(0) ** 2
+    scene["route_valid"][1, 40:44] = False
+    scene["route_valid"][2] = False
+    scene["route_speed_limit"][:, 50:] = 0.0                  # unknown limit further on
+    scene["route_stop_s"] = torch.tensor([18.0, 0.0, 0.0, 0.0], dtype=torch.float64)
+    scene["route_stop_valid"] = torch.tensor([True, False, False, False])
+    scene["ego_status"][3] = torch.tensor([1.0, 0.0, 1.0, -2.0, 0.0], dtype=torch.float64)
+    occ = torch.zeros(4, 3, 40, 40, dtype=torch.float64)
+    occ[:, :, 8:11, 18:21] = 0.3 + 0.6 * torch.rand(4, 3, 3, 3, generator=g, dtype=torch.float64)
+    scene["occupancy"] = occ
+    return scene
+
+
+def _problem(scene: dict, cfg: RefineConfig = RefineConfig()):
+    keys = ("plan", "predictions", "scores", "agent_valid", "occupancy", "route", "route_valid",
+            "route_speed_limit", "route_stop_s", "route_stop_valid", "ego_status")
+    problem, _, _ = build_problem(*(scene.get(k) for k in keys), cfg, GRID)
+    return problem
+
+
+def _points(problem, g: torch.Generator) -> list[torch.Tensor]:
+    """The warm start, a random perturbation of it, hard braking (speed reflected at 0), and
+    braking then coasting at a standstill (ties in the running minimum of the speed)."""
+    x0 = problem.initial_variables()
+    brake = x0.clone()
+    brake[:, 0::2] = -6.0
+    stand = brake.clone()
+    stand[:, 2 * 12::2] = 0.0
+    return [x0, x0 + 0.1 * torch.randn(x0.shape, generator=g, dtype=x0.dtype), brake, stand]
+
+
+@pytest.mark.parametrize("case", ["mixed", "no_sources", "no_route"])
+def test_normal_equations_equal_the_torch_ones(case):
+    scene = mixed_batch()
+    if case == "no_sources":
+        scene["predictions"] = scene["occupancy"] = None
+    if case == "no_route":
+        scene["route"] = None
+    problem = _problem(scene)
+    if case == "mixed":   # the branches mixed_batch is meant to reach
+        assert bool(problem.ctx.stop_valid[0]) and not problem.ctx.frenet._gapless
+        assert problem.ctx.frenet.has_route.tolist() == [True, True, False, True]
+        assert problem.sources.num_sources > 0
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for x in _points(problem, g):
+            cost, grad, H, _ = problem.normal_equations(x)
+            c2, g2, H2 = compiled.motion_normal_equations(problem, x)
+            np.testing.assert_allclose(c2, cost.numpy(), rtol=1e-11)
+            np.testing.assert_allclose(g2, grad.numpy(), rtol=1e-9, atol=1e-9 * np.abs(g2).max())
+            np.testing.assert_allclose(H2, H.numpy(), rtol=1e-9, atol=1e-10 * np.abs(H2).max())
+
+
+def test_the_brake_point_really_reflects_the_speed():
+    """The braking point of the tests above exercises the reflected-speed branch."""
+    problem = _problem(mixed_batch())
+    x = _points(problem, torch.Generator().manual_seed(1))[2]
+    speed = problem.states(x)[..., 3]
+    assert (speed[3] == 0).any() and (speed >= 0).all()
+
+
+def test_solves_equal_the_torch_solver():
+    problem = _problem(mixed_batch())
+    x0 = problem.initial_variables()
+    ref = levenberg_marquardt_normal(problem.normal_equations, x0, lower=problem.lower,
+                                     upper=problem.upper, **SOLVER)
+    out = compiled.solve_motion(problem, x0, **SOLVER)
+    assert torch.equal(out.iterations, ref.iterations) and torch.equal(out.converged, ref.converged)
+    assert torch.allclose(out.cost, ref.cost, rtol=1e-9)
+    assert torch.allclose(out.initial_cost, ref.initial_cost, rtol=1e-12)
+    assert torch.allclose(out.x, ref.x, atol=1e-7)
+    assert bool(out.finite.all()) and bool((out.cost < out.initial_cost).all())
+    # Some controls end on their box limits (held variables are exercised).
+    on_limit = (out.x <= problem.lower + 1e-12) | (out.x >= problem.upper - 1e-12)
+    assert bool(on_limit.any())
+
+
+def test_non_finite_start_is_reported_not_solved():
+    problem = _problem(mixed_batch())
+    x0 = problem.initial_variables()
+    x0[1, 5] = float("nan")
+    out = compiled.solve_motion(problem, x0, **SOLVER)
+    assert out.finite.tolist() == [True, False, True, True]
+    assert int(out.iterations[1]) == 0
+
+
+def test_refine_plan_is_the_same_with_either_backend():
+    scene = straight_scene()
+    torch_run = refine_plan(**scene, cfg=RefineConfig(solver_backend="torch"))
+    compiled_run = refine_plan(**scene, cfg=RefineConfig(solver_backend="compiled"))
+    assert torch.allclose(torch_run.plan, compiled_run.plan, atol=2e-3)
+    assert torch.allclose(torch_run.final_cost, compiled_run.final_cost, rtol=1e-3)
+    assert not bool(compiled_run.fallback.any())
+    # Still the avoidance the field asks for (the unrefined plan drives through the lead car).
+    assert float(min_distance_to_agent(compiled_run.plan, scene["predictions"])) > \
+        float(min_distance_to_agent(scene["plan"], scene["predictions"])) + 1.0
+
+
+def test_auto_picks_the_compiled_backend_on_cpu_for_the_motion_problem():
+    from hpp.refine.refine import use_compiled_solver
+
+    cpu = torch.device("cpu")
+    assert use_compiled_solver(RefineConfig(), cpu)
+    assert not use_compiled_solver(RefineConfig(problem="path"), cpu)
+    assert not use_compiled_solver(RefineConfig(solver_backend="torch"), cpu)
+    with pytest.raises(ValueError, match="motion problem only"):
+        RefineConfig(problem="path", solver_backend="compiled")
