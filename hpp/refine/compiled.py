@@ -288,14 +288,21 @@ def _normal_equations(x, T, dt, k, v0, psi0, x0, y0, W, offset, u_prev, lin_scal
                 for c in range(c0, c1):
                     acc_m += M[z, c] * G[t, c, col]
                 MG[z, col] = acc_m
-        # Rank-4 update of the upper triangle, the four rows fused (one pass over H's rows).
+        # Rank-4 update of the upper triangle: the four rows fused and two rows of H per pass
+        # (each load of MG serves both; width is even).
         mg0, mg1, mg2, mg3 = MG[0], MG[1], MG[2], MG[3]
-        for i in range(width):
-            g0, g1, g2, g3 = G[t, 0, i], G[t, 1, i], G[t, 2, i], G[t, 3, i]
-            g[i] += g0 * gz[0] + g1 * gz[1] + g2 * gz[2] + g3 * gz[3]
-            Hi = H[i]
-            for j in range(i, width):
-                Hi[j] += g0 * mg0[j] + g1 * mg1[j] + g2 * mg2[j] + g3 * mg3[j]
+        for i in range(0, width, 2):
+            a0, a1, a2, a3 = G[t, 0, i], G[t, 1, i], G[t, 2, i], G[t, 3, i]
+            b0, b1, b2, b3 = G[t, 0, i + 1], G[t, 1, i + 1], G[t, 2, i + 1], G[t, 3, i + 1]
+            g[i] += a0 * gz[0] + a1 * gz[1] + a2 * gz[2] + a3 * gz[3]
+            g[i + 1] += b0 * gz[0] + b1 * gz[1] + b2 * gz[2] + b3 * gz[3]
+            Ha = H[i]
+            Hb = H[i + 1]
+            Ha[i] += a0 * mg0[i] + a1 * mg1[i] + a2 * mg2[i] + a3 * mg3[i]
+            for j in range(i + 1, width):
+                m0, m1, m2, m3 = mg0[j], mg1[j], mg2[j], mg3[j]
+                Ha[j] += a0 * m0 + a1 * m1 + a2 * m2 + a3 * m3
+                Hb[j] += b0 * m0 + b1 * m1 + b2 * m2 + b3 * m3
         ia = 2 * t
         idl = 2 * t + 1
         g[ia] += gz[4]
