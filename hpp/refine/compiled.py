@@ -364,32 +364,52 @@ def _cholesky_solve(A, rhs):
 
 
 @_njit
+def _sample_buffers(b, problem, n):
+    """Scratch buffers of :func:`_normal_equations` for sample ``b`` (G, MG, Jl, r_local)."""
+    T, jac_const = problem[0], problem[-1]
+    Jl = np.empty((11, 6, T))
+    for row in range(11):
+        for z in range(6):
+            Jl[row, z, :] = jac_const[b, row, z]
+    return np.zeros((T, 4, n)), np.zeros((4, n)), Jl, np.empty((11, T))
+
+
+@_njit
+def _evaluate(b, x, problem, buffers):
+    """:func:`_normal_equations` of sample ``b`` (``problem``: :func:`_kernel_inputs`)."""
+    (T, dt, k, v0, psi0, xy0, W, offset, u_prev, lin_scale, plan_speed, stop_line, stop_on,
+     has_stop, has_sources, sxy, sw, neg_gamma, has_frenet, point_affine, point_const, table,
+     first, last, seg_valid, gapless, _) = problem
+    G, MG, Jl, r_local = buffers
+    stop_b = has_stop and stop_on[b] > 0.0
+    return _normal_equations(
+        x, T, dt, k, v0[b], psi0[b], xy0[b, 0], xy0[b, 1], W[b], offset[b], u_prev[b],
+        lin_scale[b], plan_speed[b], stop_line[b], stop_b, has_sources,
+        sxy[b], sw[b], neg_gamma[b], has_frenet, point_affine[b], point_const[b], table[b],
+        first[b], last[b], seg_valid[b], gapless, G, MG, Jl, r_local)
+
+
+@_njit
+def _normal_equations_rows(X, problem):
+    """Cost ``(B,)``, g ``(B, n)`` and H ``(B, n, n)`` at the points ``X (B, n)``."""
+    B, n = X.shape
+    costs, gs, Hs = np.empty(B), np.empty((B, n)), np.empty((B, n, n))
+    for b in range(B):
+        costs[b], gs[b], Hs[b] = _evaluate(b, X[b], problem, _sample_buffers(b, problem, n))
+    return costs, gs, Hs
+
+
+@_njit
 def _solve_sample(b, x0, lower, upper, problem, solver, x_out, cost_out, init_out, iters_out,
                   conv_out, finite_out):
     """The torch solver's loop (:func:`hpp.refine.solver.levenberg_marquardt_normal`) for
     sample ``b``; writes row ``b`` of the outputs. ``problem``: :func:`_kernel_inputs`;
     ``solver``: (max_iterations, tol, damping_init, lam_min, lam_max, up, down)."""
-    (T, dt, k, v0, psi0, xy0, W, offset, u_prev, lin_scale, plan_speed, stop_line, stop_on,
-     has_stop, has_sources, sxy, sw, neg_gamma, has_frenet, point_affine, point_const, table,
-     first, last, seg_valid, gapless, jac_const) = problem
     max_iterations, tol, damping_init, lam_min, lam_max, up, down = solver
     n = x0.shape[1]
-    G = np.zeros((T, 4, n))
-    MG = np.zeros((4, n))
-    Jl = np.zeros((11, 6, T))
-    for row in range(11):
-        for z in range(6):
-            for t in range(T):
-                Jl[row, z, t] = jac_const[b, row, z]
-    r_local = np.empty((11, T))
-    Wb = W[b]
-    stop_b = has_stop and stop_on[b] > 0.0
+    buffers = _sample_buffers(b, problem, n)
     x = np.minimum(np.maximum(x0[b], lower[b]), upper[b])
-    cost, g, H = _normal_equations(
-        x, T, dt, k, v0[b], psi0[b], xy0[b, 0], xy0[b, 1], Wb, offset[b], u_prev[b],
-        lin_scale[b], plan_speed[b], stop_line[b], stop_b, has_sources, sxy[b], sw[b],
-        neg_gamma[b], has_frenet, point_affine[b], point_const[b], table[b], first[b],
-        last[b], seg_valid[b], gapless, G, MG, Jl, r_local)
+    cost, g, H = _evaluate(b, x, problem, buffers)
     init_out[b] = cost
     check = cost + np.sum(g) + np.trace(H)
     finite0 = math.isfinite(cost) and math.isfinite(check)
@@ -421,11 +441,7 @@ def _solve_sample(b, x0, lower, upper, problem, solver, x_out, cost_out, init_ou
         small = False
         if info == 0:
             x_new = np.minimum(np.maximum(x - step, lower[b]), upper[b])
-            cost_new, g_new, H_new = _normal_equations(
-                x_new, T, dt, k, v0[b], psi0[b], xy0[b, 0], xy0[b, 1], Wb, offset[b],
-                u_prev[b], lin_scale[b], plan_speed[b], stop_line[b], stop_b, has_sources,
-                sxy[b], sw[b], neg_gamma[b], has_frenet, point_affine[b], point_const[b],
-                table[b], first[b], last[b], seg_valid[b], gapless, G, MG, Jl, r_local)
+            cost_new, g_new, H_new = _evaluate(b, x_new, problem, buffers)
             check = np.sum(g_new) + np.trace(H_new)
             accept = cost_new < cost and math.isfinite(check)
             if accept:
@@ -486,9 +502,7 @@ def _kernel_inputs(problem) -> tuple:
         gapless = True
     # Constant entries of the local Jacobian (weights folded in), as the torch scratch buffer.
     Wd = _np(problem._W[..., 0])
-    jac_const = np.zeros((B, 11, 6))
-    for row, col in ((1, 0), (2, 1), (3, 3), (4, 4), (5, 5), (8, 2)):
-        jac_const[:, row, col] = Wd[:, row]
+    jac_const = Wd[:, :, None] * _np(problem._jac_mask[..., 0])[None]
     xy0 = _np(problem._xy0[..., 0])
     return (T, float(cfg.dt), float(cfg.dt) / float(cfg.wheelbase), _np(problem._v0[:, 0]),
             _np(problem._psi0[:, 0]), xy0, Wd, _np(problem._offset), _np(problem._u_prev[:, 0]),
@@ -504,23 +518,7 @@ def motion_normal_equations(problem, x: torch.Tensor):
     (the counterpart of :meth:`MotionProblem.normal_equations`; for tests and diagnostics)."""
     if not available():
         raise RuntimeError("the compiled refinement backend needs numba (pip install numba)")
-    inp = _kernel_inputs(problem)
-    (T, dt, k, v0, psi0, xy0, W, offset, u_prev, lin_scale, plan_speed, stop_line, stop_on,
-     has_stop, has_sources, sxy, sw, neg_gamma, has_frenet, affine, const, table, first, last,
-     seg_valid, gapless, jac_const) = inp
-    xs = _np(x)
-    B, n = xs.shape
-    costs, gs, Hs = np.empty(B), np.empty((B, n)), np.empty((B, n, n))
-    for b in range(B):
-        G = np.zeros((T, 4, n))
-        Jl = np.ascontiguousarray(np.repeat(jac_const[b][..., None], T, axis=2))
-        costs[b], gs[b], Hs[b] = _normal_equations(
-            xs[b], T, dt, k, v0[b], psi0[b], xy0[b, 0], xy0[b, 1], W[b], offset[b], u_prev[b],
-            lin_scale[b], plan_speed[b], stop_line[b], bool(has_stop and stop_on[b] > 0),
-            has_sources, sxy[b], sw[b], neg_gamma[b], has_frenet, affine[b], const[b], table[b],
-            first[b], last[b], seg_valid[b], gapless, G, np.zeros((4, n)), Jl,
-            np.empty((11, T)))
-    return costs, gs, Hs
+    return _normal_equations_rows(_np(x), _kernel_inputs(problem))
 
 
 def solve_motion(problem, x0: torch.Tensor, *, max_iterations: int, tolerance: float,

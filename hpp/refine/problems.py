@@ -333,6 +333,7 @@ class MotionProblem:
         self._jw.update({k: Wd[:, k, None] for k in (6, 9)})
         self._jw[8] = -Wd[:, 8, None, None]
         self._jw_lat2 = 2.0 * Wd[:, 6, None]
+        self._jac_mask = c.jac_mask                                            # (11, 6, 1)
         self._Jl = (Wd[:, :, None, None] * c.jac_mask).expand(B, -1, -1, T).contiguous()
         # G (B, 6, T, T, 2) = d z_t / d u_{j, c}: the control rows are a constant selection,
         # d v / d delta = 0; the rest is rewritten per evaluation (see _rollout_jacobian).
