@@ -36,27 +36,35 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--ablation", default=None, help="paper ablation row, e.g. T9-3 (see hpp.model.config)")
     parser.add_argument("--model-override", action="append", default=[], metavar="FIELD=VALUE",
                         help="replace a ModelConfig field, e.g. dropout=0.0 (repeatable)")
+    parser.add_argument("--loss-override", action="append", default=[], metavar="FIELD=VALUE",
+                        help="replace a LossConfig field, e.g. mask_supervision=blended (repeatable)")
     parser.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
+def _field_values(items: list[str]) -> dict:
+    """``["name=value", ...]`` -> ``{name: value}``, values as Python literals where they parse."""
     import ast
 
-    from hpp.train import TrainConfig, train
-
-    overrides = {}
-    for item in args.model_override:
+    values = {}
+    for item in items:
         field_name, _, value = item.partition("=")
         try:
-            overrides[field_name] = ast.literal_eval(value)
+            values[field_name] = ast.literal_eval(value)
         except (ValueError, SyntaxError):
-            overrides[field_name] = value
+            values[field_name] = value
+    return values
+
+
+def run(args: argparse.Namespace) -> int:
+    from hpp.losses.hpp_loss import LossConfig
+    from hpp.train import TrainConfig, train
 
     cfg = TrainConfig(preset=args.preset, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                       warmup_epochs=args.warmup_epochs, seed=args.seed, num_workers=args.num_workers,
                       every_agent_ego=not args.no_every_agent_ego, checkpoint_every_n_steps=args.checkpoint_every,
                       train_batches_per_epoch=args.train_batches_per_epoch, anchor_samples=args.anchor_samples,
-                      ablation=args.ablation, model_overrides=overrides)
+                      ablation=args.ablation, model_overrides=_field_values(args.model_override),
+                      loss=LossConfig(**_field_values(args.loss_override)))
     devices = args.devices if args.devices == "auto" else int(args.devices)
     best = train(cfg, args.data, args.out, devices=devices, num_nodes=args.num_nodes, strategy=args.strategy,
                  precision=args.precision, accelerator=args.accelerator, resume=args.resume,

@@ -2,10 +2,19 @@
 with privileged perception).
 
 L_GT = Σ_k (L^k_IL + λ_col · L^k_col) over the K reasoning levels; L_occ on the per-agent
-occupancy O^A and on every scale's attention mask M (each scale's ground truth is max-pooled to
+occupancy O^A and on every scale's attention mask (each scale's ground truth is max-pooled to
 its resolution); L_plan on the Ego Planner's trajectory. Which agents are supervised: every
 valid agent slot for occupancy and for L_IL (the ego too: GTFormer predicts the ego like any
 other player, paper Sec. III-D).
+
+The attention-mask term supervises each scale's own head M^^l (``output.mask_head_logits``;
+M^^0 = M^0) in logit space, not the blended masks ``M^l = λ Up(M^{l-1}) + (1-λ) M^^l`` of the
+finer scales (Mask2Former and UniAD likewise supervise each layer's own mask logits). Through
+the blend a head's gradient is scaled by σ'(its logit): in the first few steps the background
+pushes the finer heads to σ < 1e-4 on every cell, the gradient on the occupied cells falls to
+~1e-7, the heads never recover, and M^l stays λ Up(M^{l-1}). Outputs without
+``mask_head_logits`` fall back to the blended masks. The paper's wording ("L_occ ... for O^A and
+M") supervises the blended masks; ``LossConfig(mask_supervision="blended")`` does that.
 """
 from __future__ import annotations
 
@@ -27,7 +36,7 @@ class LossConfig:
 
     Attributes:
         occupancy_weight: weight of L_occ on O^A.
-        mask_weight: weight of L_occ on the attention masks (per scale, summed).
+        mask_weight: weight of L_occ on the attention-mask heads (per scale, summed).
         dice_weight: λ_Dice inside L_occ (paper: 5).
         topk_ratio: top-k fraction of the BCE (official code: 0.25).
         imitation_weight: weight of Σ_k L^k_IL.
@@ -38,6 +47,8 @@ class LossConfig:
         plan_heading_weight: weight of the plan's heading term (our addition, see
             :mod:`hpp.losses.plan`).
         log_sigma_min, log_sigma_max: clamp of log σ in the NLL.
+        mask_supervision: ``"heads"`` (default) supervises each scale's own mask head M^^l,
+            ``"blended"`` the blended masks M^l the attention uses (see the module doc).
     """
     occupancy_weight: float = 1.0
     mask_weight: float = 1.0
@@ -51,6 +62,12 @@ class LossConfig:
     plan_heading_weight: float = 0.5
     log_sigma_min: float = -2.0
     log_sigma_max: float = 2.0
+    mask_supervision: str = "heads"
+
+    def __post_init__(self) -> None:
+        if self.mask_supervision not in ("heads", "blended"):
+            raise ValueError(f"mask_supervision must be 'heads' or 'blended', got "
+                             f"{self.mask_supervision!r}")
 
 
 class HPPLoss(nn.Module):
@@ -91,7 +108,10 @@ class HPPLoss(nn.Module):
             joint_target = (batch.occ_agents & agent_mask[:, None, None, None, :]).any(-1, keepdim=True)
             any_agent = agent_mask.any(-1, keepdim=True)
             terms["occupancy"] = self.occupancy(output.occ_joint_logits[..., None], joint_target, any_agent)
-        masks = [self.occupancy(logits, batch.occ_agents, agent_mask) for logits in output.attention_mask_logits]
+        mask_logits = output.attention_mask_logits
+        if cfg.mask_supervision == "heads" and output.mask_head_logits:
+            mask_logits = output.mask_head_logits
+        masks = [self.occupancy(logits, batch.occ_agents, agent_mask) for logits in mask_logits]
         terms["attention_mask"] = torch.stack(masks).sum() if masks else terms["occupancy"] * 0.0
         plan_steps = output.plan.shape[1]
         if stage == "end_to_end":

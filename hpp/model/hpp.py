@@ -101,7 +101,8 @@ class HPP(nn.Module):
                          occ_joint_logits=occ["joint_logits"],
                          attention_mask_logits=occ["mask_logits"], plan=plan,
                          occ_agent_logits_decode=occ["agent_logits_decode"],
-                         occ_joint_logits_decode=occ["joint_logits_decode"])
+                         occ_joint_logits_decode=occ["joint_logits_decode"],
+                         mask_head_logits=occ["mask_head_logits"])
 
 
 class HPPExportable(nn.Module):

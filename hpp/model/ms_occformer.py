@@ -23,8 +23,13 @@ structure):
       that count.
   Masks enter attention as ``M > mask_threshold`` (0.3), restricted to valid agents; a cell
   with no agent above the threshold attends to all valid agents (the official code's rule). The
-  masks are computed from the queries *before* each stage (Mask2Former order); their logits
-  ``logit(M^l)`` are returned for supervision.
+  masks are computed from the queries *before* each stage (Mask2Former order). Returned: the
+  blended masks as ``logit(M^l)`` (what the attention uses) and, for supervision, each scale's
+  own head ``Q^l . MLP_l(H^t)^T`` (the logits of M^^l; M^^0 = M^0). The heads are supervised in
+  logit space, as Mask2Former / UniAD supervise every layer's own mask logits: through the blend
+  the gradient reaching a head is ``(1 - lambda) sigma'(logit)``-scaled, so a head pushed below
+  ``sigma ~ 1e-4`` everywhere in the first steps (the background dominates) never recovers,
+  and M^l degenerates to ``lambda Up(M^{l-1})``.
 * Logits are decoded at the decode grid and bilinearly upsampled to ``H x W``; the full-res
   joint logits are the max over agents of the upsampled per-agent logits.
 """
@@ -65,8 +70,9 @@ class MSOccFormer(nn.Module):
     ``traj_occ (B, N, M, T_occ, 2)`` and ``scores (B, N, M)`` of GTFormer level 0;
     ``agent_size (B, N, 2)`` [length, width] (for the trajectory prior).
     Returns ``q_occ (B, h, w, D)``, ``agent_logits_decode (B, T_occ, h, w, N)`` (or None),
-    ``joint_logits_decode (B, T_occ, h, w)``, ``agent_logits``/``joint_logits`` at ``H x W``
-    and ``mask_logits`` (list per scale, coarsest first, ``(B, T_occ, h_l, w_l, N)``).
+    ``joint_logits_decode (B, T_occ, h, w)``, ``agent_logits``/``joint_logits`` at ``H x W``,
+    ``mask_logits`` (the blended masks M^l) and ``mask_head_logits`` (each scale's own head
+    M^^l), both lists per scale, coarsest first, ``(B, T_occ, h_l, w_l, N)``.
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -153,9 +159,11 @@ class MSOccFormer(nn.Module):
         local_kv = [layer.project_agents(h_traj) for layer in self.local_layers] \
             if cfg.occ_local_integration else None
         plain_mask = agent_valid[:, None, None, :].expand(b, 1, 1, agent_valid.shape[1])
-        # Per scale and frame: the coarsest scale's mask logits, the finer scales' mask
-        # probabilities (turned into logits once, after the loop) and the finest states.
+        # Per scale and frame: the coarsest scale's mask logits, the finer scales' blended mask
+        # probabilities (turned into logits once, after the loop), every scale's own head logits
+        # and the finest states.
         mask_terms: list[list[torch.Tensor]] = [[] for _ in range(L)]
+        head_terms: list[list[torch.Tensor]] = [[] for _ in range(L)]
         finest = []
         for t in range(cfg.num_occ_frames):
             prob = None
@@ -165,6 +173,7 @@ class MSOccFormer(nn.Module):
                     q = self.up_norm[l - 1](q + self.up_proj[l - 1](_resize(states[l - 1], self.hw[l])))
                 if cfg.occ_attention_mask:
                     logit = torch.einsum("bhwc,bnc->bhwn", q, mask_keys[l][:, t])
+                    head_terms[l].append(logit)
                     if prob is None:
                         prob = torch.sigmoid(logit)
                         mask_terms[l].append(logit)
@@ -185,11 +194,12 @@ class MSOccFormer(nn.Module):
                                                  agent_kv=tuple(x[:, t] for x in local_kv[l - 1]))
                 states[l] = q
             finest.append(states[-1])
-        mask_logits = []
+        mask_logits, head_logits = [], []
         if cfg.occ_attention_mask:
             mask_logits = [torch.stack(m, dim=1) for m in mask_terms]              # (B, T, h_l, w_l, N)
             mask_logits[1:] = [torch.logit(p, eps=1e-6) for p in mask_logits[1:]]
-        out = {"q_occ": q_occ, "mask_logits": mask_logits}
+            head_logits = [mask_logits[0]] + [torch.stack(m, dim=1) for m in head_terms[1:]]
+        out = {"q_occ": q_occ, "mask_logits": mask_logits, "mask_head_logits": head_logits}
         full = (cfg.grid_height, cfg.grid_width)
         finest = torch.stack(finest, dim=1)                                        # (B, T, h, w, C)
         if cfg.occ_agent_conditioned:

@@ -27,6 +27,9 @@ class HPPOutput:
         attention_mask_logits: per occupancy scale, coarsest first, ``(B, T_occ, h_l, w_l, N_A)``
             logits of the learnable attention masks M^l (logit of the blended probability);
             empty when ``occ_attention_mask`` is off.
+        mask_head_logits: the same per scale, the logits of each scale's own head
+            ``M^^l = sigma(Q^l . MLP_l(H)^T)`` (``M^^0 = M^0``), which L_occ supervises; empty
+            when ``occ_attention_mask`` is off.
         plan: ``(B, T_p, 3)`` planned ego trajectory [x, y, heading].
         occ_agent_logits_decode: ``(B, T_occ, h, w, N_A)`` O^A logits at the decode grid
             (``None`` as ``occ_agent_logits``), for cheaper losses.
@@ -41,6 +44,7 @@ class HPPOutput:
     plan: torch.Tensor | None = None
     occ_agent_logits_decode: torch.Tensor | None = None
     occ_joint_logits_decode: torch.Tensor | None = None
+    mask_head_logits: list[torch.Tensor] = field(default_factory=list)
 
     @property
     def final_trajectories(self) -> torch.Tensor:

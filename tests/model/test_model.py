@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from hpp.config import get_data_config
-from hpp.losses.hpp_loss import HPPLoss
+from hpp.losses.hpp_loss import HPPLoss, LossConfig
 from hpp.model import (ABLATIONS, HPP, MODEL_INPUTS, NETWORK_SWITCHES, HPPExportable, HPPOutput,
                        get_model_config)
 from hpp.model.config import NUM_AGENT_TYPES, bev_in_channels
@@ -140,6 +140,36 @@ def test_agent_permutation_equivariance(make_batch):
         valid = batch.agent_valid[:, perm]
         _assert_close(x[..., perm].permute(0, 4, 1, 2, 3)[valid], y.permute(0, 4, 1, 2, 3)[valid], 1e-4)
     _assert_close(a.plan, b.plan, 1e-4)
+
+
+def test_mask_heads_are_what_the_blended_masks_are_made_of_and_what_the_loss_supervises(make_batch):
+    # M^l = lambda Up(M^{l-1}) + (1 - lambda) sigma(head_l); M^0 is its own head. The loss supervises
+    # the heads (logit space), not logit(M^l) of the finer scales (see hpp.losses.hpp_loss).
+    model, dc = build()
+    batch = make_batch(dc, 2, 0)
+    with torch.no_grad():
+        out = model.eval()(batch)
+    blended, heads = out.attention_mask_logits, out.mask_head_logits
+    assert len(heads) == len(blended) == model.cfg.occ_scales
+    assert torch.equal(heads[0], blended[0])
+    lam = model.cfg.mask_lambda
+    for level in range(1, len(heads)):
+        assert heads[level].shape == blended[level].shape
+        b, t, h, w, n = heads[level].shape
+        coarse = torch.sigmoid(blended[level - 1]).flatten(0, 1).permute(0, 3, 1, 2)
+        up = F.interpolate(coarse, size=(h, w), mode="bilinear", align_corners=False)
+        up = up.permute(0, 2, 3, 1).reshape(b, t, h, w, n)
+        expected = (lam * up + (1 - lam) * torch.sigmoid(heads[level])).clamp(1e-6, 1 - 1e-6)
+        torch.testing.assert_close(torch.sigmoid(blended[level]), expected, atol=1e-5, rtol=1e-4)
+    criterion = HPPLoss()
+    terms = criterion(out, batch)
+    expected = sum(criterion.occupancy(m, batch.occ_agents, batch.agent_valid) for m in heads)
+    torch.testing.assert_close(terms["attention_mask"], expected)
+    # The paper-literal variant supervises the blended masks instead.
+    literal = HPPLoss(LossConfig(mask_supervision="blended"))(out, batch)["attention_mask"]
+    expected = sum(criterion.occupancy(m, batch.occ_agents, batch.agent_valid) for m in blended)
+    torch.testing.assert_close(literal, expected)
+    assert not torch.allclose(literal, terms["attention_mask"])
 
 
 def test_every_parameter_gets_gradient(make_batch):

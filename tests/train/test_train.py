@@ -37,10 +37,12 @@ def _env() -> dict[str, str]:
     return env
 
 
-@pytest.mark.xfail(strict=True, reason="target not reached: since the decoders start at the constant-velocity "
-                   "forecast the initial loss is already low, and 10 AdamW steps cut it by ~35 % (28.0 -> 18.1), "
-                   "not the 50 % issue 4 asks for; ~68 % of the initial loss is the 5 x Dice terms of O^A and "
-                   "the attention masks, which fall only once the masks localise")
+@pytest.mark.xfail(strict=True, reason="target not reached: 10 AdamW steps cut the loss by 30-34 % (seed 0: "
+                   "28.7 -> 18.9), not the 50 % issue 4 asks for. The occupancy/mask terms (BCE + 5 x Dice, "
+                   "~2/3 of the initial loss) fall only once the mask heads learn to tell one agent's cells "
+                   "from another's (q . k of learned features; only O^A has a spatial prior), which takes "
+                   "tens of steps; the mode-score CE (~5.4) stays at log 6 because the modes start within "
+                   "millimetres of each other at the constant-velocity forecast")
 def test_ten_steps_overfit_one_real_batch(shared_data):
     torch.manual_seed(0)
     preset = get_preset("tiny", dropout=0.0)
