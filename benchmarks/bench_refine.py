@@ -5,7 +5,9 @@ and the before/after PNG of the avoidance scene.
 
 Timings are the median (and min) of repeated calls of ``refine_plan`` (setup included); the
 machine's load average before and after is recorded, as other work on the machine skews them.
-The JSON's top-level batch1/batch32 are the default backend's.
+The JSON's top-level batch1/batch32 are the default backend's. Theseus is compared when it
+imports; it is not a dependency (it needs SuiteSparse: ``apt-get install libsuitesparse-dev``,
+``pip install scikit-sparse==0.4.16 theseus-ai``).
 
     .venv/bin/python benchmarks/bench_refine.py [--json PATH] [--png PATH] [--repeats N]
 """
@@ -18,6 +20,7 @@ import os
 import statistics
 import sys
 import time
+import warnings
 
 import numpy as np
 import torch
@@ -153,6 +156,78 @@ def scipy_agreement(cfg: RefineConfig, num: int = 1) -> dict:
             "scipy_status": statuses, "scipy_nfev": nfevs}
 
 
+def theseus_comparison(cfg: RefineConfig, seeds=(5, 6, 7)) -> dict | None:
+    """Theseus (``theseus-ai``) on the identical problem, when it imports: the same residual
+    function (``MotionProblem.residuals``) as an ``AutoDiffCostFunction`` (vmap Jacobians) over
+    the 2T controls, its Levenberg-Marquardt with ellipsoidal adaptive damping (as ours:
+    lambda diag(H)) and its dense Cholesky solver, float64, batch 1: Theseus's vmap Jacobians
+    evaluate the residuals per sample, which our problems, built for a whole batch, do not
+    support, and its dense batch Jacobian for batch 32 would take 37 GB. Theseus has no box
+    limits, so the limits are widened until none is active (checked) and both solve the same
+    unconstrained problem. Timing: 20 iterations each. Answer: both run to convergence from the
+    same start and the costs are compared (the problem is not convex: they may end in different
+    local minima). Returns ``None`` when theseus does not import (it needs SuiteSparse)."""
+    try:
+        import theseus as th
+    except Exception:
+        return None
+    # functorch warns that cummin's backward and clamp_ have no batching rule (it loops instead).
+    warnings.filterwarnings("ignore", message="There is a performance drop")
+    wide = cfg.with_(min_accel=-50.0, max_accel=50.0, max_steer=1.4)
+    rows = []
+    for seed in seeds:
+        sc = {k: (v.double() if v.is_floating_point() else v) for k, v in make_scenes(1, seed).items()}
+        problem, _, _ = build_problem(sc["plan"], sc["predictions"], sc["scores"], sc["agent_valid"],
+                                      sc["occupancy"], sc["route"], sc["route_valid"],
+                                      sc["route_speed_limit"], sc["route_stop_s"],
+                                      sc["route_stop_valid"], sc["ego_status"], wide, GRID)
+        x0 = problem.initial_variables()
+        cost_fn = th.AutoDiffCostFunction(
+            [th.Vector(tensor=x0.clone(), name="controls")],
+            lambda optim_vars, aux_vars: problem.residuals(optim_vars[0].tensor),
+            problem.residuals(x0).shape[1], name="motion", autograd_mode="vmap",
+            cost_weight=th.ScaleCostWeight(torch.ones((), dtype=torch.float64)))
+        objective = th.Objective(dtype=torch.float64)
+        objective.add(cost_fn)
+
+        def run_theseus(iterations: int) -> torch.Tensor:
+            layer = th.TheseusLayer(th.LevenbergMarquardt(
+                objective, max_iterations=iterations, abs_err_tolerance=0.0, rel_err_tolerance=0.0))
+            with torch.no_grad():
+                values, info = layer.forward({"controls": x0.clone()}, optimizer_kwargs=dict(
+                    damping=cfg.damping_init, adaptive_damping=True, ellipsoidal_damping=True,
+                    track_best_solution=True))
+            return info.best_solution["controls"] if info.best_solution else values["controls"]
+
+        def run_ours(iterations: int, tolerance: float):
+            return compiled.solve_motion(problem, x0, max_iterations=iterations, tolerance=tolerance,
+                                         damping_init=cfg.damping_init, damping_min=cfg.damping_min,
+                                         damping_max=cfg.damping_max, damping_up=cfg.damping_up,
+                                         damping_down=cfg.damping_down)
+
+        def ms(fn, repeats: int) -> float:
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                fn()
+                times.append(time.perf_counter() - t0)
+            return 1000 * statistics.median(times)
+
+        run_ours(20, cfg.tolerance)                                          # warm
+        ours_ms = ms(lambda: run_ours(20, cfg.tolerance), 5)
+        theseus_ms = ms(lambda: run_theseus(20), 1)
+        x_th = run_theseus(100)
+        cost_th = float(0.5 * problem.residuals(x_th).square().sum())
+        best = run_ours(300, 1e-14)
+        on_limit = lambda x: bool(((x <= problem.lower + 1e-9) | (x >= problem.upper - 1e-9)).any())  # noqa: E731
+        rows.append({"seed": seed, "ours_ms": ours_ms, "theseus_ms": theseus_ms,
+                     "ratio": theseus_ms / ours_ms, "cost_initial": float(best.initial_cost[0]),
+                     "cost_converged_ours": float(best.cost[0]), "cost_converged_theseus": cost_th,
+                     "rel_cost_diff_converged": abs(cost_th - float(best.cost[0])) / float(best.cost[0]),
+                     "limits_active": on_limit(best.x) or on_limit(x_th)})
+    return {"ratio": statistics.median(r["ratio"] for r in rows), "per_seed": rows}
+
+
 def avoidance_png(path: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -204,11 +279,8 @@ def main() -> None:
                                "batch32": time_refine(32, bcfg, 3)}
     results = by_backend[default]
     agree = scipy_agreement(cfg)
-    try:
-        import theseus  # noqa: F401
-        theseus_ratio = None   # installed, but no identical Theseus problem is implemented yet
-    except Exception:
-        theseus_ratio = None
+    theseus = theseus_comparison(cfg)
+    theseus_ratio = None if theseus is None else theseus["ratio"]
     print(f"threads={torch.get_num_threads()}  T={T}  agents={NUM_AGENTS - 1}x{NUM_MODES} modes  "
           f"occupied cells/frame~{results['batch1']['occupied_cells_per_frame']}")
     print(f"{'backend':>9} {'batch':>6} {'ms/scene':>9} {'ms/batch':>9} {'max it':>7} {'mean it':>8}"
@@ -228,6 +300,14 @@ def main() -> None:
           f"(status {agree['scipy_status']}, {agree['scipy_nfev']} evaluations)")
     if min(agree["scipy_status"]) <= 0:
         print("WARNING: scipy did not converge; the agreement number is not meaningful")
+    if theseus is None:
+        print("theseus: not importable here (theseus-ai needs SuiteSparse to build); ratio null")
+    else:
+        for r in theseus["per_seed"]:
+            print(f"theseus, scene {r['seed']}: {r['theseus_ms']:.0f} ms vs ours {r['ours_ms']:.2f} ms"
+                  f" (20 iterations, batch 1) -> {r['ratio']:.0f}x; converged cost {r['cost_converged_theseus']:.3f}"
+                  f" vs ours {r['cost_converged_ours']:.3f} (start {r['cost_initial']:.0f}; limits active: "
+                  f"{r['limits_active']})")
     avoidance_png(args.png)
     print(f"wrote {args.png}")
     if args.json:
@@ -237,7 +317,8 @@ def main() -> None:
                            "iterations": results["batch32"]["iterations"]},
                "scipy_rel_cost_diff": agree["rel_cost_diff_converged"],
                "theseus_ratio": theseus_ratio, "backend": default,
-               "details": {**results, "by_backend": by_backend, "scipy": agree}}
+               "details": {**results, "by_backend": by_backend, "scipy": agree,
+                           "theseus": theseus}}
         with open(args.json, "w") as fh:
             json.dump(out, fh, indent=2)
         print(f"wrote {args.json}")
