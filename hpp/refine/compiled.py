@@ -25,8 +25,10 @@ It always works in float64 (the torch backend works in the problem's dtype); res
 returned in the problem's dtype. It is used for CPU tensors without autograd, which is all
 the solver ever needs: gradients come from the implicit step in torch (:mod:`hpp.refine.refine`).
 
-``numba`` is an optional dependency: :func:`available` says whether it imports; without it the
-torch backend runs.
+``numba`` is a dependency of the package, but nothing needs it to work: :func:`available` says
+whether it imports, and without it ``RefineConfig(solver_backend="auto")`` runs the torch solver.
+Numbers (``benchmarks/bench_refine.py``, 2 threads): 50-step MPC, 20 iterations, 11 ms per scene
+at batch 1 (torch: 47 ms) and 4 ms at batch 32, where the batch is split over threads.
 """
 from __future__ import annotations
 
@@ -38,7 +40,7 @@ import torch
 
 from hpp.refine.frenet import FrenetFrame
 
-try:  # optional: the torch backend covers everything without it
+try:  # the torch backend covers everything without it
     import numba
 except ImportError:  # pragma: no cover - exercised only where numba is missing
     numba = None
