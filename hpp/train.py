@@ -105,7 +105,7 @@ class HPPLightningModule(LightningModuleBase):
         self.cfg = cfg
         self.preset = get_preset(cfg.preset, cfg.ablation, **cfg.model_overrides)
         self.model = build_model(self.preset)
-        self.criterion = HPPLoss(cfg.loss)
+        self.criterion = HPPLoss(cfg.loss, occupancy_frames=self.preset.data.occupancy_frames)
         self._val_suite = None
 
     def forward(self, batch: HPPBatch):

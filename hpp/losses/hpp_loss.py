@@ -19,6 +19,7 @@ M") supervises the blended masks; ``LossConfig(mask_supervision="blended")`` doe
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import torch
 from torch import nn
@@ -72,11 +73,22 @@ class LossConfig:
 
 class HPPLoss(nn.Module):
     """Computes every term from an ``HPPOutput`` and the batch; returns a dict of scalars
-    with the total under ``"loss"``."""
+    with the total under ``"loss"``.
 
-    def __init__(self, cfg: LossConfig = LossConfig()):
+    Args:
+        cfg: the weights.
+        occupancy_frames: the data's ``occupancy_frames`` (1-based future steps). When given, an
+            agent's occupancy (O^A and the masks) is not supervised at a frame where its state is
+            unknown (``agent_future_valid`` False): the raster cannot draw an unknown state, so
+            the target there says "absent" where the truth is "not recorded". ``None``: every
+            frame of a valid agent counts.
+    """
+
+    def __init__(self, cfg: LossConfig = LossConfig(),
+                 occupancy_frames: Sequence[int] | None = None):
         super().__init__()
         self.cfg = cfg
+        self.occupancy_frames = None if occupancy_frames is None else tuple(int(f) for f in occupancy_frames)
         self.occupancy = OccupancyLoss(cfg.dice_weight, cfg.topk_ratio)
         self.imitation = ImitationLoss(cfg.score_weight, cfg.log_sigma_min, cfg.log_sigma_max)
         self.interaction = InteractionLoss(cfg.collision_distance)
@@ -102,8 +114,9 @@ class HPPLoss(nn.Module):
                                                     agent_mask))
         terms["imitation"] = torch.stack(imitation).sum()
         terms["interaction"] = torch.stack(interaction).sum() if interaction else terms["imitation"] * 0.0
+        occ_mask = self._occupancy_mask(batch)                                          # (B, T_occ, N_A)
         if output.occ_agent_logits is not None:
-            terms["occupancy"] = self.occupancy(output.occ_agent_logits, batch.occ_agents, agent_mask)
+            terms["occupancy"] = self.occupancy(output.occ_agent_logits, batch.occ_agents, occ_mask)
         else:  # ablation without agent-conditioned occupancy (Table 9 row 3): supervise the joint map
             joint_target = (batch.occ_agents & agent_mask[:, None, None, None, :]).any(-1, keepdim=True)
             any_agent = agent_mask.any(-1, keepdim=True)
@@ -111,7 +124,7 @@ class HPPLoss(nn.Module):
         mask_logits = output.attention_mask_logits
         if cfg.mask_supervision == "heads" and output.mask_head_logits:
             mask_logits = output.mask_head_logits
-        masks = [self.occupancy(logits, batch.occ_agents, agent_mask) for logits in mask_logits]
+        masks = [self.occupancy(logits, batch.occ_agents, occ_mask) for logits in mask_logits]
         terms["attention_mask"] = torch.stack(masks).sum() if masks else terms["occupancy"] * 0.0
         plan_steps = output.plan.shape[1]
         if stage == "end_to_end":
@@ -127,3 +140,18 @@ class HPPLoss(nn.Module):
             terms["loss"] = terms["loss"] + 0.0 * (output.trajectories.sum() + output.log_sigma.sum()
                                                    + output.scores.sum())
         return terms
+
+    def _occupancy_mask(self, batch: HPPBatch) -> torch.Tensor:
+        """``(B, T_occ, N_A)`` which per-agent occupancy frames are supervised."""
+        agent_mask = batch.agent_valid
+        frames = batch.occ_agents.shape[1]
+        if self.occupancy_frames is None:
+            return agent_mask[:, None, :].expand(-1, frames, -1)
+        horizon = batch.agent_future_valid.shape[-1]
+        if len(self.occupancy_frames) != frames or max(self.occupancy_frames) > horizon \
+                or min(self.occupancy_frames) < 1:
+            raise ValueError(f"occupancy_frames {self.occupancy_frames} do not fit the batch: "
+                             f"{frames} occupancy frames, future steps 1..{horizon}")
+        index = torch.tensor(self.occupancy_frames, device=agent_mask.device) - 1
+        known = batch.agent_future_valid.index_select(2, index).transpose(1, 2)     # (B, T_occ, N_A)
+        return agent_mask[:, None, :] & known

@@ -62,13 +62,16 @@ class OccupancyLoss(nn.Module):
             logits: ``(B, T, H, W, N_A)`` per-agent occupancy logits (any resolution).
             target: ``(B, T, H', W', N_A)`` binary ground truth; max-pooled to the logits'
                 resolution when coarser (a cell is occupied if any fine cell inside is).
-            agent_valid: ``(B, N_A)`` bool; padded agents are excluded.
+            agent_valid: ``(B, N_A)`` bool, padded agents are excluded; or ``(B, T, N_A)``, which
+                (agent, frame) masks count.
         """
         target = downsample_occupancy(target, logits.shape[2:4]).to(logits.dtype)
         batch, frames, height, width, agents = logits.shape
         flat_logits = logits.permute(0, 4, 1, 2, 3).reshape(batch * agents * frames, height * width)
         flat_target = target.permute(0, 4, 1, 2, 3).reshape(batch * agents * frames, height * width)
-        valid = agent_valid[:, :, None].expand(batch, agents, frames).reshape(-1)
+        if agent_valid.dim() == 2:
+            agent_valid = agent_valid[:, None, :].expand(batch, frames, agents)
+        valid = agent_valid.permute(0, 2, 1).reshape(-1)
         return (topk_bce(flat_logits, flat_target, valid, self.topk_ratio)
                 + self.dice_weight * dice_loss(flat_logits, flat_target, valid))
 

@@ -2,9 +2,12 @@
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
+import pytest
 import torch
 
+from hpp.losses.hpp_loss import HPPLoss
 from hpp.losses.imitation import ImitationLoss, positive_mode
 from hpp.losses.interaction import InteractionLoss
 from hpp.losses.occupancy import OccupancyLoss, dice_loss, downsample_occupancy, topk_bce
@@ -105,3 +108,35 @@ def test_plan_heading_term():
     valid = torch.tensor([[True]])
     assert math.isclose(PlanLoss(heading_weight=2.0)(plan, target, valid).item(), 2.0, rel_tol=1e-6)
     assert PlanLoss()(plan, target, valid).item() == 0.0
+
+
+def test_occupancy_loss_per_frame_mask_drops_exactly_those_masks():
+    torch.manual_seed(1)
+    logits = torch.randn(1, 2, 4, 4, 2)
+    target = torch.zeros(1, 2, 4, 4, 2, dtype=torch.bool)
+    target[0, :, 1, 1, :] = True
+    frame_valid = torch.tensor([[[True, True], [True, False]]])        # agent 1 unknown at frame 1
+    loss = OccupancyLoss()(logits, target, frame_valid)
+    changed = logits.clone()
+    changed[0, 1, :, :, 1] = 100.0                                      # the dropped mask
+    assert torch.allclose(loss, OccupancyLoss()(changed, target, frame_valid))
+    rows = [(0, 0), (0, 1), (1, 0)]                                     # (frame, agent) kept
+    flat_logits = torch.stack([logits[0, f, :, :, a].flatten() for f, a in rows])
+    flat_target = torch.stack([target[0, f, :, :, a].flatten() for f, a in rows])
+    keep = torch.ones(3, dtype=torch.bool)
+    expected = topk_bce(flat_logits, flat_target, keep, 0.25) + 5.0 * dice_loss(flat_logits, flat_target, keep)
+    assert torch.allclose(loss, expected)
+
+
+def test_hpp_loss_skips_occupancy_frames_whose_state_is_unknown():
+    future_valid = torch.ones(1, 3, 6, dtype=torch.bool)
+    future_valid[0, 1, 3] = False                 # agent 1 unknown at future step 4 (frame 1)
+    batch = SimpleNamespace(agent_valid=torch.tensor([[True, True, False]]),
+                            agent_future_valid=future_valid,
+                            occ_agents=torch.zeros(1, 3, 4, 4, 3, dtype=torch.bool))
+    mask = HPPLoss(occupancy_frames=(2, 4, 6))._occupancy_mask(batch)
+    expected = torch.tensor([[[True, True, False], [True, False, False], [True, True, False]]])
+    assert torch.equal(mask, expected)
+    assert torch.equal(HPPLoss()._occupancy_mask(batch), batch.agent_valid[:, None].expand(1, 3, 3))
+    with pytest.raises(ValueError, match="do not fit"):
+        HPPLoss(occupancy_frames=(2, 4, 8))._occupancy_mask(batch)

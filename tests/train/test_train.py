@@ -45,7 +45,7 @@ def overfit_losses(shared_data) -> list[float]:
     dataset = ScenarioDataset(shared_data / "womd" / "scenarionet", preset.data, split="train")
     batch = collate([dataset[i * 37] for i in range(2)])
     model = build_model(preset).train()
-    criterion = HPPLoss()
+    criterion = HPPLoss(occupancy_frames=preset.data.occupancy_frames)      # as the trainer
     optimizer = torch.optim.AdamW(model.parameters(), lr=5e-3)
     losses = []
     for _ in range(40):
