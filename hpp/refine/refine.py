@@ -275,7 +275,14 @@ def refine_plan(plan: torch.Tensor,
               *((weights or {}).values()))
     wants_grad = torch.is_grad_enabled() and any(
         isinstance(t, torch.Tensor) and t.requires_grad for t in inputs)
-    if wants_grad:
+    if plan.shape[0] == 0:          # nothing to refine (e.g. an empty last batch)
+        empty = plan.new_zeros(0)
+        result = RefineResult(plan=plan.clone(), controls=plan.new_zeros(0, plan.shape[1], 2)
+                              if cfg.problem == "motion" else None, initial_cost=empty,
+                              final_cost=empty.clone(), iterations=empty.long(),
+                              converged=empty.bool(), fallback=empty.bool(),
+                              sanitized=empty.bool())
+    elif wants_grad:
         result = _refine(plan, predictions, scores, agent_valid, occupancy, route, route_valid,
                          route_speed_limit, route_stop_s, route_stop_valid, ego_status, cfg, grid,
                          weights, needs_grad=cfg.implicit_grad != "none")

@@ -123,6 +123,9 @@ def test_garbage_inputs_never_give_nan():
     assert res.fallback.all() and res.num_fallback == 2
     assert torch.equal(res.plan, scene["plan"])
     assert counter.calls == 3 and counter.fallbacks == 2 and counter.samples == 6
+    # An empty batch: an empty result, not a crash.
+    res = refine_plan(**{k: v[:0] for k, v in scene.items()}, counter=counter)
+    assert res.plan.shape == (0, 30, 2) and res.fallback.shape == (0,) and counter.calls == 4
     # A NaN plan cannot fall back to anything: clear error.
     nan_plan = scene["plan"].clone()
     nan_plan[0, 3, 0] = float("nan")
