@@ -37,7 +37,8 @@ class LossConfig:
 
     Attributes:
         occupancy_weight: weight of L_occ on O^A.
-        mask_weight: weight of L_occ on the attention-mask heads (per scale, summed).
+        mask_weight: weight of L_occ on the attention masks (per scale, summed; which masks: see
+            ``mask_supervision``).
         dice_weight: λ_Dice inside L_occ (paper: 5).
         topk_ratio: top-k fraction of the BCE (official code: 0.25).
         imitation_weight: weight of Σ_k L^k_IL.
