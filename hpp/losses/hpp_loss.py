@@ -7,14 +7,17 @@ its resolution); L_plan on the Ego Planner's trajectory. Which agents are superv
 valid agent slot for occupancy and for L_IL (the ego too: GTFormer predicts the ego like any
 other player, paper Sec. III-D).
 
-The attention-mask term supervises each scale's own head M^^l (``output.mask_head_logits``;
-M^^0 = M^0) in logit space, not the blended masks ``M^l = λ Up(M^{l-1}) + (1-λ) M^^l`` of the
-finer scales (Mask2Former and UniAD likewise supervise each layer's own mask logits). Through
-the blend a head's gradient is scaled by σ'(its logit): in the first few steps the background
-pushes the finer heads to σ < 1e-4 on every cell, the gradient on the occupied cells falls to
-~1e-7, the heads never recover, and M^l stays λ Up(M^{l-1}). Outputs without
-``mask_head_logits`` fall back to the blended masks. The paper's wording ("L_occ ... for O^A and
-M") supervises the blended masks; ``LossConfig(mask_supervision="blended")`` does that.
+The attention-mask term supervises, as the paper says ("L_occ ... for O^A and M"), the blended
+masks ``M^l = λ Up(M^{l-1}) + (1-λ) M^^l`` the attention uses (``mask_supervision="blended"``,
+the default). ``"heads"`` supervises each scale's own head M^^l instead
+(``output.mask_head_logits``; M^^0 = M^0), in logit space, as Mask2Former and UniAD supervise each layer's
+own mask logits. Why one may want it: through the blend a head's gradient is scaled by
+σ'(its logit); on one overfitted batch the background pushes the finer heads to σ < 1e-4 on
+every cell within a few steps, the gradient on the occupied cells falls to ~1e-7 and M^l stays
+λ Up(M^{l-1}) (with "heads" the blended-mask loss of that batch is 9.7 instead of 11.0 after
+60 steps). On real data the two gave the same validation metrics after 300 steps (tiny,
+batch 8, "heads" vs "blended": occupancy AUC 38.6 vs 38.9 %, minADE 0.750 vs 0.748 m), so the
+paper's variant stays the default.
 """
 from __future__ import annotations
 
@@ -49,8 +52,8 @@ class LossConfig:
         plan_heading_weight: weight of the plan's heading term (our addition, see
             :mod:`hpp.losses.plan`).
         log_sigma_min, log_sigma_max: clamp of log σ in the NLL.
-        mask_supervision: ``"heads"`` (default) supervises each scale's own mask head M^^l,
-            ``"blended"`` the blended masks M^l the attention uses (see the module doc).
+        mask_supervision: ``"blended"`` (default, the paper) supervises the blended masks M^l
+            the attention uses, ``"heads"`` each scale's own mask head M^^l (see the module doc).
     """
     occupancy_weight: float = 1.0
     mask_weight: float = 1.0
@@ -64,7 +67,7 @@ class LossConfig:
     plan_heading_weight: float = 0.5
     log_sigma_min: float = -2.0
     log_sigma_max: float = 2.0
-    mask_supervision: str = "heads"
+    mask_supervision: str = "blended"
 
     def __post_init__(self) -> None:
         if self.mask_supervision not in ("heads", "blended"):

@@ -144,7 +144,7 @@ def test_agent_permutation_equivariance(make_batch):
 
 def test_mask_heads_are_what_the_blended_masks_are_made_of_and_what_the_loss_supervises(make_batch):
     # M^l = lambda Up(M^{l-1}) + (1 - lambda) sigma(head_l); M^0 is its own head. The loss supervises
-    # the heads (logit space), not logit(M^l) of the finer scales (see hpp.losses.hpp_loss).
+    # the blended masks (the paper) or, with mask_supervision="heads", the heads (hpp.losses.hpp_loss).
     model, dc = build()
     batch = make_batch(dc, 2, 0)
     with torch.no_grad():
@@ -162,14 +162,13 @@ def test_mask_heads_are_what_the_blended_masks_are_made_of_and_what_the_loss_sup
         expected = (lam * up + (1 - lam) * torch.sigmoid(heads[level])).clamp(1e-6, 1 - 1e-6)
         torch.testing.assert_close(torch.sigmoid(blended[level]), expected, atol=1e-5, rtol=1e-4)
     criterion = HPPLoss()
-    terms = criterion(out, batch)
-    expected = sum(criterion.occupancy(m, batch.occ_agents, batch.agent_valid) for m in heads)
-    torch.testing.assert_close(terms["attention_mask"], expected)
-    # The paper-literal variant supervises the blended masks instead.
-    literal = HPPLoss(LossConfig(mask_supervision="blended"))(out, batch)["attention_mask"]
+    literal = criterion(out, batch)["attention_mask"]
     expected = sum(criterion.occupancy(m, batch.occ_agents, batch.agent_valid) for m in blended)
     torch.testing.assert_close(literal, expected)
-    assert not torch.allclose(literal, terms["attention_mask"])
+    on_heads = HPPLoss(LossConfig(mask_supervision="heads"))(out, batch)["attention_mask"]
+    expected = sum(criterion.occupancy(m, batch.occ_agents, batch.agent_valid) for m in heads)
+    torch.testing.assert_close(on_heads, expected)
+    assert not torch.allclose(literal, on_heads)
 
 
 def test_every_parameter_gets_gradient(make_batch):

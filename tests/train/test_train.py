@@ -39,7 +39,7 @@ def _env() -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def overfit_losses(shared_data) -> list[float]:
-    """Total loss of 40 AdamW steps on one real batch (tiny, 2 WOMD samples), before each step."""
+    """Total loss of 50 AdamW steps on one real batch (tiny, 2 WOMD samples), before each step."""
     torch.manual_seed(0)
     preset = get_preset("tiny", dropout=0.0)
     dataset = ScenarioDataset(shared_data / "womd" / "scenarionet", preset.data, split="train")
@@ -48,7 +48,7 @@ def overfit_losses(shared_data) -> list[float]:
     criterion = HPPLoss(occupancy_frames=preset.data.occupancy_frames)      # as the trainer
     optimizer = torch.optim.AdamW(model.parameters(), lr=5e-3)
     losses = []
-    for _ in range(40):
+    for _ in range(50):
         optimizer.zero_grad()
         loss = criterion(model(batch), batch)["loss"]
         loss.backward()
@@ -58,23 +58,23 @@ def overfit_losses(shared_data) -> list[float]:
     return losses
 
 
-@pytest.mark.xfail(strict=True, reason="target not reached: 10 AdamW steps cut the loss by 30-34 % (seed 0: "
-                   "28.7 -> 18.9), not the 50 % issue 4 asks for. The occupancy/mask terms (BCE + 5 x Dice, "
-                   "~2/3 of the initial loss) fall only once the mask heads learn to tell one agent's cells "
-                   "from another's (q . k of learned features; only O^A has a spatial prior), which takes "
-                   "tens of steps; the mode-score CE (~5.4) stays at log 6 because the modes start within "
-                   "millimetres of each other at the constant-velocity forecast")
+@pytest.mark.xfail(strict=True, reason="target not reached: 10 AdamW steps cut the loss by 27-35 % (seed 0: "
+                   "28.0 -> 18.2), not the 50 % issue 4 asks for. The occupancy/mask terms (BCE + 5 x Dice, "
+                   "~2/3 of the initial loss) fall only once the masks learn to tell one agent's cells from "
+                   "another's (q . k of learned features; only O^A has a spatial prior), which takes tens of "
+                   "steps; the mode-score CE (~5.4) stays near log 6 while the modes start within millimetres "
+                   "of each other at the constant-velocity forecast")
 def test_ten_steps_overfit_one_real_batch(overfit_losses):
     losses = overfit_losses[:10]
     assert losses[-1] <= 0.5 * losses[0], losses
 
 
-def test_forty_steps_overfit_one_real_batch(overfit_losses):
-    """The same run halves its loss within 40 steps (seeds 0/1/2: ratios 0.40/0.42/0.42) and is
+def test_fifty_steps_overfit_one_real_batch(overfit_losses):
+    """The same run halves its loss within 50 steps (seeds 0/1/2: ratios 0.43/0.40/0.41) and is
     still falling at the end."""
     losses = overfit_losses
     assert losses[-1] <= 0.5 * losses[0], losses
-    assert losses[-1] < losses[19] < losses[9], losses
+    assert losses[-1] < losses[29] < losses[9], losses
 
 
 def _logged_losses(run_dir: Path) -> list[float]:
