@@ -15,14 +15,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import statistics
 import sys
 import time
 import warnings
 
-import numpy as np
 import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
@@ -97,17 +95,22 @@ def time_refine(B: int, cfg: RefineConfig, repeats: int) -> dict:
             "loadavg_before": load_before, "loadavg_after": os.getloadavg()}
 
 
+def float64_problem(seed: int, cfg: RefineConfig):
+    """The motion problem refine_plan would solve for ``make_scenes(1, seed)``, in float64."""
+    sc = {k: (v.double() if v.is_floating_point() else v) for k, v in make_scenes(1, seed).items()}
+    keys = ("plan", "predictions", "scores", "agent_valid", "occupancy", "route", "route_valid",
+            "route_speed_limit", "route_stop_s", "route_stop_valid", "ego_status")
+    problem, _, _ = build_problem(*(sc[k] for k in keys), cfg, GRID)
+    return problem
+
+
 def scipy_agreement(cfg: RefineConfig, num: int = 1) -> dict:
     """Same float64 problems, our LM (converged, and capped at 20 iterations) vs scipy trf."""
     from scipy.optimize import least_squares
 
     diffs, diffs20, diffs_kernel, t_scipy, statuses, nfevs = [], [], [], [], [], []
     for seed in range(num):
-        sc = {k: (v.double() if v.is_floating_point() else v) for k, v in make_scenes(1, seed + 1).items()}
-        problem, _, _ = build_problem(sc["plan"], sc["predictions"], sc["scores"], sc["agent_valid"],
-                                      sc["occupancy"], sc["route"], sc["route_valid"],
-                                      sc["route_speed_limit"], sc["route_stop_s"],
-                                      sc["route_stop_valid"], sc["ego_status"], cfg, GRID)
+        problem = float64_problem(seed + 1, cfg)
         x0 = problem.initial_variables()
         # Ours: the solver refine_plan runs (normal equations from the structured derivatives);
         # scipy gets the dense residual Jacobian.
@@ -176,11 +179,7 @@ def theseus_comparison(cfg: RefineConfig, seeds=(5, 6, 7)) -> dict | None:
     wide = cfg.with_(min_accel=-50.0, max_accel=50.0, max_steer=1.4)
     rows = []
     for seed in seeds:
-        sc = {k: (v.double() if v.is_floating_point() else v) for k, v in make_scenes(1, seed).items()}
-        problem, _, _ = build_problem(sc["plan"], sc["predictions"], sc["scores"], sc["agent_valid"],
-                                      sc["occupancy"], sc["route"], sc["route_valid"],
-                                      sc["route_speed_limit"], sc["route_stop_s"],
-                                      sc["route_stop_valid"], sc["ego_status"], wide, GRID)
+        problem = float64_problem(seed, wide)
         x0 = problem.initial_variables()
         cost_fn = th.AutoDiffCostFunction(
             [th.Vector(tensor=x0.clone(), name="controls")],

@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -302,7 +302,9 @@ def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices
     datamodule = HPPDataModuleResumable(cfg.preset, data, cfg.batch_size, cfg.num_workers, cfg.seed,
                                         cfg.every_agent_ego, max_train_samples, max_val_samples)
     if resume:
-        saved_loops = torch.load(last, map_location="cpu", weights_only=False).get("loops", {})
+        # Only the loop state is read here (Lightning loads the whole file again): mmap leaves
+        # the weights and optimiser tensors on disk.
+        saved_loops = torch.load(last, map_location="cpu", weights_only=False, mmap=True).get("loops", {})
         loader_states = saved_loops.get("fit_loop", {}).get("state_dict", {}).get("combined_loader", [])
         datamodule.resume_loader_state = loader_states[0] if loader_states else None
     if not resume and cfg.anchor_samples > 0:  # on resume the anchors come back with the weights

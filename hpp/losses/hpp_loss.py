@@ -93,6 +93,9 @@ class HPPLoss(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.occupancy_frames = None if occupancy_frames is None else tuple(int(f) for f in occupancy_frames)
+        # Their 0-based future-step indices, kept on the module's device (no copy per step).
+        self.register_buffer("occupancy_steps", None if occupancy_frames is None else
+                             torch.tensor(self.occupancy_frames) - 1, persistent=False)
         self.occupancy = OccupancyLoss(cfg.dice_weight, cfg.topk_ratio)
         self.imitation = ImitationLoss(cfg.score_weight, cfg.log_sigma_min, cfg.log_sigma_max)
         self.interaction = InteractionLoss(cfg.collision_distance)
@@ -156,6 +159,5 @@ class HPPLoss(nn.Module):
                 or min(self.occupancy_frames) < 1:
             raise ValueError(f"occupancy_frames {self.occupancy_frames} do not fit the batch: "
                              f"{frames} occupancy frames, future steps 1..{horizon}")
-        index = torch.tensor(self.occupancy_frames, device=agent_mask.device) - 1
-        known = batch.agent_future_valid.index_select(2, index).transpose(1, 2)     # (B, T_occ, N_A)
+        known = batch.agent_future_valid.index_select(2, self.occupancy_steps).transpose(1, 2)  # (B, T_occ, N_A)
         return agent_mask[:, None, :] & known

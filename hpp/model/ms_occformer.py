@@ -25,11 +25,9 @@ structure):
   with no agent above the threshold attends to all valid agents (the official code's rule). The
   masks are computed from the queries *before* each stage (Mask2Former order). Returned: the
   blended masks as ``logit(M^l)`` (what the attention uses) and, for supervision, each scale's
-  own head ``Q^l . MLP_l(H^t)^T`` (the logits of M^^l; M^^0 = M^0). The heads are supervised in
-  logit space, as Mask2Former / UniAD supervise every layer's own mask logits: through the blend
-  the gradient reaching a head is ``(1 - lambda) sigma'(logit)``-scaled, so a head pushed below
-  ``sigma ~ 1e-4`` everywhere in the first steps (the background dominates) never recovers,
-  and M^l degenerates to ``lambda Up(M^{l-1})``.
+  own head ``Q^l . MLP_l(H^t)^T`` (the logits of M^^l; M^^0 = M^0). The loss supervises the
+  blended masks (the paper) or, with ``LossConfig.mask_supervision="heads"``, the heads (see
+  :mod:`hpp.losses.hpp_loss` for why one would).
 * Logits are decoded at the decode grid and bilinearly upsampled to ``H x W``; the full-res
   joint logits are the max over agents of the upsampled per-agent logits.
 """

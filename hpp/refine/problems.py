@@ -286,7 +286,7 @@ class MotionProblem:
         self.w = weights
         self.cfg = cfg
         self.B, self.T = ctx.anchor.shape[:2]
-        B, T, n = self.B, self.T, 2 * self.T
+        B, T = self.B, self.T
         dtype, device = ctx.anchor.dtype, ctx.anchor.device
         c = _motion_constants(T, float(cfg.dt), float(cfg.wheelbase),
                               (float(cfg.min_accel), float(cfg.max_accel), float(cfg.max_steer)),
@@ -334,12 +334,27 @@ class MotionProblem:
         self._jw[8] = -Wd[:, 8, None, None]
         self._jw_lat2 = 2.0 * Wd[:, 6, None]
         self._jac_mask = c.jac_mask                                            # (11, 6, 1)
-        self._Jl = (Wd[:, :, None, None] * c.jac_mask).expand(B, -1, -1, T).contiguous()
-        # G (B, 6, T, T, 2) = d z_t / d u_{j, c}: the control rows are a constant selection,
-        # d v / d delta = 0; the rest is rewritten per evaluation (see _rollout_jacobian).
-        self._G = c.G.expand(B, -1, -1, -1, -1).contiguous()
-        # [M_t G_t | J_local^T r] stacked over (z, t): the right factor of one matmul for H, g.
-        self._MG = torch.empty(B, self._Z * T, n + 1, dtype=dtype, device=device)
+        self._G_template = c.G
+        # The scratch buffers themselves (_Jl, _G, _MG) are made on the first torch evaluation:
+        # the compiled solver (hpp.refine.compiled) never needs them.
+
+    @functools.cached_property
+    def _Jl(self) -> torch.Tensor:
+        """``(B, 11, 6, T)`` local-Jacobian scratch, constant entries (weights) filled in."""
+        Wd = self._W[..., 0].detach()
+        return (Wd[:, :, None, None] * self._jac_mask).expand(-1, -1, -1, self.T).contiguous()
+
+    @functools.cached_property
+    def _G(self) -> torch.Tensor:
+        """``(B, 6, T, T, 2)`` = d z_t / d u_{j, c}: the control rows are a constant selection,
+        d v / d delta = 0; the rest is rewritten per evaluation (see _rollout_jacobian)."""
+        return self._G_template.expand(self.B, -1, -1, -1, -1).contiguous()
+
+    @functools.cached_property
+    def _MG(self) -> torch.Tensor:
+        """``(B, 6T, n + 1)`` [M_t G_t | J_local^T r] stacked over (z, t): the right factor of
+        one matmul for H and g."""
+        return self._W.new_empty(self.B, self._Z * self.T, 2 * self.T + 1)
 
     @property
     def num_variables(self) -> int:
