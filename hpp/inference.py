@@ -55,6 +55,11 @@ def export_checkpoint(ckpt_path: str | Path, out_path: str | Path) -> Path:
     return out_path
 
 
+#: Network switches added after checkpoints had been shipped -> a parameter that only exists with
+#: the switch on. A checkpoint whose weights lack it was trained without it, so it is turned off.
+LATER_SWITCHES = {"occ_mask_prior": "occformer.mask_prior_weight"}
+
+
 def load_checkpoint(path: str | Path | None = None, map_location: str | torch.device = "cpu"):
     """Load a checkpoint → ``(model in eval mode, Preset)``; ``None`` loads :data:`DEFAULT_CHECKPOINT`."""
     from hpp.presets import build_model, get_preset
@@ -69,7 +74,11 @@ def load_checkpoint(path: str | Path | None = None, map_location: str | torch.de
         state = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
     else:
         raise ValueError(f"{path} is neither an hpp export nor a Lightning checkpoint of hpp")
-    preset = get_preset(train_cfg["preset"], train_cfg.get("ablation"), **train_cfg.get("model_overrides", {}))
+    overrides = dict(train_cfg.get("model_overrides", {}))
+    for switch, key in LATER_SWITCHES.items():
+        if key not in state and switch not in overrides:
+            overrides[switch] = False
+    preset = get_preset(train_cfg["preset"], train_cfg.get("ablation"), **overrides)
     model = build_model(preset)
     model.load_state_dict(state)
     model.eval()

@@ -37,7 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--model-override", action="append", default=[], metavar="FIELD=VALUE",
                         help="replace a ModelConfig field, e.g. dropout=0.0 (repeatable)")
     parser.add_argument("--loss-override", action="append", default=[], metavar="FIELD=VALUE",
-                        help="replace a LossConfig field, e.g. mask_supervision=heads (repeatable)")
+                        help="replace a LossConfig field, e.g. mask_supervision=blended (repeatable)")
     parser.set_defaults(func=run)
 
 

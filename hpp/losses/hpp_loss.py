@@ -7,17 +7,24 @@ its resolution); L_plan on the Ego Planner's trajectory. Which agents are superv
 valid agent slot for occupancy and for L_IL (the ego too: GTFormer predicts the ego like any
 other player, paper Sec. III-D).
 
-The attention-mask term supervises, as the paper says ("L_occ ... for O^A and M"), the blended
-masks ``M^l = λ Up(M^{l-1}) + (1-λ) M^^l`` the attention uses (``mask_supervision="blended"``,
-the default). ``"heads"`` supervises each scale's own head M^^l instead
-(``output.mask_head_logits``; M^^0 = M^0), in logit space, as Mask2Former and UniAD supervise each layer's
-own mask logits. Why one may want it: through the blend a head's gradient is scaled by
-σ'(its logit); on one overfitted batch the background pushes the finer heads to σ < 1e-4 on
-every cell within a few steps, the gradient on the occupied cells falls to ~1e-7 and M^l stays
-λ Up(M^{l-1}) (with "heads" the blended-mask loss of that batch is 9.7 instead of 11.0 after
-60 steps). On real data the two gave the same validation metrics after 300 steps (tiny,
-batch 8, "heads" vs "blended": occupancy AUC 38.6 vs 38.9 %, minADE 0.750 vs 0.748 m), so the
-paper's variant stays the default.
+The attention-mask term supervises each scale's own mask head M^^l (``mask_supervision="heads"``,
+the default; ``output.mask_head_logits``, M^^0 = M^0), in logit space, as Mask2Former and UniAD
+supervise each layer's own mask logits. **This differs from the paper**, whose L_occ is on "M",
+the blended masks ``M^l = λ Up(M^{l-1}) + (1-λ) M^^l`` the attention uses
+(``mask_supervision="blended"`` keeps that reading). Why we changed it:
+
+* The blended target has a floor that penalises correct masks. With λ = 0.5, a right coarse
+  mask (1 on the coarse cell that holds the agent) makes ``M^l >= 0.5`` on all of that cell's
+  finer cells, occupied or not: for an agent in one of four finer cells the blended Dice is at
+  least 1 - 2/(1 + 1 + 3·0.5) = 0.43 even with perfect heads. On one real batch the finer
+  scales' blended Dice stalls at 0.43-0.57 while the heads' falls to 0.17-0.26.
+* Through the blend a head's gradient is scaled by σ'(its logit): without the mask prior
+  (``ModelConfig.occ_mask_prior``) the background pushes the finer heads to σ < 1e-4 on every
+  cell within a few steps and the gradient on the occupied cells falls to ~1e-7.
+* The attention still uses the blended masks, as the paper's eq.; only the supervision moved.
+  Before the mask prior existed, 300 real training steps gave the same validation metrics
+  either way (tiny, batch 8, heads vs blended: occupancy AUC 38.6 vs 38.9 %, minADE 0.750 vs
+  0.748 m).
 """
 from __future__ import annotations
 
@@ -52,8 +59,9 @@ class LossConfig:
         plan_heading_weight: weight of the plan's heading term (our addition, see
             :mod:`hpp.losses.plan`).
         log_sigma_min, log_sigma_max: clamp of log σ in the NLL.
-        mask_supervision: ``"blended"`` (default, the paper) supervises the blended masks M^l
-            the attention uses, ``"heads"`` each scale's own mask head M^^l (see the module doc).
+        mask_supervision: ``"heads"`` (default) supervises each scale's own mask head M^^l,
+            ``"blended"`` (the paper) the blended masks M^l the attention uses (see the module
+            doc for why the default differs).
     """
     occupancy_weight: float = 1.0
     mask_weight: float = 1.0
@@ -67,7 +75,7 @@ class LossConfig:
     plan_heading_weight: float = 0.5
     log_sigma_min: float = -2.0
     log_sigma_max: float = 2.0
-    mask_supervision: str = "blended"
+    mask_supervision: str = "heads"
 
     def __post_init__(self) -> None:
         if self.mask_supervision not in ("heads", "blended"):

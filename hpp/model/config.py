@@ -112,6 +112,10 @@ class ModelConfig:
             eq. 3 get a learned-weight prior ``w * log(eps + sum_m p_m N(cell; y_m,t, s_a))`` that
             splats each agent's marginal modes onto the grid, which ties O^A to the marginal
             predictions from the first step on (the paper learns that tie from data alone).
+        occ_mask_prior: our addition (not a paper row): the same splat, max-pooled to each
+            scale, enters every attention-mask head's logits with a learned weight and offset
+            per scale, so the masks M^l start around each agent's predicted positions (the paper
+            learns them from q . k alone). Checkpoints made without it load with it off.
         offset_scale_m: the trajectory and plan decoders output offsets (from the
             constant-velocity extrapolation) in units of this many metres; with Adam this sets
             how fast metre-sized offsets are learned.
@@ -168,6 +172,7 @@ class ModelConfig:
     occ_attention_mask: bool = True
     planner_ego_status: bool = True
     occ_trajectory_prior: bool = True
+    occ_mask_prior: bool = True
     offset_scale_m: float = 5.0
     collision_loss: bool = True
     guide_occupancy: bool = True
@@ -230,7 +235,8 @@ ABLATIONS: dict[str, dict[str, Any]] = {
 NETWORK_SWITCHES = ("occ_score_scaling", "occ_motion_fusion", "occ_agent_conditioned",
                     "gt_score_scaling", "gt_reasoning", "gt_mode2occ", "planner_motion",
                     "planner_occ", "occ_global_integration", "occ_local_integration",
-                    "occ_attention_mask", "planner_ego_status", "occ_trajectory_prior")
+                    "occ_attention_mask", "planner_ego_status", "occ_trajectory_prior",
+                    "occ_mask_prior")
 
 #: Per-preset overrides of the Table 12 defaults.
 MODEL_PRESETS: dict[str, dict[str, Any]] = {

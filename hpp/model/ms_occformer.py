@@ -21,13 +21,18 @@ structure):
       under the mask -> ``Q^{l,t}``;
     - eq. 3 ``O^A_t = Q^{L,t} . MLP(H^t)^T`` (logits), ``O_t = max_A O^A_t`` over the agents
       that count.
+  With ``occ_mask_prior`` (our addition, like the O^A prior below) every head's logits get
+  ``w_l log(eps + maxpool_l(mixture)) + b_l``, the agents' marginal modes splatted onto the
+  grid and max-pooled to the scale: the masks start where the agents are going instead of
+  having to learn that from q . k (on one real batch a fresh model's mask loss is 8.6 with the
+  prior, 15.2 without, and 9-10 after the shipped checkpoint's 2,400 training steps without).
   Masks enter attention as ``M > mask_threshold`` (0.3), restricted to valid agents; a cell
   with no agent above the threshold attends to all valid agents (the official code's rule). The
   masks are computed from the queries *before* each stage (Mask2Former order). Returned: the
   blended masks as ``logit(M^l)`` (what the attention uses) and, for supervision, each scale's
-  own head ``Q^l . MLP_l(H^t)^T`` (the logits of M^^l; M^^0 = M^0). The loss supervises the
-  blended masks (the paper) or, with ``LossConfig.mask_supervision="heads"``, the heads (see
-  :mod:`hpp.losses.hpp_loss` for why one would).
+  own head ``Q^l . MLP_l(H^t)^T`` (+ the mask prior; the logits of M^^l; M^^0 = M^0). The
+  loss supervises the heads by default, or the blended masks as the paper with
+  ``LossConfig.mask_supervision="blended"`` (see :mod:`hpp.losses.hpp_loss` for why).
 * Logits are decoded at the decode grid and bilinearly upsampled to ``H x W``; the full-res
   joint logits are the max over agents of the upsampled per-agent logits.
 """
@@ -51,6 +56,11 @@ def _resize(x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
         return x
     y = F.interpolate(x.permute(0, 3, 1, 2), size=hw, mode="bilinear", align_corners=False)
     return y.permute(0, 2, 3, 1)
+
+
+def log_prior(mixture: torch.Tensor) -> torch.Tensor:
+    """``log(1e-4 + mixture)``: the floor keeps cells far from every mode at a finite logit."""
+    return mixture.add(1e-4).log_()
 
 
 def _heads(dim: int, max_heads: int) -> int:
@@ -105,21 +115,26 @@ class MSOccFormer(nn.Module):
             self.occ_mlp = MLP(d, d, dims[-1])
         else:
             self.joint_head = nn.Linear(dims[-1], 1)
-        if cfg.occ_trajectory_prior:
+        if cfg.occ_trajectory_prior or cfg.occ_mask_prior:
             cell_xy = grid_cell_positions(cfg, (cfg.grid_height, cfg.grid_width))
             # x depends on the row only and y on the column only (hpp.config's convention), so
             # the Gaussian bumps factor into a row term times a column term.
             self.register_buffer("row_x", cell_xy[:, 0, 0].contiguous(), persistent=False)
             self.register_buffer("col_y", cell_xy[0, :, 1].contiguous(), persistent=False)
+        if cfg.occ_trajectory_prior:
             self.prior_weight = nn.Parameter(torch.ones(()))
             self.prior_bias = nn.Parameter(torch.zeros(()))
+        if cfg.occ_mask_prior and cfg.occ_attention_mask:
+            # One learned weight and offset per scale, as the O^A prior's.
+            self.mask_prior_weight = nn.Parameter(torch.ones(L))
+            self.mask_prior_bias = nn.Parameter(torch.zeros(L))
 
-    def trajectory_prior(self, traj_occ: torch.Tensor, scores: torch.Tensor, agent_size: torch.Tensor) -> torch.Tensor:
-        """``log(eps + sum_m p_m exp(-|c - y_m,t|^2 / (2 s^2)))`` per cell ``c`` of the full grid:
-        ``(B, T_occ, N, H, W)`` (agents before the grid), eps = 1e-4; ``s`` = half the geometric mean of the agent's
-        length and width (at least 0.5 m), so the bump covers about the agent's box. Trajectories
-        and scores are detached: the prior conditions the occupancy, it does not train the
-        trajectories.
+    def trajectory_mixture(self, traj_occ: torch.Tensor, scores: torch.Tensor, agent_size: torch.Tensor) -> torch.Tensor:
+        """``sum_m p_m exp(-|c - y_m,t|^2 / (2 s^2))`` per cell ``c`` of the full grid:
+        ``(B, T_occ, N, H, W)`` (agents before the grid), in [0, 1]; ``s`` = half the geometric
+        mean of the agent's length and width (at least 0.5 m), so the bump covers about the
+        agent's box. Trajectories and scores are detached: the priors condition the occupancy,
+        they do not train the trajectories.
 
         The isotropic Gaussian separates, ``exp(-dx^2/2s^2) exp(-dy^2/2s^2)``, so the mixture is
         one batched ``(H x M) @ (M x W)`` product per agent and frame instead of an
@@ -131,8 +146,23 @@ class MSOccFormer(nn.Module):
         row_term = torch.exp(-(self.row_x - traj[..., 0:1]).pow(2) * inv_two_var)    # (B, N, T, M, H)
         col_term = torch.exp(-(self.col_y - traj[..., 1:2]).pow(2) * inv_two_var)    # (B, N, T, M, W)
         row_term = row_term * prob[:, :, None, :, None]
-        mixture = torch.einsum("bntmh,bntmw->btnhw", row_term, col_term)             # (B, T, N, H, W)
-        return mixture.add_(1e-4).log_()      # in place: nothing upstream requires a gradient
+        return torch.einsum("bntmh,bntmw->btnhw", row_term, col_term)               # (B, T, N, H, W)
+
+    def trajectory_prior(self, traj_occ: torch.Tensor, scores: torch.Tensor, agent_size: torch.Tensor) -> torch.Tensor:
+        """The O^A prior ``log(eps + mixture)``, eps = 1e-4: ``(B, T_occ, N, H, W)``."""
+        return log_prior(self.trajectory_mixture(traj_occ, scores, agent_size))
+
+    def mask_priors(self, mixture: torch.Tensor) -> list[torch.Tensor]:
+        """The attention-mask priors, per scale coarsest first ``(B, T_occ, h_l, w_l, N)``:
+        ``log(eps + max over the cell's pixels of the mixture)``. Max-pooled as the masks'
+        targets are (a coarse cell is occupied if any of its pixels is)."""
+        b, t, n, hh, ww = mixture.shape
+        flat = mixture.reshape(b * t * n, 1, hh, ww)
+        out = []
+        for h, w in self.hw:
+            pooled = F.adaptive_max_pool2d(flat, (h, w)).view(b, t, n, h, w)
+            out.append(log_prior(pooled).permute(0, 1, 3, 4, 2))
+        return out
 
     def _attn_mask(self, prob: torch.Tensor, agent_valid: torch.Tensor) -> torch.Tensor:
         valid = agent_valid[:, None, None, :]
@@ -156,6 +186,14 @@ class MSOccFormer(nn.Module):
         global_kv = self.global_layer.project_memory(h_traj) if cfg.occ_global_integration else None
         local_kv = [layer.project_agents(h_traj) for layer in self.local_layers] \
             if cfg.occ_local_integration else None
+        use_mask_prior = cfg.occ_mask_prior and cfg.occ_attention_mask
+        mixture = None
+        if (cfg.occ_trajectory_prior and cfg.occ_agent_conditioned) or use_mask_prior:
+            if agent_size is None:
+                raise ValueError("the occupancy priors (occ_trajectory_prior, occ_mask_prior) need "
+                                 "agent_size (B, N, 2)")
+            mixture = self.trajectory_mixture(traj_occ, scores, agent_size)      # (B, T, N, H, W)
+        mask_prior = self.mask_priors(mixture) if use_mask_prior else None
         plain_mask = agent_valid[:, None, None, :].expand(b, 1, 1, agent_valid.shape[1])
         # Per scale and frame: the coarsest scale's mask logits, the finer scales' blended mask
         # probabilities (turned into logits once, after the loop), every scale's own head logits
@@ -171,6 +209,8 @@ class MSOccFormer(nn.Module):
                     q = self.up_norm[l - 1](q + self.up_proj[l - 1](_resize(states[l - 1], self.hw[l])))
                 if cfg.occ_attention_mask:
                     logit = torch.einsum("bhwc,bnc->bhwn", q, mask_keys[l][:, t])
+                    if mask_prior is not None:
+                        logit = logit + self.mask_prior_weight[l] * mask_prior[l][:, t] + self.mask_prior_bias[l]
                     head_terms[l].append(logit)
                     if prob is None:
                         prob = torch.sigmoid(logit)
@@ -211,9 +251,7 @@ class MSOccFormer(nn.Module):
             up = F.interpolate(src.view(b, t_occ * n, h, w), size=full,
                                mode="bilinear", align_corners=False).view(b, t_occ, n, *full)
             if cfg.occ_trajectory_prior:
-                if agent_size is None:
-                    raise ValueError("occ_trajectory_prior needs agent_size (B, N, 2)")
-                up = torch.addcmul(up, self.trajectory_prior(traj_occ, scores, agent_size), self.prior_weight)
+                up = torch.addcmul(up, log_prior(mixture), self.prior_weight)
             empty = torch.full((), EMPTY_LOGIT, dtype=logits.dtype, device=logits.device)
             count = joint_valid[:, None, :, None, None]
             out["agent_logits_decode"] = logits.permute(0, 1, 3, 4, 2)

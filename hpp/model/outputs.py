@@ -28,8 +28,8 @@ class HPPOutput:
             logits of the learnable attention masks M^l (logit of the blended probability);
             empty when ``occ_attention_mask`` is off.
         mask_head_logits: the same per scale, the logits of each scale's own head
-            ``M^^l = sigma(Q^l . MLP_l(H)^T)`` (``M^^0 = M^0``), supervised instead of the
-            blended masks with ``LossConfig.mask_supervision="heads"``; empty when
+            ``M^^l = sigma(Q^l . MLP_l(H)^T [+ mask prior])`` (``M^^0 = M^0``), what the loss
+            supervises by default (``LossConfig.mask_supervision="heads"``); empty when
             ``occ_attention_mask`` is off.
         plan: ``(B, T_p, 3)`` planned ego trajectory [x, y, heading].
         occ_agent_logits_decode: ``(B, T_occ, h, w, N_A)`` O^A logits at the decode grid

@@ -144,7 +144,7 @@ def test_agent_permutation_equivariance(make_batch):
 
 def test_mask_heads_are_what_the_blended_masks_are_made_of_and_what_the_loss_supervises(make_batch):
     # M^l = lambda Up(M^{l-1}) + (1 - lambda) sigma(head_l); M^0 is its own head. The loss supervises
-    # the blended masks (the paper) or, with mask_supervision="heads", the heads (hpp.losses.hpp_loss).
+    # the heads (default) or, with mask_supervision="blended", the blended masks (hpp.losses.hpp_loss).
     model, dc = build()
     batch = make_batch(dc, 2, 0)
     with torch.no_grad():
@@ -161,11 +161,12 @@ def test_mask_heads_are_what_the_blended_masks_are_made_of_and_what_the_loss_sup
         up = up.permute(0, 2, 3, 1).reshape(b, t, h, w, n)
         expected = (lam * up + (1 - lam) * torch.sigmoid(heads[level])).clamp(1e-6, 1 - 1e-6)
         torch.testing.assert_close(torch.sigmoid(blended[level]), expected, atol=1e-5, rtol=1e-4)
-    criterion = HPPLoss()
+    criterion = HPPLoss(LossConfig(mask_supervision="blended"))
     literal = criterion(out, batch)["attention_mask"]
     expected = sum(criterion.occupancy(m, batch.occ_agents, batch.agent_valid) for m in blended)
     torch.testing.assert_close(literal, expected)
-    on_heads = HPPLoss(LossConfig(mask_supervision="heads"))(out, batch)["attention_mask"]
+    assert HPPLoss().cfg.mask_supervision == "heads"
+    on_heads = HPPLoss()(out, batch)["attention_mask"]
     expected = sum(criterion.occupancy(m, batch.occ_agents, batch.agent_valid) for m in heads)
     torch.testing.assert_close(on_heads, expected)
     assert not torch.allclose(literal, on_heads)

@@ -49,3 +49,53 @@ def test_prior_peaks_at_the_predicted_cell():
     assert abs(col - (cfg.ego_col + 4.0 * cfg.pixels_per_meter)) <= 1
     assert math.isclose(float(prior.max()), math.log(1 + 1e-4), abs_tol=0.05)   # the bump is ~1 there
     assert float(prior.min()) < math.log(2e-4)                                    # and ~eps far away
+
+
+def test_mask_priors_are_the_mixture_max_pooled_to_each_scale():
+    cfg = get_model_config("tiny")
+    occ = MSOccFormer(cfg)
+    g = torch.Generator().manual_seed(1)
+    b, n, m, t = 2, cfg.num_agents, cfg.num_modes, cfg.num_occ_frames
+    traj = torch.randn(b, n, m, t, 2, generator=g) * 12
+    mixture = occ.trajectory_mixture(traj, torch.randn(b, n, m, generator=g), torch.rand(b, n, 2, generator=g) * 5)
+    priors = occ.mask_priors(mixture)
+    assert len(priors) == cfg.occ_scales
+    for level, prior in enumerate(priors):
+        h, w = cfg.scale_hw(level)
+        fh, fw = cfg.grid_height // h, cfg.grid_width // w
+        # Each coarse cell's value: the largest mixture value among its fh x fw pixels.
+        blocks = mixture.reshape(b, t, n, h, fh, w, fw).amax(dim=(4, 6))             # (B, T, N, h, w)
+        assert prior.shape == (b, t, h, w, n)
+        torch.testing.assert_close(prior, torch.log(blocks + 1e-4).permute(0, 1, 3, 4, 2))
+
+
+def test_mask_prior_enters_every_head_with_its_scale_weight_and_offset(make_batch):
+    """At the first frame the coarsest head sees the same queries with or without the prior, so
+    the two models' head logits differ by exactly w_0 * prior_0 + b_0; the switch off removes the
+    parameters (old checkpoints load with it off, see hpp.inference.LATER_SWITCHES)."""
+    from hpp.model import HPP
+    from hpp.model.config import get_data_config
+    from tests.model.test_model import _shared_state
+    dc = get_data_config("tiny")
+    cfg = get_model_config("tiny", dc, dropout=0.0)
+    torch.manual_seed(0)
+    with_prior, without = HPP(cfg).eval(), HPP(cfg.with_(occ_mask_prior=False)).eval()
+    assert not hasattr(without.occformer, "mask_prior_weight")
+    _shared_state(with_prior, without)
+    occ = with_prior.occformer
+    with torch.no_grad():
+        occ.mask_prior_weight.copy_(torch.tensor([1.7, 0.8, 1.2]))
+        occ.mask_prior_bias.copy_(torch.tensor([0.4, -0.3, 0.2]))
+    batch = make_batch(dc, 2, 3)
+    with torch.no_grad():
+        a, z = with_prior(batch), without(batch)
+        # The prior the first model used, from its level-0 trajectories and scores.
+        traj_occ = a.trajectories[0].index_select(3, with_prior.occ_index)
+        size = batch.agent_history[:, :, -1, 6:8]
+        prior0 = occ.mask_priors(occ.trajectory_mixture(traj_occ, a.scores[0], size))[0]
+    expected = z.mask_head_logits[0][:, 0] + 1.7 * prior0[:, 0] + 0.4
+    torch.testing.assert_close(a.mask_head_logits[0][:, 0], expected, rtol=1e-4, atol=1e-4)
+    # Where an agent is headed the coarse prior is near log 1, elsewhere near log 1e-4.
+    valid = batch.agent_valid[:, None, None, None, :].expand_as(prior0)
+    assert float(prior0[valid].max()) > -1.0 and float(prior0[valid].min()) < -8.0
+    assert not torch.allclose(a.mask_head_logits[2], z.mask_head_logits[2])

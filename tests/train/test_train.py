@@ -41,8 +41,9 @@ def _env() -> dict[str, str]:
 @pytest.fixture(scope="module")
 def overfit_losses(shared_data) -> list[float]:
     """Total loss of 50 AdamW steps on one real batch (tiny, 2 WOMD samples), before each step.
-    One thread, whatever the suite set before: at this learning rate the run is sensitive to the
-    order of float reductions, so the thread count would change the numbers."""
+    One thread, whatever the suite set before: over 50 steps the run is sensitive to the order of
+    float reductions, so the thread count would change the numbers. lr 2e-3: the best of a sweep
+    for the 10-step target (larger rates overshoot, the plan loss rises)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -58,7 +59,7 @@ def _overfit_run(shared_data) -> list[float]:
     batch = collate([dataset[i * 37] for i in range(2)])
     model = build_model(preset).train()
     criterion = HPPLoss(occupancy_frames=preset.data.occupancy_frames)      # as the trainer
-    optimizer = torch.optim.AdamW(model.parameters(), lr=5e-3)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=2e-3)
     losses = []
     for _ in range(50):
         optimizer.zero_grad()
@@ -70,23 +71,20 @@ def _overfit_run(shared_data) -> list[float]:
     return losses
 
 
-@pytest.mark.xfail(strict=True, reason="target not reached: 10 AdamW steps cut the loss by 27-35 % (seed 0: "
-                   "28.0 -> 18.2), not the 50 % issue 4 asks for. The occupancy/mask terms (BCE + 5 x Dice, "
-                   "~2/3 of the initial loss) fall only once the masks learn to tell one agent's cells from "
-                   "another's (q . k of learned features; only O^A has a spatial prior), which takes tens of "
-                   "steps; the mode-score CE (~5.4) stays near log 6 while the modes start within millimetres "
-                   "of each other at the constant-velocity forecast")
 def test_ten_steps_overfit_one_real_batch(overfit_losses):
-    losses = overfit_losses[:10]
-    assert losses[-1] <= 0.5 * losses[0], losses
+    """Issue 4's target: 10 steps halve the loss. ``losses[k]`` is the loss after k steps; seed 0:
+    19.7 -> 8.8 (ratio 0.45; 0.48 after 9 steps). Not a wide margin: seeds 1 and 2 give 0.50
+    and 0.49, lr 3e-3 0.48-0.54, lr 1.5e-3 0.52-0.56, lr 5e-3 0.49-0.57 (seeds 0-2)."""
+    losses = overfit_losses
+    assert losses[10] <= 0.5 * losses[0], losses[:11]
 
 
 def test_fifty_steps_overfit_one_real_batch(overfit_losses):
-    """The same run halves its loss within 50 steps (ratio below 0.5 from step 26 on, at best
-    0.40; the last steps fluctuate by ~0.1 at this learning rate, hence the best of the last ten)
-    and is still falling (median of the last ten steps below that of steps 10-19)."""
+    """The same run keeps falling: within 50 steps it reaches a fifth of the initial loss (0.14
+    at best; the last steps fluctuate by ~1 at this learning rate, hence the best of the last
+    ten) and the median of the last ten steps is below that of steps 10-19 (3.1 vs 7.8)."""
     losses = overfit_losses
-    assert min(losses[-10:]) <= 0.5 * losses[0], losses
+    assert min(losses[-10:]) <= 0.2 * losses[0], losses
     assert statistics.median(losses[-10:]) < statistics.median(losses[10:20]), losses
 
 
