@@ -32,3 +32,31 @@ def test_checkpoint_without_a_later_switch_loads_with_it_off(tmp_path):
                 "state_dict": new.state_dict()}, path)
     assert load_checkpoint(path)[1].model.occ_mask_prior is True
     assert set(LATER_SWITCHES) == {"occ_mask_prior"}
+
+
+def test_shipped_checkpoint_beats_constant_velocity_on_real_val_samples(shared_data):
+    """The shipped model is a trained one: on the first 48 samples of the val split it beats the
+    constant-velocity forecast by a margin on minADE and minFDE (>= 20 %), plan L2 @3 s (>= 5 %)
+    and occupancy AUC (>= 1 point); the full split's numbers are in docs/model_card_tiny.md. An
+    untrained network starts at the constant-velocity forecast (the decoders output offsets from
+    it), within 0.3 % of its numbers on each, so it fails every margin."""
+    from torch.utils.data import DataLoader, Subset
+
+    from hpp.data.batch import collate
+    from hpp.data.dataset import ScenarioDataset
+    from hpp.inference import constant_velocity, predict
+    from hpp.metrics.suite import EvalSuite
+
+    model, preset = load_checkpoint()
+    dataset = ScenarioDataset(shared_data / "womd", preset.data, split="val")
+    loader = DataLoader(Subset(dataset, range(48)), batch_size=16, collate_fn=collate)
+    ours, cv_suite = EvalSuite(preset.data), EvalSuite(preset.data)
+    for batch in loader:
+        pred, cv = predict(model, batch, preset.data), constant_velocity(batch, preset.data)
+        ours.update(batch, pred.trajectories, pred.scores, pred.final_plan, pred.occupancy, None, pred.flow)
+        cv_suite.update(batch, cv.trajectories, cv.scores, cv.plan, cv.occupancy, None, cv.flow)
+    a, b = ours.compute(), cv_suite.compute()
+    assert a["motion"]["minADE"] <= 0.8 * b["motion"]["minADE"], (a["motion"], b["motion"])
+    assert a["motion"]["minFDE"] <= 0.8 * b["motion"]["minFDE"], (a["motion"], b["motion"])
+    assert a["planning"]["l2_3s"] <= 0.95 * b["planning"]["l2_3s"], (a["planning"], b["planning"])
+    assert a["occupancy"]["auc_observed"] >= b["occupancy"]["auc_observed"] + 0.01, (a["occupancy"], b["occupancy"])
