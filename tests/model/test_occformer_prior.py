@@ -22,14 +22,19 @@ def _direct_prior(cfg, traj, scores, size):
     return torch.log(mixture + 1e-4).permute(0, 2, 1, 3, 4)                               # (B, T, N, H, W)
 
 
+def _random_modes(cfg, seed: int, b: int = 2):
+    """Random ``traj (B, N, M, T_occ, 2)`` within ~12 m, score logits and box sizes (up to 5 m)."""
+    g = torch.Generator().manual_seed(seed)
+    n, m, t = cfg.num_agents, cfg.num_modes, cfg.num_occ_frames
+    return (torch.randn(b, n, m, t, 2, generator=g) * 12, torch.randn(b, n, m, generator=g),
+            torch.rand(b, n, 2, generator=g) * 5)
+
+
 def test_separable_prior_equals_the_direct_mixture():
     cfg = get_model_config("tiny")
     occ = MSOccFormer(cfg)
-    g = torch.Generator().manual_seed(0)
-    b, n, m, t = 2, cfg.num_agents, cfg.num_modes, cfg.num_occ_frames
-    traj = torch.randn(b, n, m, t, 2, generator=g) * 12
-    scores = torch.randn(b, n, m, generator=g)
-    size = torch.rand(b, n, 2, generator=g) * 5
+    traj, scores, size = _random_modes(cfg, 0)
+    b, n, t = 2, cfg.num_agents, cfg.num_occ_frames
     size[0, 0] = 0.0                                      # degenerate box: the 0.5 m floor applies
     fast = occ.trajectory_prior(traj, scores, size)
     assert fast.shape == (b, t, n, cfg.grid_height, cfg.grid_width)
@@ -54,10 +59,8 @@ def test_prior_peaks_at_the_predicted_cell():
 def test_mask_priors_are_the_mixture_max_pooled_to_each_scale():
     cfg = get_model_config("tiny")
     occ = MSOccFormer(cfg)
-    g = torch.Generator().manual_seed(1)
-    b, n, m, t = 2, cfg.num_agents, cfg.num_modes, cfg.num_occ_frames
-    traj = torch.randn(b, n, m, t, 2, generator=g) * 12
-    mixture = occ.trajectory_mixture(traj, torch.randn(b, n, m, generator=g), torch.rand(b, n, 2, generator=g) * 5)
+    mixture = occ.trajectory_mixture(*_random_modes(cfg, 1))
+    b, n, t = 2, cfg.num_agents, cfg.num_occ_frames
     priors = occ.mask_priors(mixture)
     assert len(priors) == cfg.occ_scales
     for level, prior in enumerate(priors):
