@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -80,9 +80,32 @@ class TrainConfig:
 
     @staticmethod
     def from_dict(values: dict[str, Any]) -> "TrainConfig":
+        """From :meth:`to_dict`'s form. A saved loss config that predates a field of
+        :data:`LATER_LOSS_FIELDS` gets the value that run trained with, not today's default."""
         values = dict(values)
-        values["loss"] = LossConfig(**values.get("loss", {}))
+        loss = dict(values.get("loss", {}))
+        if loss:
+            for name, legacy in LATER_LOSS_FIELDS.items():
+                loss.setdefault(name, legacy)
+        values["loss"] = LossConfig(**loss)
         return TrainConfig(**values)
+
+
+#: LossConfig fields added after runs had been saved -> the behaviour of the code before them
+#: (``mask_supervision``: the blended masks were supervised until the default became "heads").
+LATER_LOSS_FIELDS = {"mask_supervision": "blended"}
+
+
+def _resumed_model_overrides(cfg: TrainConfig, state: dict[str, Any]) -> TrainConfig:
+    """Turn off the network switches of :data:`hpp.inference.LATER_SWITCHES` that the run's
+    checkpoint was made without (its weights lack their parameters), so an older run resumes
+    with its own network."""
+    from hpp.inference import LATER_SWITCHES
+    overrides = dict(cfg.model_overrides)
+    for switch, key in LATER_SWITCHES.items():
+        if f"model.{key}" not in state and switch not in overrides:
+            overrides[switch] = False
+    return cfg if overrides == cfg.model_overrides else replace(cfg, model_overrides=overrides)
 
 
 def _require_lightning() -> None:
@@ -293,6 +316,10 @@ def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices
         saved = TrainConfig.from_dict(json.loads(config_path.read_text())["train"])
         if saved != cfg:
             cfg = saved  # the run's own config wins on resume
+        # Only the loop state and the parameter names are read here (Lightning loads the whole
+        # file again): mmap leaves the weights and optimiser tensors on disk.
+        saved_ckpt = torch.load(last, map_location="cpu", weights_only=False, mmap=True)
+        cfg = _resumed_model_overrides(cfg, saved_ckpt.get("state_dict", {}))
     else:
         config_path.write_text(json.dumps({"train": cfg.to_dict(), "data": [str(p) for p in data],
                                            "devices": devices, "num_nodes": num_nodes, "strategy": strategy,
@@ -302,9 +329,7 @@ def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices
     datamodule = HPPDataModuleResumable(cfg.preset, data, cfg.batch_size, cfg.num_workers, cfg.seed,
                                         cfg.every_agent_ego, max_train_samples, max_val_samples)
     if resume:
-        # Only the loop state is read here (Lightning loads the whole file again): mmap leaves
-        # the weights and optimiser tensors on disk.
-        saved_loops = torch.load(last, map_location="cpu", weights_only=False, mmap=True).get("loops", {})
+        saved_loops = saved_ckpt.get("loops", {})
         loader_states = saved_loops.get("fit_loop", {}).get("state_dict", {}).get("combined_loader", [])
         datamodule.resume_loader_state = loader_states[0] if loader_states else None
     if not resume and cfg.anchor_samples > 0:  # on resume the anchors come back with the weights

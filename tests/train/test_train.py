@@ -18,7 +18,7 @@ pytest.importorskip("lightning")
 
 from hpp.data.batch import collate  # noqa: E402
 from hpp.data.dataset import ScenarioDataset  # noqa: E402
-from hpp.losses.hpp_loss import HPPLoss  # noqa: E402
+from hpp.losses.hpp_loss import HPPLoss, LossConfig  # noqa: E402
 from hpp.presets import build_model, get_preset  # noqa: E402
 from hpp.train import TrainConfig, train  # noqa: E402
 
@@ -167,3 +167,30 @@ def test_ddp_two_cpu_processes_agree_on_metrics(shared_data, tmp_path):
     ranks = [json.loads((out / f"val_metrics_rank{r}.json").read_text()) for r in range(2)]
     assert ranks[0] == ranks[1]
     assert "val/motion/minADE" in ranks[0] and ranks[0]["step"] == 3  # 12 samples / (2 ranks x 2)
+
+
+def test_a_run_saved_before_the_mask_prior_resumes_with_its_own_network_and_loss(shared_data, tmp_path):
+    """A run whose config and checkpoint predate ``occ_mask_prior`` and ``mask_supervision``
+    (simulated: trained with the prior off, then both fields removed from what was saved)
+    resumes with the prior off and the blended-mask supervision it was trained with."""
+    from hpp.train import LATER_LOSS_FIELDS, TrainConfig as Config
+
+    cfg = TrainConfig(preset="tiny", epochs=3, batch_size=2, seed=3, anchor_samples=20, checkpoint_every_n_steps=2,
+                      model_overrides={"occ_mask_prior": False}, loss=LossConfig(mask_supervision="blended"))
+    kwargs = dict(max_train_samples=8, max_val_samples=2, enable_progress_bar=False)
+    data = [shared_data / "womd" / "scenarionet"]
+    run = tmp_path / "old"
+    train(cfg, data, run, max_steps=2, **kwargs)
+    config = json.loads((run / "config.json").read_text())
+    del config["train"]["model_overrides"]["occ_mask_prior"]
+    del config["train"]["loss"]["mask_supervision"]
+    (run / "config.json").write_text(json.dumps(config))
+    assert Config.from_dict(config["train"]).loss.mask_supervision == LATER_LOSS_FIELDS["mask_supervision"]
+    assert Config.from_dict({"preset": "tiny"}).loss.mask_supervision == "heads"     # today's default
+    train(cfg, data, run, max_steps=4, resume=True, **kwargs)
+    final = torch.load(run / "checkpoints" / "last.ckpt", weights_only=False)
+    assert final["global_step"] == 4
+    saved = final["hyper_parameters"]["train_cfg"]
+    assert saved["model_overrides"] == {"occ_mask_prior": False}
+    assert saved["loss"]["mask_supervision"] == "blended"
+    assert not any("mask_prior" in key for key in final["state_dict"])
