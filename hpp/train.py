@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
@@ -296,6 +297,21 @@ def training_endpoints(dataset, max_samples: int, seed: int = 0):
     return np.concatenate(ends), np.concatenate(kinds)
 
 
+def _warn_if_epoch_counted_done(saved_ckpt: dict[str, Any], loader_state: dict[str, Any] | None,
+                                path: Path) -> None:
+    """A last.ckpt written when ``--max-steps`` stopped a run mid-epoch says (Lightning's fit loop)
+    that the epoch is finished while the loader says it is not (Lightning issue #19617 and
+    relatives): the resumed run then trains one partial epoch less than an uninterrupted one.
+    Kill -9 and step checkpoints are not affected. Said, not hidden."""
+    if not loader_state or not loader_state.get("batches_done"):
+        return
+    if int(saved_ckpt.get("epoch", 0)) > int(loader_state.get("epoch", 0)):
+        warnings.warn(f"{path}: written when --max-steps stopped the run after {loader_state['batches_done']} "
+                      f"batches of epoch {loader_state['epoch']}; Lightning counts that epoch as finished, so "
+                      f"the resumed run skips its remaining batches (an uninterrupted run would not)",
+                      RuntimeWarning, stacklevel=3)
+
+
 def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices: int | str = 1, num_nodes: int = 1,
           strategy: str = "auto", precision: str = "32-true", accelerator: str = "auto", resume: bool = False,
           max_steps: int = -1, max_train_samples: int | None = None, max_val_samples: int | None = None,
@@ -332,6 +348,7 @@ def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices
         saved_loops = saved_ckpt.get("loops", {})
         loader_states = saved_loops.get("fit_loop", {}).get("state_dict", {}).get("combined_loader", [])
         datamodule.resume_loader_state = loader_states[0] if loader_states else None
+        _warn_if_epoch_counted_done(saved_ckpt, datamodule.resume_loader_state, last)
     if not resume and cfg.anchor_samples > 0:  # on resume the anchors come back with the weights
         datamodule.setup("fit")
         endpoints, types = training_endpoints(datamodule.train_set, cfg.anchor_samples, cfg.seed)

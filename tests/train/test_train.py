@@ -187,7 +187,10 @@ def test_a_run_saved_before_the_mask_prior_resumes_with_its_own_network_and_loss
     (run / "config.json").write_text(json.dumps(config))
     assert Config.from_dict(config["train"]).loss.mask_supervision == LATER_LOSS_FIELDS["mask_supervision"]
     assert Config.from_dict({"preset": "tiny"}).loss.mask_supervision == "heads"     # today's default
-    train(cfg, data, run, max_steps=4, resume=True, **kwargs)
+    # The first part stopped at --max-steps mid-epoch: Lightning counts that epoch as done, which
+    # the resume says (hpp.train._warn_if_epoch_counted_done).
+    with pytest.warns(RuntimeWarning, match="max-steps stopped the run after 2 batches of epoch 0"):
+        train(cfg, data, run, max_steps=4, resume=True, **kwargs)
     final = torch.load(run / "checkpoints" / "last.ckpt", weights_only=False)
     assert final["global_step"] == 4
     saved = final["hyper_parameters"]["train_cfg"]
