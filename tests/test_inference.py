@@ -39,7 +39,7 @@ def test_shipped_checkpoint_beats_constant_velocity_on_real_val_samples(shared_d
     constant-velocity forecast by a margin on minADE and minFDE (>= 20 %), plan L2 @3 s (>= 5 %)
     and occupancy AUC (>= 1 point); the full split's numbers are in docs/model_card_tiny.md. An
     untrained network starts at the constant-velocity forecast (the decoders output offsets from
-    it), within 0.3 % of its numbers on each, so it fails every margin."""
+    it): within 0.2 % of its minADE, minFDE and L2 and 0.3 AUC points of it, failing every margin."""
     from torch.utils.data import DataLoader, Subset
 
     from hpp.data.batch import collate
