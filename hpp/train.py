@@ -305,6 +305,9 @@ def _warn_if_epoch_counted_done(saved_ckpt: dict[str, Any], loader_state: dict[s
     Kill -9 and step checkpoints are not affected. Said, not hidden."""
     if not loader_state or not loader_state.get("batches_done"):
         return
+    batch_progress = saved_ckpt.get("loops", {}).get("fit_loop", {}).get("epoch_loop.batch_progress", {})
+    if batch_progress.get("is_last_batch", True):
+        return  # the epoch really ended (a finished run, or a checkpoint at the epoch's end)
     if int(saved_ckpt.get("epoch", 0)) > int(loader_state.get("epoch", 0)):
         warnings.warn(f"{path}: written when --max-steps stopped the run after {loader_state['batches_done']} "
                       f"batches of epoch {loader_state['epoch']}; Lightning counts that epoch as finished, so "
