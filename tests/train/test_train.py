@@ -73,8 +73,9 @@ def _overfit_run(shared_data) -> list[float]:
 
 def test_ten_steps_overfit_one_real_batch(overfit_losses):
     """Issue 4's target: 10 steps halve the loss. ``losses[k]`` is the loss after k steps; seed 0:
-    19.7 -> 8.8 (ratio 0.45; 0.48 after 9 steps). Not a wide margin: seeds 1 and 2 give 0.50
-    and 0.49, lr 3e-3 0.48-0.54, lr 1.5e-3 0.52-0.56, lr 5e-3 0.49-0.57 (seeds 0-2)."""
+    19.7 -> 8.8 (ratio 0.45; 0.48 after 9 steps). Not a wide margin: seeds 0-7 give 0.45-0.55
+    (median 0.50), four other batches 0.49-0.57 (seed 0); lr 3e-3 0.48-0.54, lr 1.5e-3
+    0.52-0.56, lr 5e-3 0.49-0.57 (seeds 0-2)."""
     losses = overfit_losses
     assert losses[10] <= 0.5 * losses[0], losses[:11]
 
@@ -173,7 +174,7 @@ def test_a_run_saved_before_the_mask_prior_resumes_with_its_own_network_and_loss
     """A run whose config and checkpoint predate ``occ_mask_prior`` and ``mask_supervision``
     (simulated: trained with the prior off, then both fields removed from what was saved)
     resumes with the prior off and the blended-mask supervision it was trained with."""
-    from hpp.train import LATER_LOSS_FIELDS, TrainConfig as Config
+    from hpp.train import LATER_LOSS_FIELDS
 
     cfg = TrainConfig(preset="tiny", epochs=3, batch_size=2, seed=3, anchor_samples=20, checkpoint_every_n_steps=2,
                       model_overrides={"occ_mask_prior": False}, loss=LossConfig(mask_supervision="blended"))
@@ -185,8 +186,8 @@ def test_a_run_saved_before_the_mask_prior_resumes_with_its_own_network_and_loss
     del config["train"]["model_overrides"]["occ_mask_prior"]
     del config["train"]["loss"]["mask_supervision"]
     (run / "config.json").write_text(json.dumps(config))
-    assert Config.from_dict(config["train"]).loss.mask_supervision == LATER_LOSS_FIELDS["mask_supervision"]
-    assert Config.from_dict({"preset": "tiny"}).loss.mask_supervision == "heads"     # today's default
+    assert TrainConfig.from_dict(config["train"]).loss.mask_supervision == LATER_LOSS_FIELDS["mask_supervision"]
+    assert TrainConfig.from_dict({"preset": "tiny"}).loss.mask_supervision == "heads"     # today's default
     # The first part stopped at --max-steps mid-epoch: Lightning counts that epoch as done, which
     # the resume says (hpp.train._warn_if_epoch_counted_done).
     with pytest.warns(RuntimeWarning, match="max-steps stopped the run after 2 batches of epoch 0"):
