@@ -37,7 +37,7 @@ def _measure(preset_name: str, batch_size: int, steps: int, warmup: int, device:
     dataset = ScenarioDataset([data], preset.data, split="train")
     batch = collate([dataset[i * 17 % len(dataset)] for i in range(batch_size)]).to(device)
     model = build_model(preset).to(device).train()
-    criterion = HPPLoss()
+    criterion = HPPLoss(occupancy_frames=preset.data.occupancy_frames)      # as the trainer
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()

@@ -60,6 +60,17 @@ def export_checkpoint(ckpt_path: str | Path, out_path: str | Path) -> Path:
 LATER_SWITCHES = {"occ_mask_prior": "occformer.mask_prior_weight"}
 
 
+def with_later_switches(overrides: dict[str, Any], state: Any, prefix: str = "") -> dict[str, Any]:
+    """``overrides`` plus ``switch=False`` for each :data:`LATER_SWITCHES` entry whose parameter
+    (``prefix + name``) is not in the checkpoint's ``state`` (any container of parameter names)
+    and that the overrides do not set."""
+    out = dict(overrides)
+    for switch, key in LATER_SWITCHES.items():
+        if prefix + key not in state and switch not in out:
+            out[switch] = False
+    return out
+
+
 def load_checkpoint(path: str | Path | None = None, map_location: str | torch.device = "cpu"):
     """Load a checkpoint → ``(model in eval mode, Preset)``; ``None`` loads :data:`DEFAULT_CHECKPOINT`."""
     from hpp.presets import build_model, get_preset
@@ -74,10 +85,7 @@ def load_checkpoint(path: str | Path | None = None, map_location: str | torch.de
         state = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
     else:
         raise ValueError(f"{path} is neither an hpp export nor a Lightning checkpoint of hpp")
-    overrides = dict(train_cfg.get("model_overrides", {}))
-    for switch, key in LATER_SWITCHES.items():
-        if key not in state and switch not in overrides:
-            overrides[switch] = False
+    overrides = with_later_switches(train_cfg.get("model_overrides", {}), state)
     preset = get_preset(train_cfg["preset"], train_cfg.get("ablation"), **overrides)
     model = build_model(preset)
     model.load_state_dict(state)

@@ -25,6 +25,7 @@ import torch
 
 from hpp.data.batch import HPPBatch, collate
 from hpp.data.resumable import ResumableDataLoader, ResumableSampler
+from hpp.inference import with_later_switches
 from hpp.losses.hpp_loss import HPPLoss, LossConfig
 
 try:  # Lightning is the `train` extra; the rest of hpp works without it.
@@ -95,18 +96,6 @@ class TrainConfig:
 #: LossConfig fields added after runs had been saved -> the behaviour of the code before them
 #: (``mask_supervision``: the blended masks were supervised until the default became "heads").
 LATER_LOSS_FIELDS = {"mask_supervision": "blended"}
-
-
-def _resumed_model_overrides(cfg: TrainConfig, state: dict[str, Any]) -> TrainConfig:
-    """Turn off the network switches of :data:`hpp.inference.LATER_SWITCHES` that the run's
-    checkpoint was made without (its weights lack their parameters), so an older run resumes
-    with its own network."""
-    from hpp.inference import LATER_SWITCHES
-    overrides = dict(cfg.model_overrides)
-    for switch, key in LATER_SWITCHES.items():
-        if f"model.{key}" not in state and switch not in overrides:
-            overrides[switch] = False
-    return cfg if overrides == cfg.model_overrides else replace(cfg, model_overrides=overrides)
 
 
 def _require_lightning() -> None:
@@ -297,7 +286,7 @@ def training_endpoints(dataset, max_samples: int, seed: int = 0):
     return np.concatenate(ends), np.concatenate(kinds)
 
 
-def _warn_if_epoch_counted_done(saved_ckpt: dict[str, Any], loader_state: dict[str, Any] | None,
+def _warn_if_epoch_counted_done(saved_epoch: int, fit_loop: dict[str, Any], loader_state: dict[str, Any] | None,
                                 path: Path) -> None:
     """A last.ckpt written when ``--max-steps`` stopped a run mid-epoch says (Lightning's fit loop)
     that the epoch is finished while the loader says it is not (Lightning issue #19617 and
@@ -305,10 +294,9 @@ def _warn_if_epoch_counted_done(saved_ckpt: dict[str, Any], loader_state: dict[s
     Kill -9 and step checkpoints are not affected. Said, not hidden."""
     if not loader_state or not loader_state.get("batches_done"):
         return
-    batch_progress = saved_ckpt.get("loops", {}).get("fit_loop", {}).get("epoch_loop.batch_progress", {})
-    if batch_progress.get("is_last_batch", True):
+    if fit_loop.get("epoch_loop.batch_progress", {}).get("is_last_batch", True):
         return  # the epoch really ended (a finished run, or a checkpoint at the epoch's end)
-    if int(saved_ckpt.get("epoch", 0)) > int(loader_state.get("epoch", 0)):
+    if saved_epoch > int(loader_state.get("epoch", 0)):
         warnings.warn(f"{path}: written when --max-steps stopped the run after {loader_state['batches_done']} "
                       f"batches of epoch {loader_state['epoch']}; Lightning counts that epoch as finished, so "
                       f"the resumed run skips its remaining batches (an uninterrupted run would not)",
@@ -338,7 +326,13 @@ def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices
         # Only the loop state and the parameter names are read here (Lightning loads the whole
         # file again): mmap leaves the weights and optimiser tensors on disk.
         saved_ckpt = torch.load(last, map_location="cpu", weights_only=False, mmap=True)
-        cfg = _resumed_model_overrides(cfg, saved_ckpt.get("state_dict", {}))
+        saved_epoch = int(saved_ckpt.get("epoch", 0))
+        saved_fit_loop = saved_ckpt.get("loops", {}).get("fit_loop", {})
+        # A run saved before a later network switch resumes with its own network (switch off).
+        overrides = with_later_switches(cfg.model_overrides, saved_ckpt.get("state_dict", {}), prefix="model.")
+        del saved_ckpt
+        if overrides != cfg.model_overrides:
+            cfg = replace(cfg, model_overrides=overrides)
     else:
         config_path.write_text(json.dumps({"train": cfg.to_dict(), "data": [str(p) for p in data],
                                            "devices": devices, "num_nodes": num_nodes, "strategy": strategy,
@@ -348,10 +342,9 @@ def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices
     datamodule = HPPDataModuleResumable(cfg.preset, data, cfg.batch_size, cfg.num_workers, cfg.seed,
                                         cfg.every_agent_ego, max_train_samples, max_val_samples)
     if resume:
-        saved_loops = saved_ckpt.get("loops", {})
-        loader_states = saved_loops.get("fit_loop", {}).get("state_dict", {}).get("combined_loader", [])
+        loader_states = saved_fit_loop.get("state_dict", {}).get("combined_loader", [])
         datamodule.resume_loader_state = loader_states[0] if loader_states else None
-        _warn_if_epoch_counted_done(saved_ckpt, datamodule.resume_loader_state, last)
+        _warn_if_epoch_counted_done(saved_epoch, saved_fit_loop, datamodule.resume_loader_state, last)
     if not resume and cfg.anchor_samples > 0:  # on resume the anchors come back with the weights
         datamodule.setup("fit")
         endpoints, types = training_endpoints(datamodule.train_set, cfg.anchor_samples, cfg.seed)

@@ -24,8 +24,9 @@ def test_checkpoint_without_a_later_switch_loads_with_it_off(tmp_path):
                 "state_dict": old.state_dict()}, path)
     model, preset = load_checkpoint(path)
     assert preset.model.occ_mask_prior is False
+    loaded = model.state_dict()
     for name, value in old.state_dict().items():
-        assert torch.equal(model.state_dict()[name], value), name
+        assert torch.equal(loaded[name], value), name
     # A checkpoint with the switch's weights keeps it on.
     new = build_model(get_preset("tiny"))
     torch.save({"format": "hpp-checkpoint-v1", "preset": "tiny", "train_cfg": {"preset": "tiny"},

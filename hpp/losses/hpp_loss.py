@@ -136,9 +136,7 @@ class HPPLoss(nn.Module):
             joint_target = (batch.occ_agents & agent_mask[:, None, None, None, :]).any(-1, keepdim=True)
             any_agent = agent_mask.any(-1, keepdim=True)
             terms["occupancy"] = self.occupancy(output.occ_joint_logits[..., None], joint_target, any_agent)
-        mask_logits = output.attention_mask_logits
-        if cfg.mask_supervision == "heads" and output.mask_head_logits:
-            mask_logits = output.mask_head_logits
+        mask_logits = output.mask_head_logits if cfg.mask_supervision == "heads" else output.attention_mask_logits
         masks = [self.occupancy(logits, batch.occ_agents, occ_mask) for logits in mask_logits]
         terms["attention_mask"] = torch.stack(masks).sum() if masks else terms["occupancy"] * 0.0
         plan_steps = output.plan.shape[1]

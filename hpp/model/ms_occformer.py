@@ -60,8 +60,9 @@ def _resize(x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
 
 
 def log_prior(mixture: torch.Tensor) -> torch.Tensor:
-    """``log(1e-4 + mixture)``: the floor keeps cells far from every mode at a finite logit."""
-    return mixture.add(1e-4).log_()
+    """``log(1e-4 + mixture)``, **in place** (the mixture never needs a gradient and is the
+    largest tensor of the module): the floor keeps cells far from every mode at a finite logit."""
+    return mixture.add_(1e-4).log_()
 
 
 def _heads(dim: int, max_heads: int) -> int:
@@ -116,7 +117,11 @@ class MSOccFormer(nn.Module):
             self.occ_mlp = MLP(d, d, dims[-1])
         else:
             self.joint_head = nn.Linear(dims[-1], 1)
-        if cfg.occ_trajectory_prior or cfg.occ_mask_prior:
+        # Which priors run (the O^A prior's parameters exist with the switch alone, as checkpoints
+        # of the Table 9 row 3 ablation have them).
+        self.use_trajectory_prior = cfg.occ_trajectory_prior and cfg.occ_agent_conditioned
+        self.use_mask_prior = cfg.occ_mask_prior and cfg.occ_attention_mask
+        if self.use_trajectory_prior or self.use_mask_prior:
             cell_xy = grid_cell_positions(cfg, (cfg.grid_height, cfg.grid_width))
             # x depends on the row only and y on the column only (hpp.config's convention), so
             # the Gaussian bumps factor into a row term times a column term.
@@ -125,7 +130,7 @@ class MSOccFormer(nn.Module):
         if cfg.occ_trajectory_prior:
             self.prior_weight = nn.Parameter(torch.ones(()))
             self.prior_bias = nn.Parameter(torch.zeros(()))
-        if cfg.occ_mask_prior and cfg.occ_attention_mask:
+        if self.use_mask_prior:
             # One learned weight and offset per scale, as the O^A prior's.
             self.mask_prior_weight = nn.Parameter(torch.ones(L))
             self.mask_prior_bias = nn.Parameter(torch.zeros(L))
@@ -187,14 +192,16 @@ class MSOccFormer(nn.Module):
         global_kv = self.global_layer.project_memory(h_traj) if cfg.occ_global_integration else None
         local_kv = [layer.project_agents(h_traj) for layer in self.local_layers] \
             if cfg.occ_local_integration else None
-        use_mask_prior = cfg.occ_mask_prior and cfg.occ_attention_mask
-        mixture = None
-        if (cfg.occ_trajectory_prior and cfg.occ_agent_conditioned) or use_mask_prior:
-            if agent_size is None:
-                raise ValueError("the occupancy priors (occ_trajectory_prior, occ_mask_prior) need "
-                                 "agent_size (B, N, 2)")
+        if (self.use_trajectory_prior or self.use_mask_prior) and agent_size is None:
+            raise ValueError("the occupancy priors (occ_trajectory_prior, occ_mask_prior) need "
+                             "agent_size (B, N, 2)")
+        mixture = mask_prior = None
+        if self.use_mask_prior:
             mixture = self.trajectory_mixture(traj_occ, scores, agent_size)      # (B, T, N, H, W)
-        mask_prior = self.mask_priors(mixture) if use_mask_prior else None
+            # Weighted once per scale; the offset is added per frame (same order as w * p + b).
+            mask_prior = [w * p for w, p in zip(self.mask_prior_weight, self.mask_priors(mixture))]
+            if not self.use_trajectory_prior:
+                mixture = None
         plain_mask = agent_valid[:, None, None, :].expand(b, 1, 1, agent_valid.shape[1])
         # Per scale and frame: the coarsest scale's mask logits, the finer scales' blended mask
         # probabilities (turned into logits once, after the loop), every scale's own head logits
@@ -211,8 +218,9 @@ class MSOccFormer(nn.Module):
                 if cfg.occ_attention_mask:
                     logit = torch.einsum("bhwc,bnc->bhwn", q, mask_keys[l][:, t])
                     if mask_prior is not None:
-                        logit = logit + self.mask_prior_weight[l] * mask_prior[l][:, t] + self.mask_prior_bias[l]
-                    head_terms[l].append(logit)
+                        logit = logit + mask_prior[l][:, t] + self.mask_prior_bias[l]
+                    if l > 0:  # M^^0 is M^0 itself
+                        head_terms[l].append(logit)
                     if prob is None:
                         prob = torch.sigmoid(logit)
                         mask_terms[l].append(logit)
@@ -248,10 +256,12 @@ class MSOccFormer(nn.Module):
             logits = torch.einsum("bthwc,btnc->btnhw", finest, occ_keys)            # (B, T, N, h, w)
             t_occ, n, h, w = logits.shape[1:]
             # The prior's bias goes in before the upsampling (bilinear weights sum to one).
-            src = logits + self.prior_bias if cfg.occ_trajectory_prior else logits
+            src = logits + self.prior_bias if self.use_trajectory_prior else logits
             up = F.interpolate(src.view(b, t_occ * n, h, w), size=full,
                                mode="bilinear", align_corners=False).view(b, t_occ, n, *full)
-            if cfg.occ_trajectory_prior:
+            if self.use_trajectory_prior:
+                if mixture is None:  # built here, not held through the frame loop
+                    mixture = self.trajectory_mixture(traj_occ, scores, agent_size)
                 up = torch.addcmul(up, log_prior(mixture), self.prior_weight)
             empty = torch.full((), EMPTY_LOGIT, dtype=logits.dtype, device=logits.device)
             count = joint_valid[:, None, :, None, None]

@@ -154,3 +154,11 @@ def make_batch(shared_data):
 def make_random_batch():
     """Random batches of the contract's shapes, for tests that vary sizes (operation counts)."""
     return random_batch
+
+
+def shared_state(src: torch.nn.Module, dst: torch.nn.Module) -> None:
+    """Copy into ``dst`` every parameter/buffer of ``src`` with the same name and shape (the
+    rest of ``dst`` keeps its init): two configs of one network compared with equal weights."""
+    own = dst.state_dict()
+    dst.load_state_dict({k: v for k, v in src.state_dict().items()
+                         if k in own and own[k].shape == v.shape}, strict=False)

@@ -13,6 +13,7 @@ from hpp.losses.hpp_loss import HPPLoss, LossConfig
 from hpp.model import (ABLATIONS, HPP, MODEL_INPUTS, NETWORK_SWITCHES, HPPExportable, HPPOutput,
                        get_model_config)
 from hpp.model.config import NUM_AGENT_TYPES, bev_in_channels
+from tests.model.conftest import shared_state
 
 torch.set_num_threads(2)
 
@@ -190,17 +191,11 @@ def test_every_parameter_gets_gradient(make_batch):
     assert not missing, missing
 
 
-def _shared_state(src: HPP, dst: HPP):
-    own = dst.state_dict()
-    dst.load_state_dict({k: v for k, v in src.state_dict().items()
-                         if k in own and own[k].shape == v.shape}, strict=False)
-
-
 @pytest.mark.parametrize("switch", NETWORK_SWITCHES)
 def test_ablation_switch_changes_computation(make_batch, switch):
     full, dc = build()
     ablated, _ = build(**{switch: False})
-    _shared_state(full, ablated)
+    shared_state(full, ablated)
     batch = make_batch(dc, 1, 4)
     with torch.no_grad():
         a, b = full.eval()(batch), ablated.eval()(batch)

@@ -78,13 +78,13 @@ def test_mask_prior_enters_every_head_with_its_scale_weight_and_offset(make_batc
     parameters (old checkpoints load with it off, see hpp.inference.LATER_SWITCHES)."""
     from hpp.model import HPP
     from hpp.model.config import get_data_config
-    from tests.model.test_model import _shared_state
+    from tests.model.conftest import shared_state
     dc = get_data_config("tiny")
     cfg = get_model_config("tiny", dc, dropout=0.0)
     torch.manual_seed(0)
     with_prior, without = HPP(cfg).eval(), HPP(cfg.with_(occ_mask_prior=False)).eval()
     assert not hasattr(without.occformer, "mask_prior_weight")
-    _shared_state(with_prior, without)
+    shared_state(with_prior, without)
     occ = with_prior.occformer
     with torch.no_grad():
         occ.mask_prior_weight.copy_(torch.tensor([1.7, 0.8, 1.2]))
