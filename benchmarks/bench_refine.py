@@ -122,12 +122,8 @@ def scipy_agreement(cfg: RefineConfig, num: int = 1) -> dict:
                                             tolerance=cfg.tolerance)
         kernel = None
         if compiled.available():
-            kernel = compiled.solve_motion(problem, x0, max_iterations=300, tolerance=1e-14,
-                                           damping_init=cfg.damping_init,
-                                           damping_min=cfg.damping_min,
-                                           damping_max=cfg.damping_max,
-                                           damping_up=cfg.damping_up,
-                                           damping_down=cfg.damping_down)
+            kernel = compiled.solve_motion(problem, x0, **cfg.solver_kwargs(max_iterations=300,
+                                                                            tolerance=1e-14))
         cache = {}
 
         def ev(x):
@@ -199,10 +195,8 @@ def theseus_comparison(cfg: RefineConfig, seeds=(5, 6, 7)) -> dict | None:
             return info.best_solution["controls"] if info.best_solution else values["controls"]
 
         def run_ours(iterations: int, tolerance: float):
-            return compiled.solve_motion(problem, x0, max_iterations=iterations, tolerance=tolerance,
-                                         damping_init=cfg.damping_init, damping_min=cfg.damping_min,
-                                         damping_max=cfg.damping_max, damping_up=cfg.damping_up,
-                                         damping_down=cfg.damping_down)
+            return compiled.solve_motion(problem, x0, **cfg.solver_kwargs(max_iterations=iterations,
+                                                                          tolerance=tolerance))
 
         def ms(fn, repeats: int) -> float:
             times = []

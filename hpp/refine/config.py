@@ -146,6 +146,17 @@ class RefineConfig:
         if self.max_iterations < 0 or self.occupancy_top_k < 0:
             raise ValueError("max_iterations and occupancy_top_k must be >= 0")
 
+    def solver_kwargs(self, **changes) -> dict:
+        """The Levenberg-Marquardt settings as the solvers' keyword arguments
+        (:func:`hpp.refine.solver.levenberg_marquardt_normal`,
+        :func:`hpp.refine.compiled.solve_motion`), with ``changes`` replacing some."""
+        kwargs = dict(max_iterations=self.max_iterations, tolerance=self.tolerance,
+                      damping_init=self.damping_init, damping_min=self.damping_min,
+                      damping_max=self.damping_max, damping_up=self.damping_up,
+                      damping_down=self.damping_down)
+        kwargs.update(changes)
+        return kwargs
+
     def weight(self, name: str) -> float:
         """The configured value of weight ``name`` (one of :data:`WEIGHT_NAMES`)."""
         return float(getattr(self, f"w_{name}"))

@@ -76,8 +76,8 @@ def _motion_constants(T: int, dt: float, wheelbase: float, box: tuple[float, flo
         def scalar(value: float) -> torch.Tensor:
             return torch.tensor(value, dtype=dtype, device=device)
 
-        c = SimpleNamespace(dt=scalar(dt), k=scalar(dt / wheelbase), two=scalar(2.0),
-                            zero=scalar(0.0))
+        c = SimpleNamespace(dt=scalar(dt), k=scalar(dt / wheelbase), zero=scalar(0.0),
+                            one=scalar(1.0))
         c.lower = torch.tensor([min_accel, -max_steer], dtype=dtype, device=device).repeat(T)
         c.upper = torch.tensor([max_accel, max_steer], dtype=dtype, device=device).repeat(T)
         c.tri = torch.ones(T, T, dtype=dtype, device=device).tril()           # [j <= t]
@@ -195,7 +195,7 @@ class PathProblem:
             self._w_local[..., None]
 
     def normal_equations(self, x: torch.Tensor):
-        """``(cost (B,), g (B, 2T), H (B, 2T, 2T), None)`` for the solver."""
+        """``(cost (B,), g (B, 2T), H (B, 2T, 2T))`` for the solver."""
         B, T = self.B, self.T
         r_local, r_lin, cache = self._forward(x)
         cost = 0.5 * ((r_local * r_local).sum((1, 2)) + (r_lin * r_lin).sum((1, 2)))
@@ -206,7 +206,7 @@ class PathProblem:
         # Smoothness gradient: J_s^T r_s = w_smooth * D2^T r_s (D2^T: forward differences).
         g_lin = self._w_smooth * torch.diff(r_lin, n=2, dim=1, append=r_lin.new_zeros(B, 2, 2))
         g = (gz.transpose(1, 2) + g_lin).reshape(B, -1)
-        return cost, g, H, None
+        return cost, g, H
 
     def residuals_and_jacobian(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         with torch.no_grad():
@@ -302,7 +302,7 @@ class MotionProblem:
         # Everything below is constant during the solve. Scalar constants of the per-iteration
         # code are 0-dim tensors: a Python number operand costs a tensor construction per op.
         self._src = SourceField(sources)
-        self._dt, self._k, self._two, self._zero = c.dt, c.k, c.two, c.zero
+        self._dt, self._k, self._zero, self._one = c.dt, c.k, c.zero, c.one
         self._tri, self._dt_tri, self._cols, self._rot_dt = c.tri, c.dt_tri, c.cols, c.rot_dt
         x0, y0, psi0, v0 = ctx.initial_state.unbind(-1)
         self._v0 = v0.clamp_min(0.0)[:, None]
@@ -432,6 +432,10 @@ class MotionProblem:
         f = self._forward(x)
         return torch.cat((f.r_local, f.r_lin.permute(0, 2, 1)), 1).reshape(self.B, -1)
 
+    def _v_sec2(self, f: _MotionForward) -> torch.Tensor:
+        """``v (1 + tan^2 delta)`` ``(B, T)``, the speed factor of the heading derivatives."""
+        return f.v * torch.addcmul(self._one, f.tan, f.tan)
+
     def _local_jacobian(self, f: _MotionForward, v_sec2: torch.Tensor) -> torch.Tensor:
         """``(B, 11, 6, T)`` Jacobian of the local residuals w.r.t. z_t = [x, y, psi, v, a,
         delta] (weights included), written into the scratch buffer (constant entries were set
@@ -470,12 +474,12 @@ class MotionProblem:
         return G.view(B, self._Z, T, 2 * T)
 
     def normal_equations(self, x: torch.Tensor):
-        """``(cost (B,), g (B, 2T), H (B, 2T, 2T), None)`` for the solver (see module doc)."""
+        """``(cost (B,), g (B, 2T), H (B, 2T, 2T))`` for the solver (see module doc)."""
         B, T, n, Z = self.B, self.T, 2 * self.T, self._Z
         f = self._forward(x)
         r, r_lin = f.r_local, f.r_lin
         cost = 0.5 * ((r * r).sum((1, 2)) + (r_lin * r_lin).sum((1, 2)))
-        v_sec2 = f.v * torch.addcmul(torch.ones_like(f.tan), f.tan, f.tan)
+        v_sec2 = self._v_sec2(f)
         M, gz = _gram(self._local_jacobian(f, v_sec2), r)             # (B, 6, 6, T), (B, 6, T)
         G = self._rollout_jacobian(f, v_sec2)                          # (B, 6, T, n)
         # M_t G_t. M_t is block diagonal ([x, y, psi] | [v, a, delta]: no residual couples the
@@ -493,14 +497,14 @@ class MotionProblem:
         # Jerk / steering rate: J_lin^T r_lin = -scale * forward differences of r_lin.
         g_lin = torch.diff(r_lin, dim=1, append=torch.zeros_like(r_lin[:, :1])) * \
             (-self._lin_scale)
-        return cost, Hg[..., n] + g_lin.reshape(B, n), Hg[..., :n] + self._H_lin, None
+        return cost, Hg[..., n] + g_lin.reshape(B, n), Hg[..., :n] + self._H_lin
 
     def residuals_and_jacobian(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         with torch.no_grad():
             B, T, n = self.B, self.T, 2 * self.T
             f = self._forward(x)
             r = torch.cat((f.r_local, f.r_lin.permute(0, 2, 1)), 1).reshape(B, -1)
-            v_sec2 = f.v * torch.addcmul(torch.ones_like(f.tan), f.tan, f.tan)
+            v_sec2 = self._v_sec2(f)
             J_local = torch.einsum("bkct,bctn->bktn", self._local_jacobian(f, v_sec2),
                                    self._rollout_jacobian(f, v_sec2))
             J = torch.cat((J_local, self._J_lin), 1).reshape(B, (self.num_local + 2) * T, n)

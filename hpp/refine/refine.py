@@ -311,10 +311,7 @@ def _refine(plan, predictions, scores, agent_valid, occupancy, route, route_vali
                                         route_valid, route_speed_limit, route_stop_s,
                                         route_stop_valid, ego_status, cfg, grid, weights)
     x0 = problem.initial_variables()
-    solver_args = dict(max_iterations=cfg.max_iterations, tolerance=cfg.tolerance,
-                       damping_init=cfg.damping_init, damping_min=cfg.damping_min,
-                       damping_max=cfg.damping_max, damping_up=cfg.damping_up,
-                       damping_down=cfg.damping_down)
+    solver_args = cfg.solver_kwargs()
     if use_compiled_solver(cfg, x0.device):
         sol = compiled.solve_motion(problem, x0, **solver_args)
     else:

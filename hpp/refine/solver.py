@@ -26,10 +26,8 @@ import numpy as np
 import torch
 
 ResidualJacobianFn = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
-#: ``x (B, n) -> (cost (B,), g (B, n), H (B, n, n), aux)``; ``aux`` is ``None`` or a tensor with
-#: a leading batch dimension that the solver carries along for the accepted points.
-NormalEquationsFn = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor,
-                                                   "torch.Tensor | None"]]
+#: ``x (B, n) -> (cost (B,), g (B, n), H (B, n, n))``.
+NormalEquationsFn = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
 
 
 @dataclass
@@ -43,8 +41,6 @@ class SolverResult:
         iterations: ``(B,)`` int64 iterations each sample ran.
         converged: ``(B,)`` bool, stopped by the tolerance (not by the cap or stalling).
         finite: ``(B,)`` bool, the start and the solution have finite cost.
-        jacobian: ``(B, N_r, n)`` Jacobian at x from :func:`levenberg_marquardt`; ``None`` from
-            :func:`levenberg_marquardt_normal` (there is no dense Jacobian).
     """
     x: torch.Tensor
     cost: torch.Tensor
@@ -52,7 +48,6 @@ class SolverResult:
     iterations: torch.Tensor
     converged: torch.Tensor
     finite: torch.Tensor
-    jacobian: torch.Tensor | None = None
 
 
 def _project(x: torch.Tensor, lower: torch.Tensor | None, upper: torch.Tensor | None):
@@ -74,12 +69,11 @@ def _to_device(a: np.ndarray, device: torch.device) -> torch.Tensor:
     return t if device.type == "cpu" else t.to(device)
 
 
-def _select(mask: np.ndarray, mask_t: torch.Tensor | None, new: torch.Tensor | None,
-            old: torch.Tensor | None) -> torch.Tensor | None:
+def _select(mask_t: torch.Tensor | None, new: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
     """Per-sample ``new if mask else old`` (``mask_t``: the mask on the device, or ``None``
-    when it is uniform, which needs no tensor op)."""
+    when every sample takes ``new``, which needs no tensor op)."""
     if mask_t is None:
-        return new if mask[0] else old
+        return new
     return torch.where(mask_t.view((-1,) + (1,) * (new.dim() - 1)), new, old)
 
 
@@ -93,7 +87,7 @@ def levenberg_marquardt_normal(fn: NormalEquationsFn, x0: torch.Tensor, *,
     """Solve ``min_x C(x)`` per sample from the normal equations.
 
     Args:
-        fn: ``x (B, n) -> (cost (B,), g (B, n), H (B, n, n), aux)`` with ``g = J^T r`` and
+        fn: ``x (B, n) -> (cost (B,), g (B, n), H (B, n, n))`` with ``g = J^T r`` and
             ``H = J^T J``, evaluated without autograd (see :data:`NormalEquationsFn`).
         x0: ``(B, n)`` start.
         lower, upper: ``(B, n)`` or ``(n,)`` box limits or ``None``.
@@ -104,7 +98,7 @@ def levenberg_marquardt_normal(fn: NormalEquationsFn, x0: torch.Tensor, *,
             by ``damping_down`` after an accepted step and grows by ``damping_up`` after a
             rejected one; reaching ``damping_max`` stops the sample.
     Returns:
-        :class:`SolverResult`; its ``jacobian`` is the accepted points' ``aux`` (or ``None``).
+        :class:`SolverResult`.
 
     Work split: the matrices (projection, damping, Cholesky, the problem's evaluation) stay on
     the device; the per-sample control logic (stationarity, acceptance, damping, stopping)
@@ -126,7 +120,7 @@ def levenberg_marquardt_normal(fn: NormalEquationsFn, x0: torch.Tensor, *,
         jitter = torch.tensor(1e-9, dtype=dtype, device=device)
         tol, down, up = (np_dtype.type(v) for v in (tolerance, damping_down, damping_up))
         lam_min, lam_max = np_dtype.type(damping_min), np_dtype.type(damping_max)
-        cost_t, g, H, aux = fn(x)
+        cost_t, g, H = fn(x)
         diag = H.diagonal(dim1=1, dim2=2)
         # diag(J^T J) is finite iff every entry of J is, so it stands in for the Jacobian; a
         # sum of finite numbers is finite (short of overflow), so one sum checks a whole row.
@@ -177,7 +171,7 @@ def levenberg_marquardt_normal(fn: NormalEquationsFn, x0: torch.Tensor, *,
             # A finite positive definite factor of a finite system gives a finite step; a failed
             # factorisation (info > 0) is a rejected step whatever it left in U.
             x_new = _project(x - step, lower, upper)
-            cost_new_t, g_new, H_new, aux_new = fn(x_new)
+            cost_new_t, g_new, H_new = fn(x_new)
             diag_new = H_new.diagonal(dim1=1, dim2=2)
             x_norm_new = torch.linalg.vector_norm(x_new, dim=-1)
             norms = torch.linalg.vector_norm(torch.stack((g_free, x_new - x)), dim=-1)  # (2, B)
@@ -201,20 +195,17 @@ def levenberg_marquardt_normal(fn: NormalEquationsFn, x0: torch.Tensor, *,
             # --- accepted points (no tensor op when all or none are accepted) ---
             if accept.any():
                 accept_t = None if accept.all() else _to_device(accept, device)
-                x = _select(accept, accept_t, x_new, x)
-                g = _select(accept, accept_t, g_new, g)
-                H = _select(accept, accept_t, H_new, H)
-                cost_t = _select(accept, accept_t, cost_new_t, cost_t)
-                x_norm = _select(accept, accept_t, x_norm_new, x_norm)
-                if aux is not None:
-                    aux = _select(accept, accept_t, aux_new, aux)
+                x = _select(accept_t, x_new, x)
+                g = _select(accept_t, g_new, g)
+                H = _select(accept_t, H_new, H)
+                cost_t = _select(accept_t, cost_new_t, cost_t)
+                x_norm = _select(accept_t, x_norm_new, x_norm)
                 diag = H.diagonal(dim1=1, dim2=2)
         finite = torch.from_numpy(finite0.copy()).to(device) & (cost_t.abs() < inf) & \
             _finite_rows(x, inf)
     return SolverResult(x=x, cost=cost_t, initial_cost=initial_cost,
                         iterations=torch.from_numpy(iterations.copy()).to(device),
-                        converged=torch.from_numpy(converged.copy()).to(device), finite=finite,
-                        jacobian=aux)
+                        converged=torch.from_numpy(converged.copy()).to(device), finite=finite)
 
 
 def levenberg_marquardt(fn: ResidualJacobianFn, x0: torch.Tensor, *,
@@ -229,12 +220,12 @@ def levenberg_marquardt(fn: ResidualJacobianFn, x0: torch.Tensor, *,
         fn: ``x (B, n) -> (r (B, N_r), J (B, N_r, n))``, evaluated without autograd.
         Other arguments: as :func:`levenberg_marquardt_normal` (``H = J^T J``, ``g = J^T r``).
     Returns:
-        :class:`SolverResult` with the Jacobian at the solution.
+        :class:`SolverResult`.
     """
     def normal_equations(x: torch.Tensor):
         r, J = fn(x)
         Jt = J.transpose(1, 2)
-        return 0.5 * (r * r).sum(-1), (Jt @ r[..., None])[..., 0], Jt @ J, J
+        return 0.5 * (r * r).sum(-1), (Jt @ r[..., None])[..., 0], Jt @ J
 
     return levenberg_marquardt_normal(
         normal_equations, x0, lower=lower, upper=upper, max_iterations=max_iterations,

@@ -76,7 +76,7 @@ def test_normal_equations_equal_the_torch_ones(case):
     g = torch.Generator().manual_seed(1)
     with torch.no_grad():
         for x in _points(problem, g):
-            cost, grad, H, _ = problem.normal_equations(x)
+            cost, grad, H = problem.normal_equations(x)
             c2, g2, H2 = compiled.motion_normal_equations(problem, x)
             np.testing.assert_allclose(c2, cost.numpy(), rtol=1e-11)
             np.testing.assert_allclose(g2, grad.numpy(), rtol=1e-9, atol=1e-9 * np.abs(g2).max())

@@ -164,7 +164,7 @@ def test_structured_derivatives_match_autograd(kind):
         r, J = problem.residuals_and_jacobian(x)
         J_auto = torch.autograd.functional.jacobian(problem.residuals, x)[0, :, 0]
         assert torch.allclose(J[0], J_auto, atol=1e-10), (J[0] - J_auto).abs().max()
-        cost, grad, H, _ = problem.normal_equations(x)
+        cost, grad, H = problem.normal_equations(x)
         assert torch.allclose(cost, 0.5 * (r * r).sum(-1), rtol=1e-12)
         assert torch.allclose(grad[0], J[0].T @ r[0], atol=1e-9)
         assert torch.allclose(H[0], J[0].T @ J[0], atol=1e-9)
