@@ -25,10 +25,11 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from hpp.refine import (GridGeometry, RefineConfig, levenberg_marquardt_normal,  # noqa: E402
-                        refine_plan)
+from hpp.refine import (GridGeometry, RefineConfig, RefineContext,  # noqa: E402
+                        levenberg_marquardt_normal, refine_plan)
 from hpp.refine import compiled  # noqa: E402
-from hpp.refine.refine import build_problem, use_compiled_solver  # noqa: E402
+from hpp.refine.problems import build_problem  # noqa: E402
+from hpp.refine.refine import use_compiled_solver  # noqa: E402
 
 T, NUM_AGENTS, NUM_MODES, DT = 50, 11, 6, 0.1
 GRID = GridGeometry()   # WOMD planning preset: 128 x 128 at 2 px/m, frames 5..50
@@ -69,21 +70,32 @@ def make_scenes(B: int, seed: int = 0) -> dict:
                 b, a = torch.nonzero(ok, as_tuple=True)
                 occ[b, f, r[b, a], c[b, a]] = 0.3 + 0.6 * torch.rand(len(b), generator=g)
     ego_status = torch.tensor([[speed, 0.0, speed, 0.0, 0.0]]).repeat(B, 1)
-    return dict(plan=plan, predictions=pred, scores=scores, agent_valid=agent_valid,
-                occupancy=occ, route=route, route_valid=torch.ones(B, R, dtype=torch.bool),
+    boxes = torch.zeros(B, NUM_AGENTS, 5)                             # the agents now (t = 0)
+    boxes[..., :2] = pred[:, :, 0, 0] - vel[:, :, 0, 0] * DT
+    boxes[..., 3], boxes[..., 4] = 4.5, 2.0
+    sigmas = 0.3 + 0.1 * t[None, None, None, :, None].expand(B, NUM_AGENTS, NUM_MODES, T, 2)
+    return dict(plan=plan, predictions=pred, scores=scores, sigmas=sigmas.contiguous(),
+                agent_valid=agent_valid, agent_boxes=boxes, occupancy=occ, route=route,
+                route_valid=torch.ones(B, R, dtype=torch.bool),
                 route_speed_limit=torch.full((B, R), 13.0), route_stop_s=torch.zeros(B),
                 route_stop_valid=torch.zeros(B, dtype=torch.bool), ego_status=ego_status)
 
 
+def split_scene(scene: dict) -> tuple[torch.Tensor, RefineContext]:
+    """``(plan, RefineContext)`` of a :func:`make_scenes` dict."""
+    return scene["plan"], RefineContext(**{k: v for k, v in scene.items() if k != "plan"})
+
+
 def time_refine(B: int, cfg: RefineConfig, repeats: int) -> dict:
     scenes = make_scenes(B)
+    plan, context = split_scene(scenes)
     load_before = os.getloadavg()
     with torch.no_grad():
-        refine_plan(**scenes, cfg=cfg, grid=GRID)                     # warm-up
+        refine_plan(plan, context, cfg=cfg, grid=GRID)                # warm-up
         times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            res = refine_plan(**scenes, cfg=cfg, grid=GRID)
+            res = refine_plan(plan, context, cfg=cfg, grid=GRID)
             times.append(time.perf_counter() - t0)
     med = statistics.median(times)
     occupied = int((scenes["occupancy"] > cfg.occupancy_threshold).sum() / (B * 10))
@@ -95,12 +107,17 @@ def time_refine(B: int, cfg: RefineConfig, repeats: int) -> dict:
             "loadavg_before": load_before, "loadavg_after": os.getloadavg()}
 
 
+def network_forward_ms(reps: int = 5) -> dict:
+    """The HPP network's batch-1 forward time at the WOMD planning geometry (the refinement's
+    scenes), measured in this run so the two can be compared on the same machine."""
+    from bench_model import bench_one
+    return bench_one("womd_planning", 1, reps, breakdown=False)
+
+
 def float64_problem(seed: int, cfg: RefineConfig):
     """The motion problem refine_plan would solve for ``make_scenes(1, seed)``, in float64."""
     sc = {k: (v.double() if v.is_floating_point() else v) for k, v in make_scenes(1, seed).items()}
-    keys = ("plan", "predictions", "scores", "agent_valid", "occupancy", "route", "route_valid",
-            "route_speed_limit", "route_stop_s", "route_stop_valid", "ego_status")
-    problem, _, _ = build_problem(*(sc[k] for k in keys), cfg, GRID)
+    problem, _, _ = build_problem(*split_scene(sc), cfg, GRID)
     return problem
 
 
@@ -226,7 +243,7 @@ def avoidance_png(path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests", "refine"))
-    from conftest import min_distance_to_agent, straight_scene
+    from conftest import min_distance_to_agent, refine_scene, straight_scene
 
     scene = straight_scene()
     fig, ax = plt.subplots(figsize=(10, 3.8))
@@ -238,7 +255,7 @@ def avoidance_png(path: str) -> None:
     d0 = float(min_distance_to_agent(scene["plan"], scene["predictions"]))
     ax.plot(before[:, 0], before[:, 1], "o-", ms=3, color="gray", label=f"network plan (min dist {d0:.2f} m)")
     for problem, color in (("path", "tab:blue"), ("motion", "tab:green")):
-        res = refine_plan(**scene, cfg=RefineConfig(problem=problem))
+        res = refine_scene(scene, cfg=RefineConfig(problem=problem))
         d = float(min_distance_to_agent(res.plan, scene["predictions"]))
         ax.plot(res.plan[0, :, 0], res.plan[0, :, 1], "o-", ms=3, color=color,
                 label=f"refined, {problem} problem (min dist {d:.2f} m)")
@@ -271,6 +288,7 @@ def main() -> None:
         by_backend[backend] = {"batch1": time_refine(1, bcfg, max(args.repeats, 15)),
                                "batch32": time_refine(32, bcfg, 3)}
     results = by_backend[default]
+    network = network_forward_ms()
     agree = scipy_agreement(cfg)
     theseus = theseus_comparison(cfg)
     theseus_ratio = None if theseus is None else theseus["ratio"]
@@ -284,6 +302,8 @@ def main() -> None:
                   f" {r['iterations']:7d} {r['mean_iterations']:8.1f} {r['fallbacks']:9d}"
                   f" {r['cost_reduction']:9.3f}   (min {r['ms_per_scene_min']:.2f} ms/scene; load"
                   f" {r['loadavg_before'][0]:.2f} -> {r['loadavg_after'][0]:.2f})")
+    print(f"network forward (womd_planning, batch 1, same run): {network['latency_ms']:.1f} ms; "
+          f"refinement at batch 1 = {results['batch1']['ms_per_scene'] / network['latency_ms']:.3f}x of it")
     kernel_diff = agree["rel_cost_diff_converged_compiled"]
     print(f"scipy trf: rel cost diff (ours converged: torch "
           f"{agree['rel_cost_diff_converged_torch']:.2e}, compiled "
@@ -310,6 +330,7 @@ def main() -> None:
                            "iterations": results["batch32"]["iterations"]},
                "scipy_rel_cost_diff": agree["rel_cost_diff_converged"],
                "theseus_ratio": theseus_ratio, "backend": default,
+               "network_forward_batch1_ms": network["latency_ms"],
                "details": {**results, "by_backend": by_backend, "scipy": agree,
                            "theseus": theseus}}
         with open(args.json, "w") as fh:

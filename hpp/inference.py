@@ -30,6 +30,8 @@ class Prediction:
         refined_plan: ``(B, T_p, 2)`` after hybrid-prediction refinement, or ``None``.
         num_refine_fallbacks: samples where the refinement returned the network plan.
         flow: ``(B, T_occ, H, W, 2)`` backward flow (d_col, d_row) in cells, or ``None``.
+        sigmas: ``(B, N_A, M, T, 2)`` the modes' GMM standard deviations (x, y), or ``None``
+            (baselines): the refinement's eq. 8 fields use them.
     """
     trajectories: torch.Tensor
     scores: torch.Tensor
@@ -38,6 +40,7 @@ class Prediction:
     refined_plan: torch.Tensor | None = None
     num_refine_fallbacks: int = 0
     flow: torch.Tensor | None = None
+    sigmas: torch.Tensor | None = None
 
     @property
     def final_plan(self) -> torch.Tensor:
@@ -85,7 +88,9 @@ def load_checkpoint(path: str | Path | None = None, map_location: str | torch.de
         state = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
     else:
         raise ValueError(f"{path} is neither an hpp export nor a Lightning checkpoint of hpp")
-    overrides = with_later_switches(train_cfg.get("model_overrides", {}), state)
+    from hpp.model.config import network_overrides
+    overrides = network_overrides(train_cfg.get("network_version"), train_cfg.get("model_overrides", {}))
+    overrides = with_later_switches(overrides, state)
     preset = get_preset(train_cfg["preset"], train_cfg.get("ablation"), **overrides)
     model = build_model(preset)
     model.load_state_dict(state)
@@ -99,9 +104,11 @@ def joint_occupancy_probability(output: Any) -> torch.Tensor:
 
 
 def prediction_from_output(output: Any) -> Prediction:
-    """The :class:`Prediction` view of an ``HPPOutput`` (last level, probabilities)."""
+    """The :class:`Prediction` view of an ``HPPOutput`` (last level, probabilities; sigmas as
+    the imitation loss clamps them, log sigma in [-2, 2])."""
     return Prediction(output.trajectories[-1].float(), output.scores[-1].float().softmax(-1),
-                      output.plan[..., :2].float(), joint_occupancy_probability(output))
+                      output.plan[..., :2].float(), joint_occupancy_probability(output),
+                      sigmas=output.log_sigma[-1].float().clamp(-2.0, 2.0).exp())
 
 
 @torch.no_grad()
@@ -109,11 +116,9 @@ def predict(model: torch.nn.Module, batch: HPPBatch, data_cfg: Any, refine_cfg: 
     """Run HPP on a batch; refine the plan when ``refine_cfg`` is given."""
     output = model(batch)
     prediction = prediction_from_output(output)
-    trajectories, scores, occupancy = prediction.trajectories, prediction.scores, prediction.occupancy
     if refine_cfg is not None:
         from hpp.refine import refine_batch
-        result = refine_batch(output.plan.float(), {"predictions": trajectories, "scores": scores,
-                                                    "occupancy": occupancy}, batch, data_cfg, refine_cfg)
+        result = refine_batch(output.plan.float(), prediction, batch, data_cfg, refine_cfg)
         prediction.refined_plan = result.plan[..., :2]
         prediction.num_refine_fallbacks = result.num_fallback
     return prediction

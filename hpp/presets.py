@@ -28,7 +28,7 @@ def get_preset(name: str, ablation: str | None = None, **model_overrides: Any) -
     from hpp.model.config import get_model_config
     data = get_data_config(name)
     model = get_model_config(name, data, ablation=ablation, **model_overrides)
-    return Preset(name=name, data=data, model=model, refine=refine_config_for(data))
+    return Preset(name=name, data=data, model=model, refine=refine_config_for(data).for_model(model))
 
 
 def refine_config_for(data: DataConfig):

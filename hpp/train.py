@@ -27,6 +27,7 @@ from hpp.data.batch import HPPBatch, collate
 from hpp.data.resumable import ResumableDataLoader, ResumableSampler
 from hpp.inference import with_later_switches
 from hpp.losses.hpp_loss import HPPLoss, LossConfig
+from hpp.model.config import NETWORK_VERSION, network_overrides
 
 try:  # Lightning is the `train` extra; the rest of hpp works without it.
     import lightning.pytorch as pl
@@ -57,7 +58,11 @@ class TrainConfig:
         every_agent_ego: "every agent an ego" augmentation for the training split.
         ablation: paper ablation row of the network (see :mod:`hpp.model.config`), or None.
         model_overrides: ModelConfig fields to replace (e.g. ``{"dropout": 0.0}``).
-        loss: loss weights.
+        loss: loss weights (``collision_weight`` is 0 where the network's Table 11 switch
+            ``collision_loss`` is off).
+        network_version: the network defaults the run was built with
+            (:data:`hpp.model.config.NETWORK_VERSION_DEFAULTS`; configs saved before the field
+            existed are version 1).
     """
     preset: str = "tiny"
     epochs: int = 20
@@ -76,6 +81,7 @@ class TrainConfig:
     ablation: str | None = None
     model_overrides: dict[str, Any] = field(default_factory=dict)
     loss: LossConfig = field(default_factory=LossConfig)
+    network_version: int = NETWORK_VERSION
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -90,7 +96,13 @@ class TrainConfig:
             for name, legacy in LATER_LOSS_FIELDS.items():
                 loss.setdefault(name, legacy)
         values["loss"] = LossConfig(**loss)
+        values.setdefault("network_version", 1)
         return TrainConfig(**values)
+
+    def network_overrides(self) -> dict[str, Any]:
+        """The ModelConfig overrides of the run: its network version's defaults, then
+        ``model_overrides``."""
+        return network_overrides(self.network_version, self.model_overrides)
 
 
 #: LossConfig fields added after runs had been saved -> the behaviour of the code before them
@@ -116,9 +128,10 @@ class HPPLightningModule(LightningModuleBase):
         self.save_hyperparameters({"train_cfg": cfg.to_dict()})
         from hpp.presets import build_model, get_preset
         self.cfg = cfg
-        self.preset = get_preset(cfg.preset, cfg.ablation, **cfg.model_overrides)
+        self.preset = get_preset(cfg.preset, cfg.ablation, **cfg.network_overrides())
         self.model = build_model(self.preset)
-        self.criterion = HPPLoss(cfg.loss, occupancy_frames=self.preset.data.occupancy_frames)
+        loss_cfg = cfg.loss if self.preset.model.collision_loss else replace(cfg.loss, collision_weight=0.0)
+        self.criterion = HPPLoss(loss_cfg, occupancy_frames=self.preset.data.occupancy_frames)
         self._val_suite = None
 
     def forward(self, batch: HPPBatch):

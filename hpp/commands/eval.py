@@ -5,6 +5,8 @@ import argparse
 import json
 import sys
 
+from hpp.refine.config import GUIDANCE
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -19,6 +21,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--split", default=None, choices=["train", "val"], help="only this split")
     parser.add_argument("--refine", action=argparse.BooleanOptionalAction, default=False,
                         help="refine the plan with hybrid-prediction guidance")
+    parser.add_argument("--guidance", nargs="+", default=["both"], choices=list(GUIDANCE),
+                        help="refinement guidance (Table 11): both = occupancy + every mode (the "
+                             "paper's HPP), occupancy, modes (full motion), most_likely, none. "
+                             "Several: one network pass, each refined plan scored beside the raw "
+                             "one (a Table 11 comparison on the same samples)")
     parser.add_argument("--baseline", choices=["constant-velocity", "log"], default=None,
                         help="evaluate a baseline instead of the model")
     parser.add_argument("--batch-size", type=int, default=8)
@@ -60,12 +67,19 @@ def run(args: argparse.Namespace) -> int:
         print("hpp eval: no samples in the given data", file=sys.stderr)
         return 2
     loader = DataLoader(dataset_view, batch_size=args.batch_size, collate_fn=collate, num_workers=args.num_workers)
+    if model is None and args.refine:
+        print("hpp eval: --refine needs the model (no --baseline)", file=sys.stderr)
+        return 2
+    compare = args.refine and len(args.guidance) > 1
+    if compare:
+        return _compare_guidance(args, model, preset, dataset, loader)
+    refine_cfg = preset.refine.for_guidance(args.guidance[0]) if args.refine else None
     suite = EvalSuite(data_cfg)
     baseline_suite = EvalSuite(data_cfg) if model is not None else None
     fallbacks = 0
     for batch in tqdm(loader, desc="eval", unit="batch", file=sys.stderr):
         if model is not None:
-            pred = predict(model, batch, data_cfg, preset.refine if args.refine else None)
+            pred = predict(model, batch, data_cfg, refine_cfg)
             fallbacks += pred.num_refine_fallbacks
             cv = constant_velocity(batch, data_cfg)
             baseline_suite.update(batch, cv.trajectories, cv.scores, cv.plan, cv.occupancy, None, cv.flow)
@@ -74,10 +88,8 @@ def run(args: argparse.Namespace) -> int:
         suite.update(batch, pred.trajectories, pred.scores, pred.final_plan, pred.occupancy, None, pred.flow)
     results = suite.compute()
     method = args.baseline or ("HPP + refinement" if args.refine else "HPP")
-    results["config"] = {"method": method, "preset": preset.name, "checkpoint": None if model is None else
-                         str(args.checkpoint or "default"), "refine": bool(args.refine), "split": args.split,
-                         "data": [str(p) for p in args.data], "skipped_inputs": dataset.skipped,
-                         "refine_fallbacks": fallbacks}
+    results["config"] = _run_config(args, model, preset, dataset)
+    results["config"].update(method=method, refine_fallbacks=fallbacks)
     baseline = None
     if baseline_suite is not None:
         baseline = baseline_suite.compute()
@@ -86,4 +98,54 @@ def run(args: argparse.Namespace) -> int:
         json.dump(results, handle, indent=1, default=float)
     print(format_table(results, baseline, model_name=method))
     print(f"{results['num_samples']} samples, {len(dataset.skipped)} skipped inputs; wrote {args.out}")
+    return 0
+
+
+#: What the model is told of the ego's intent and state (printed into every results file).
+INPUTS_NOTE = ("goal = the logged ego position at the plan horizon (the paper: navigation "
+               "commands or coordinates); route = the logged ego path's lanes; ego status in the "
+               "Ego Planner only with the HPP-ego (HPP‡) switch")
+
+
+def _run_config(args: argparse.Namespace, model, preset, dataset) -> dict:
+    return {"preset": preset.name, "checkpoint": None if model is None else str(args.checkpoint or "default"),
+            "refine": bool(args.refine), "guidance": args.guidance if args.refine else None,
+            "split": args.split, "data": [str(p) for p in args.data], "skipped_inputs": dataset.skipped,
+            "ego_inputs": INPUTS_NOTE if model is not None else None}
+
+
+def _compare_guidance(args: argparse.Namespace, model, preset, dataset, loader) -> int:
+    """One network pass per batch; the raw plan and each guidance's refined plan scored on the
+    same samples (Table 11 at inference)."""
+    import torch
+    from tqdm import tqdm
+
+    from hpp.inference import prediction_from_output
+    from hpp.metrics.suite import EvalSuite, format_planning_rows
+    from hpp.refine import refine_batch
+
+    data_cfg = preset.data
+    names = ["raw"] + list(dict.fromkeys(args.guidance))
+    suites = {name: EvalSuite(data_cfg) for name in names}
+    fallbacks = dict.fromkeys(names[1:], 0)
+    configs = {g: preset.refine.for_guidance(g) for g in names[1:]}
+    for batch in tqdm(loader, desc="eval (guidance)", unit="batch", file=sys.stderr):
+        with torch.no_grad():
+            output = model(batch)
+        pred = prediction_from_output(output)
+        suites["raw"].update(batch, pred.trajectories, pred.scores, pred.plan, pred.occupancy, None, None)
+        for g, cfg in configs.items():
+            result = refine_batch(output.plan.float(), pred, batch, data_cfg, cfg)
+            fallbacks[g] += result.num_fallback
+            suites[g].update(batch, pred.trajectories, pred.scores, result.plan[..., :2], pred.occupancy,
+                             None, None)
+    results = {"config": _run_config(args, model, preset, dataset),
+               "guidance": {name: suite.compute() for name, suite in suites.items()},
+               "refine_fallbacks": fallbacks}
+    with open(args.out, "w") as handle:
+        json.dump(results, handle, indent=1, default=float)
+    print(format_planning_rows([(name, results["guidance"][name]) for name in names],
+                               "Refinement guidance (Table 11 at inference; raw = the network plan)"))
+    print(f"{suites['raw'].num_samples} samples, {len(dataset.skipped)} skipped inputs; "
+          f"refinement fallbacks {fallbacks}; wrote {args.out}")
     return 0

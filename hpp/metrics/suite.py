@@ -205,6 +205,18 @@ def _fmt(v: float, scale: float = 1.0, digits: int = 3) -> str:
     return "-" if v is None or math.isnan(v) else f"{v * scale:.{digits}f}"
 
 
+def format_planning_rows(methods: list[tuple[str, dict]], title: str) -> str:
+    """One planning table (collision %, miss %, L2 @1/3/5 s), a row per ``(name, results)``,
+    with the sample count."""
+    header = ["Method", "Samples", "Collision rate (%)", "Miss rate (%)", "L2 @1 s", "L2 @3 s",
+              "L2 @5 s"]
+    rows = [[name, str(r.get("num_samples", 0)), _fmt(_get(r, "planning", "collision_rate"), 100, 2),
+             _fmt(_get(r, "planning", "miss_rate"), 100, 2), _fmt(_get(r, "planning", "l2_1s")),
+             _fmt(_get(r, "planning", "l2_3s")), _fmt(_get(r, "planning", "l2_5s"))]
+            for name, r in methods]
+    return _render(title, header, rows)
+
+
 def format_table(results: dict, baseline: Optional[dict] = None, model_name: str = "HPP",
                  baseline_name: str = "Constant velocity") -> str:
     """Tables in the layout of the paper's Table 6 (open-loop planning: collision %, miss %,

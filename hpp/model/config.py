@@ -8,8 +8,8 @@ i.e. one ``dataclasses.replace`` of a config: ``get_model_config(name, data_cfg,
 Table 9 (nuScenes, "wo." = the design is removed):
     ========  =====================================================================
     T9-1      MS-OccFormer w/o score scaling           ``occ_score_scaling=False``
-    T9-2      MS-OccFormer w/o motion fusion           ``occ_motion_fusion=False``
-    T9-3      ... w/o motion fusion and AC-Occ.        ``occ_motion_fusion=False, occ_agent_conditioned=False``
+    T9-2      MS-OccFormer w/o motion fusion           ``occ_motion_fusion=False`` (+ our priors off)
+    T9-3      ... w/o motion fusion and AC-Occ.        ``occ_motion_fusion=False, occ_agent_conditioned=False`` (+ priors off)
     T9-4      GTFormer w/o score (scaling in eq. 2)    ``gt_score_scaling=False``
     T9-5      GTFormer w/o motion (GT-reasoning)       ``gt_reasoning=False``
     T9-6      GTFormer w/o motion and Occ. (Mode2Occ)  ``gt_reasoning=False, gt_mode2occ=False``
@@ -20,8 +20,10 @@ Table 9 (nuScenes, "wo." = the design is removed):
     (The paper's prose swaps the IDs of score scaling / AC-Occ.; we follow the table's columns.)
 Table 10: ``T10-global`` (``occ_global_integration=False``), ``T10-local``
 (``occ_local_integration=False``), ``T10-mask`` (``occ_attention_mask=False``).
+``HPP-ego``: the paper's HPP‡ (ego status {v, psi} in the Ego Planner).
 Table 11 (hybrid-prediction guidance; these switches do not change the network, they are read by
-the losses (``collision_loss``) and by the refinement (``guide_occupancy``, ``guide_motion``)):
+the trainer's loss (``collision_loss`` -> ``LossConfig.collision_weight = 0``) and by the
+refinement (``guide_occupancy``, ``guide_motion`` -> :meth:`hpp.refine.config.RefineConfig.for_guidance`)):
 ``T11-1`` no L_col / no Occ. / no motion, ``T11-2`` L_col only, ``T11-3`` L_col + most-likely,
 ``T11-4`` L_col + full motion, ``T11-5`` L_col + Occ., ``T11-6`` L_col + Occ. + most-likely;
 the default (row 0) is L_col + Occ. + full motion.
@@ -106,8 +108,23 @@ class ModelConfig:
         occ_global_integration: Table 10 "w/o global integration".
         occ_local_integration: Table 10 "w/o local integration" (SW-MCA stages).
         occ_attention_mask: Table 10 "w/o attn. mask M_t".
-        planner_ego_status: ego status in H_E (the paper's "optional ego status"; not a table
-            row).
+        planner_ego_status: ego status s_ego in H_E. Off in plain HPP; on is the paper's HPP‡
+            (Table 1's "ego status" variant, the ``HPP-ego`` ablation row). Not a Table 9-11 row.
+        ego_status_features: what s_ego holds when on. The paper's HPP‡ uses speed and heading
+            {v, psi}: ``("speed", "heading")``, the heading being the direction of the velocity
+            in the ego frame (``atan2(vy, vx)``, 0 below 0.5 m/s; the ego's own heading is 0 in
+            its frame by construction). Any column of
+            :data:`hpp.data.batch.EGO_STATUS_FEATURES` may be named; the acceleration and yaw
+            rate are the current-state leakage the paper warns about (checkpoints of network
+            version 1 used all five columns).
+        h_occ_source: which occupancy the joint features H_occ (Mode2Occ in GTFormer and the Ego
+            Planner, Fig. 4b) are built from. ``"joint"`` (default): the predicted joint
+            occupancy O^ that the metrics score and the refinement uses (full-resolution
+            ``sigmoid(occ_joint_logits)``, with the trajectory prior), max-pooled to the
+            decode grid (a coarse cell is occupied if any of its pixels is). ``"decode"``: the
+            decode-grid logits before the prior and upsampling (network version 1; they are
+            never supervised directly, and their mean probability sat at 0.25-0.47 on val
+            scenes against 0.02-0.03 for O^).
         occ_trajectory_prior: our addition (not a paper row): the per-agent occupancy logits of
             eq. 3 get a learned-weight prior ``w * log(eps + sum_m p_m N(cell; y_m,t, s_a))`` that
             splats each agent's marginal modes onto the grid, which ties O^A to the marginal
@@ -170,7 +187,9 @@ class ModelConfig:
     occ_global_integration: bool = True
     occ_local_integration: bool = True
     occ_attention_mask: bool = True
-    planner_ego_status: bool = True
+    planner_ego_status: bool = False
+    ego_status_features: tuple[str, ...] = ("speed", "heading")
+    h_occ_source: str = "joint"
     occ_trajectory_prior: bool = True
     occ_mask_prior: bool = True
     offset_scale_m: float = 5.0
@@ -183,6 +202,13 @@ class ModelConfig:
             raise ValueError(f"occ_dims {self.occ_dims} must have occ_scales={self.occ_scales} entries")
         if self.guide_motion not in ("none", "most_likely", "full"):
             raise ValueError(f"guide_motion must be none|most_likely|full, got {self.guide_motion!r}")
+        if self.h_occ_source not in ("joint", "decode"):
+            raise ValueError(f"h_occ_source must be joint|decode, got {self.h_occ_source!r}")
+        from hpp.data.batch import EGO_STATUS_FEATURES
+        unknown = set(self.ego_status_features) - set(EGO_STATUS_FEATURES) - {"heading"}
+        if unknown or not self.ego_status_features:
+            raise ValueError(f"ego_status_features {self.ego_status_features!r}: choose from "
+                             f"{EGO_STATUS_FEATURES + ('heading',)}")
         if self.plan_steps > self.future_steps:
             raise ValueError("plan_steps must be <= future_steps")
         if max(self.occupancy_frames) > self.future_steps:
@@ -211,8 +237,11 @@ class ModelConfig:
 ABLATIONS: dict[str, dict[str, Any]] = {
     "T9-0": {},
     "T9-1": {"occ_score_scaling": False},
-    "T9-2": {"occ_motion_fusion": False},
-    "T9-3": {"occ_motion_fusion": False, "occ_agent_conditioned": False},
+    # Without motion fusion no trajectory reaches the occupancy: our priors splat the
+    # trajectories, so they go too.
+    "T9-2": {"occ_motion_fusion": False, "occ_trajectory_prior": False, "occ_mask_prior": False},
+    "T9-3": {"occ_motion_fusion": False, "occ_agent_conditioned": False,
+             "occ_trajectory_prior": False, "occ_mask_prior": False},
     "T9-4": {"gt_score_scaling": False},
     "T9-5": {"gt_reasoning": False},
     "T9-6": {"gt_reasoning": False, "gt_mode2occ": False},
@@ -222,6 +251,7 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "T10-global": {"occ_global_integration": False},
     "T10-local": {"occ_local_integration": False},
     "T10-mask": {"occ_attention_mask": False},
+    "HPP-ego": {"planner_ego_status": True},
     "T11-0": {"collision_loss": True, "guide_occupancy": True, "guide_motion": "full"},
     "T11-1": {"collision_loss": False, "guide_occupancy": False, "guide_motion": "none"},
     "T11-2": {"collision_loss": True, "guide_occupancy": False, "guide_motion": "none"},
@@ -236,7 +266,29 @@ NETWORK_SWITCHES = ("occ_score_scaling", "occ_motion_fusion", "occ_agent_conditi
                     "gt_score_scaling", "gt_reasoning", "gt_mode2occ", "planner_motion",
                     "planner_occ", "occ_global_integration", "occ_local_integration",
                     "occ_attention_mask", "planner_ego_status", "occ_trajectory_prior",
-                    "occ_mask_prior")
+                    "occ_mask_prior", "h_occ_source")
+
+#: Network version of a checkpoint / run config -> the defaults that version was built with
+#: (read by :func:`hpp.train.network_overrides`; runs saved before the version was recorded
+#: are version 1). Version 2: no ego status in plain HPP, H_occ from the predicted joint
+#: occupancy.
+NETWORK_VERSION = 2
+NETWORK_VERSION_DEFAULTS: dict[int, dict[str, Any]] = {
+    1: {"planner_ego_status": True,
+        "ego_status_features": ("vx", "vy", "speed", "acceleration", "yaw_rate"),
+        "h_occ_source": "decode"},
+    2: {},
+}
+
+
+def network_overrides(version: int | None, overrides: dict[str, Any]) -> dict[str, Any]:
+    """``overrides`` on top of the defaults of network ``version`` (``None``: a run or checkpoint
+    saved before versions were recorded, i.e. version 1)."""
+    version = 1 if version is None else int(version)
+    if version not in NETWORK_VERSION_DEFAULTS:
+        raise ValueError(f"unknown network version {version}; this code knows "
+                         f"{sorted(NETWORK_VERSION_DEFAULTS)}")
+    return {**NETWORK_VERSION_DEFAULTS[version], **overrides}
 
 #: Per-preset overrides of the Table 12 defaults.
 MODEL_PRESETS: dict[str, dict[str, Any]] = {

@@ -3,7 +3,8 @@
 * Plan context ``H_E = G + TL (+ s_ego)``: ``G`` = MLP(PE(goal)) + a PointNet over the
   reference route (x, y, heading, curvature, s, speed limit); ``TL`` = embedding of the ego
   lane's signal state + MLP of the first red-light stop line on the route (arc length, valid);
-  ``s_ego`` = MLP(ego status) when ``planner_ego_status`` (switchable, the paper's "optional").
+  ``s_ego`` = MLP(ego status) when ``planner_ego_status`` (the paper's optional HPP‡ input, off
+  by default; ``ModelConfig.ego_status_features`` says which quantities, {v, psi} as the paper).
 * ``Q_E = max_M MLP([Q^0_{M,K-1}; H_E])`` from the ego's (slot 0) last-level mode queries.
 * ``L_p`` layers of the GTFormer layer design without Mode2Mode (a single query):
   GT-reasoning over the other agents' last-level policies fused by eq. 2 (``planner_motion``),
@@ -16,7 +17,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from hpp.data.batch import TRAFFIC_LIGHT_STATES
+from hpp.data.batch import EGO_STATUS_FEATURES, TRAFFIC_LIGHT_STATES
 from hpp.layers import MLP, PointNetEncoder, sine_embed_2d
 from hpp.model.config import ModelConfig
 from hpp.model.fusion import MarginalFusion, to_grid_coords
@@ -41,7 +42,10 @@ class EgoPlanner(nn.Module):
         self.light = nn.Embedding(len(TRAFFIC_LIGHT_STATES), d)
         self.stop = MLP(2, d, d)
         if cfg.planner_ego_status:
-            self.status = MLP(5, d, d)
+            self.status = MLP(len(cfg.ego_status_features), d, d)
+            columns = [EGO_STATUS_FEATURES.index(f) if f != "heading" else -1
+                       for f in cfg.ego_status_features]
+            self.register_buffer("status_columns", torch.tensor(columns), persistent=False)
         self.query = MLP(2 * d, d, d)
         if cfg.planner_motion:
             self.gt_fusion = MarginalFusion(cfg, cfg.num_occ_frames, per_step=False,
@@ -64,8 +68,16 @@ class EgoPlanner(nn.Module):
         h = h + self.light(inputs["ego_traffic_light"]) + self.stop(
             torch.stack((inputs["route_stop_s"] * sv * 0.02, sv), dim=-1))
         if self.cfg.planner_ego_status:
-            h = h + self.status(inputs["ego_status"] * 0.1)
+            h = h + self.status(self.status_features(inputs["ego_status"]) * 0.1)
         return h
+
+    def status_features(self, ego_status: torch.Tensor) -> torch.Tensor:
+        """``(B, len(ego_status_features))`` from ``ego_status (B, 5)``: the named columns, and
+        ``heading`` = direction of the ego-frame velocity (0 below 0.5 m/s)."""
+        vx, vy, speed = ego_status[:, 0], ego_status[:, 1], ego_status[:, 2]
+        heading = torch.where(speed > 0.5, torch.atan2(vy, vx), torch.zeros_like(speed))
+        extended = torch.cat((ego_status, heading[:, None]), dim=-1)        # column -1 = heading
+        return extended[:, self.status_columns]
 
     def forward(self, inputs, ctx, query, traj, scores, base) -> torch.Tensor:
         """``base (B, T_p, 2)``: the ego's constant-velocity extrapolation; the decoder outputs

@@ -9,7 +9,8 @@ marginal predictions, so level 0 has to come first):
 2. GTFormer level 0 (independent policies: Mode2Mode, Mode2Agent, Mode2Map) -> ``Y^_0``.
 3. MS-OccFormer conditioned on level 0's queries / trajectories / scores (eq. 2) -> ``O^A, O``
    and the attention masks.
-4. ``H_occ = ResConv(max_T Conv(PE(I_B) . O^) + Q_occ)`` (decode grid).
+4. ``H_occ = ResConv(max_T Conv(PE(I_B) . O^) + Q_occ)`` (decode grid) from the predicted
+   joint occupancy O^ (``ModelConfig.h_occ_source``: the scored one, max-pooled to the grid).
 5. GTFormer levels 1..K-1: GT-reasoning on level k-1 and Mode2Occ into ``H_occ``.
 6. Ego Planner on level K-1 (GT-reasoning + Mode2Occ + agent/map attention) -> plan.
 """
@@ -18,6 +19,7 @@ from __future__ import annotations
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from hpp.model.bev_encoder import BEVBackbone, RasterBEVEncoder
@@ -57,6 +59,17 @@ class HPP(nn.Module):
     def set_anchors_from_endpoints(self, endpoints, types, seed: int = 0) -> None:
         self.gtformer.set_anchors_from_endpoints(endpoints, types, seed)
 
+    def h_occ_probability(self, occ: dict[str, torch.Tensor]) -> torch.Tensor:
+        """``(B, T_occ, h, w)`` occupancy probabilities H_occ is built from (see
+        ``ModelConfig.h_occ_source``)."""
+        if self.cfg.h_occ_source == "decode":
+            return torch.sigmoid(occ["joint_logits_decode"])
+        joint = torch.sigmoid(occ["joint_logits"])                             # (B, T, H, W)
+        hw = self.cfg.decode_hw
+        if tuple(joint.shape[-2:]) == tuple(hw):
+            return joint
+        return F.adaptive_max_pool2d(joint, hw)
+
     def forward(self, batch: Any) -> HPPOutput:
         if isinstance(batch, dict):
             inputs = batch
@@ -89,8 +102,8 @@ class HPP(nn.Module):
             joint_valid = torch.cat((torch.zeros_like(joint_valid[:, :1]), joint_valid[:, 1:]), dim=1)
         occ = self.occformer(q_b, q_agent, agent_valid, joint_valid, q,
                              traj.index_select(3, self.occ_index), score, last[..., 6:8])
-        ctx["h_occ"] = self.occ_fusion(torch.sigmoid(occ["joint_logits_decode"]),
-                                       self.occformer.grid_pe, occ["q_occ"])
+        ctx["h_occ"] = self.occ_fusion(self.h_occ_probability(occ), self.occformer.grid_pe,
+                                       occ["q_occ"])
         for k in range(1, cfg.num_levels):
             prev = {"query": q, "traj": traj, "scores": score}
             q, traj, log_sigma, score = gt.level(k, q, ctx, base, prev)

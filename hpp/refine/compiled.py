@@ -13,7 +13,8 @@ the torch solver):
 
 * the rollout with the reflected speed ``v_t = max(0, v_{t-1} + a_t dt)`` in closed form
   (running minimum; ties go to the latest step, as ``torch.cummin``);
-* the safety field of :class:`hpp.refine.fields.SourceField` (exponent floored at -80);
+* the safety field of :class:`hpp.refine.fields.SourceField` at the footprint circles
+  (anisotropic Gaussians, exponent floored at -80), with its heading derivative;
 * :meth:`hpp.refine.frenet.FrenetFrame.locate` / ``derivatives`` on the frame's precomputed
   per-segment table (same row layout, read from the class);
 * the 11 local residual groups and 2 linear ones, their analytic Jacobians, and
@@ -21,14 +22,14 @@ the torch solver):
 * the solver's control logic: projected (held) variables, Marquardt damping
   ``(1 + lambda) H_ii + 1e-9``, acceptance only on a lower cost, the same stopping rules.
 
-It always works in float64 (the torch backend works in the problem's dtype); results are
-returned in the problem's dtype. It is used for CPU tensors without autograd, which is all
+The problem's constants come through its public interface,
+:meth:`hpp.refine.problems.MotionProblem.kernel_constants`. It always works in float64 (the
+torch backend works in the problem's dtype); results are returned in the problem's dtype. It is used for CPU tensors without autograd, which is all
 the solver ever needs: gradients come from the implicit step in torch (:mod:`hpp.refine.refine`).
 
 ``numba`` is a dependency of the package, but nothing needs it to work: :func:`available` says
 whether it imports, and without it ``RefineConfig(solver_backend="auto")`` runs the torch solver.
-Numbers (``benchmarks/bench_refine.py``, 2 threads): 50-step MPC, 20 iterations, 11 ms per scene
-at batch 1 (torch: 47 ms) and 4 ms at batch 32, where the batch is split over threads.
+Its speed against the torch solver is measured by ``benchmarks/bench_refine.py``.
 """
 from __future__ import annotations
 
@@ -39,6 +40,8 @@ import numpy as np
 import torch
 
 from hpp.refine.frenet import FrenetFrame
+from hpp.refine.problems import MotionKernelConstants
+from hpp.refine.solver import SolverResult
 
 try:  # the torch backend covers everything without it
     import numba
@@ -68,7 +71,8 @@ def _njit(fn):
 
 @_njit
 def _normal_equations(x, T, dt, k, v0, psi0, x0, y0, W, offset, u_prev, lin_scale, plan_speed,
-                      stop_line, has_stop, has_sources, sxy, sw, neg_gamma, has_frenet,
+                      stop_line, has_stop, to_limit, has_sources, sxy, sw, neg_gamma, circles,
+                      has_frenet,
                       point_affine, point_const, table, first, last, seg_valid, gapless,
                       G, MG, Jl, r_local):
     """Cost, gradient ``g (n,)`` and ``H (n, n)`` of one sample at controls ``x (n,)``.
@@ -125,17 +129,32 @@ def _normal_equations(x, T, dt, k, v0, psi0, x0, y0, W, offset, u_prev, lin_scal
         field = 0.0
         gfx = 0.0
         gfy = 0.0
+        gfpsi = 0.0
         if has_sources:
-            for j in range(sw.shape[1]):
-                dx = xs[t] - sxy[0, t, j]
-                dy = ys[t] - sxy[1, t, j]
-                e = math.exp(max((dx * dx + dy * dy) * neg_gamma[t, j], -80.0)) * sw[t, j]
-                field += e
-                ge = 2.0 * neg_gamma[t, j] * e
-                gfx += dx * ge
-                gfy += dy * ge
-            Jl[0, 0, t] = gfx * W[0]
-            Jl[0, 1, t] = gfy * W[0]
+            # Mean over the footprint circles (SourceField): centre = p + off (cos, sin) psi.
+            inv_c = 1.0 / circles.shape[0]
+            for c in range(circles.shape[0]):
+                off = circles[c]
+                cx = xs[t] + off * cos_psi[t]
+                cy = ys[t] + off * sin_psi[t]
+                gcx = 0.0
+                gcy = 0.0
+                for j in range(sw.shape[1]):
+                    dx = cx - sxy[0, t, j]
+                    dy = cy - sxy[1, t, j]
+                    gx = neg_gamma[0, t, j]
+                    gy = neg_gamma[1, t, j]
+                    e = math.exp(max(dx * dx * gx + dy * dy * gy, -80.0)) * sw[t, j]
+                    field += e
+                    gcx += 2.0 * gx * dx * e
+                    gcy += 2.0 * gy * dy * e
+                gfx += gcx
+                gfy += gcy
+                gfpsi += off * (cos_psi[t] * gcy - sin_psi[t] * gcx)
+            field *= inv_c
+            Jl[0, 0, t] = gfx * inv_c * W[0]
+            Jl[0, 1, t] = gfy * inv_c * W[0]
+            Jl[0, 2, t] = gfpsi * inv_c * W[0]
         lateral = 0.0
         heading_err = 0.0
         limit = 0.0
@@ -220,7 +239,7 @@ def _normal_equations(x, T, dt, k, v0, psi0, x0, y0, W, offset, u_prev, lin_scal
         known = limit > 0.0
         over = max(v[t] - limit, 0.0) if known else 0.0
         past = max(s_arc - stop_line, 0.0) if has_stop else 0.0
-        target = limit if known else plan_speed[t]
+        target = limit if (known and to_limit) else plan_speed[t]
         r_local[0, t] = (field - offset[0, t]) * W[0]
         r_local[1, t] = (xs[t] - offset[1, t]) * W[1]
         r_local[2, t] = (ys[t] - offset[2, t]) * W[2]
@@ -380,14 +399,15 @@ def _sample_buffers(b, problem, n):
 def _evaluate(b, x, problem, buffers):
     """:func:`_normal_equations` of sample ``b`` (``problem``: :func:`_kernel_inputs`)."""
     (T, dt, k, v0, psi0, xy0, W, offset, u_prev, lin_scale, plan_speed, stop_line, stop_on,
-     has_stop, has_sources, sxy, sw, neg_gamma, has_frenet, point_affine, point_const, table,
-     first, last, seg_valid, gapless, _) = problem
+     has_stop, to_limit, has_sources, sxy, sw, neg_gamma, circles, has_frenet, point_affine,
+     point_const, table, first, last, seg_valid, gapless, _) = problem
     G, MG, Jl, r_local = buffers
     stop_b = has_stop and stop_on[b] > 0.0
     return _normal_equations(
         x, T, dt, k, v0[b], psi0[b], xy0[b, 0], xy0[b, 1], W[b], offset[b], u_prev[b],
-        lin_scale[b], plan_speed[b], stop_line[b], stop_b, has_sources,
-        sxy[b], sw[b], neg_gamma[b], has_frenet, point_affine[b], point_const[b], table[b],
+        lin_scale[b], plan_speed[b], stop_line[b], stop_b, to_limit, has_sources,
+        sxy[b], sw[b], neg_gamma[b], circles[b], has_frenet, point_affine[b], point_const[b],
+        table[b],
         first[b], last[b], seg_valid[b], gapless, G, MG, Jl, r_local)
 
 
@@ -477,41 +497,21 @@ def _np(t: torch.Tensor, dtype=np.float64) -> np.ndarray:
     return np.ascontiguousarray(t.detach().cpu().numpy(), dtype=dtype)
 
 
-def _kernel_inputs(problem) -> tuple:
-    """The problem's constants (float64 arrays, flags) as the tuple the kernels unpack."""
-    B, T = problem.B, problem.T
-    cfg = problem.cfg
-    src = problem._src
-    K = src.w.shape[-1]
-    has_sources = bool(problem._has_sources and K > 0)
-    if has_sources:
-        sxy, sw, neg_gamma = _np(src.sxy), _np(src.w), _np(src.neg_gamma)
+def _kernel_inputs(c: MotionKernelConstants) -> tuple:
+    """The problem's constants as the flat tuple the kernels unpack (numba takes no objects)."""
+    B, T = c.v0.shape[0], c.T
+    f = c.frenet
+    if f is not None:
+        frenet = (True, f.point_affine, f.point_const, f.table, f.first, f.last, f.seg_valid,
+                  f.gapless)
     else:
-        sxy, sw, neg_gamma = np.zeros((B, 2, T, 1)), np.zeros((B, T, 1)), np.zeros((B, T, 1))
-    frenet = problem.ctx.frenet
-    if frenet is not None:
-        affine, const, table = _np(frenet._point_affine), _np(frenet._point_const), \
-            _np(frenet._table)
-        first = _np(frenet.first_segment, np.int64)
-        last = _np(frenet.last_segment, np.int64)
-        seg_valid = _np(frenet.seg_valid, np.bool_)
-        gapless = bool(frenet._gapless)
-    else:
-        affine, const = np.zeros((B, 2, 4)), np.zeros((B, 1, 4))
-        table = np.zeros((B, 39, 1))
-        first = last = np.zeros(B, dtype=np.int64)
-        seg_valid = np.ones((B, 1), dtype=np.bool_)
-        gapless = True
-    # Constant entries of the local Jacobian (weights folded in), as the torch scratch buffer.
-    Wd = _np(problem._W[..., 0])
-    jac_const = Wd[:, :, None] * _np(problem._jac_mask[..., 0])[None]
-    xy0 = _np(problem._xy0[..., 0])
-    return (T, float(cfg.dt), float(cfg.dt) / float(cfg.wheelbase), _np(problem._v0[:, 0]),
-            _np(problem._psi0[:, 0]), xy0, Wd, _np(problem._offset), _np(problem._u_prev[:, 0]),
-            _np(problem._lin_scale[:, 0]), _np(problem.ctx.plan_speed),
-            _np(problem._stop_line[:, 0]), _np(problem.stop_on), bool(problem._has_stop),
-            has_sources, sxy, sw, neg_gamma, frenet is not None, affine, const, table, first,
-            last, seg_valid, gapless, jac_const)
+        zeros = np.zeros(B, dtype=np.int64)
+        frenet = (False, np.zeros((B, 2, 4)), np.zeros((B, 1, 4)), np.zeros((B, 39, 1)), zeros,
+                  zeros, np.ones((B, 1), dtype=np.bool_), True)
+    return (T, c.dt, c.k, c.v0, c.psi0, c.xy0, c.weights, c.offset, c.u_prev, c.lin_scale,
+            c.plan_speed, c.stop_line, c.stop_on, c.has_stop, c.progress_to_limit, c.has_sources,
+            c.source_xy,
+            c.source_weight, c.source_neg_gamma, c.circle_offsets, *frenet, c.jac_const)
 
 
 def motion_normal_equations(problem, x: torch.Tensor):
@@ -520,7 +520,7 @@ def motion_normal_equations(problem, x: torch.Tensor):
     (the counterpart of :meth:`MotionProblem.normal_equations`; for tests and diagnostics)."""
     if not available():
         raise RuntimeError("the compiled refinement backend needs numba (pip install numba)")
-    return _normal_equations_rows(_np(x), _kernel_inputs(problem))
+    return _normal_equations_rows(_np(x), _kernel_inputs(problem.kernel_constants()))
 
 
 def solve_motion(problem, x0: torch.Tensor, *, max_iterations: int, tolerance: float,
@@ -529,15 +529,14 @@ def solve_motion(problem, x0: torch.Tensor, *, max_iterations: int, tolerance: f
     """Solve a :class:`hpp.refine.problems.MotionProblem` from ``x0 (B, n)`` with the compiled
     kernel; returns a :class:`hpp.refine.solver.SolverResult` in the problem's dtype/device
     (arguments as :func:`hpp.refine.solver.levenberg_marquardt_normal`)."""
-    from hpp.refine.solver import SolverResult
-
     if not available():
         raise RuntimeError("the compiled refinement backend needs numba (pip install numba)")
     dtype, device = x0.dtype, x0.device
     B, n = x0.shape
     solver = (int(max_iterations), float(tolerance), float(damping_init), float(damping_min),
               float(damping_max), float(damping_up), float(damping_down))
-    args = (_np(x0), _np(problem.lower), _np(problem.upper), _kernel_inputs(problem), solver)
+    constants = problem.kernel_constants()
+    args = (_np(x0), constants.lower, constants.upper, _kernel_inputs(constants), solver)
     out = (np.empty((B, n)), np.empty(B), np.empty(B), np.zeros(B, dtype=np.int64),
            np.zeros(B, dtype=np.bool_), np.zeros(B, dtype=np.bool_))
     # Batches are split over torch's thread count with plain Python threads (the kernel
@@ -565,13 +564,14 @@ def solve_motion(problem, x0: torch.Tensor, *, max_iterations: int, tolerance: f
 
 def warm_up() -> float:
     """Compile the kernels now (into numba's cache beside this file, so later processes only
-    load them, ~0.5 s) by refining a small synthetic scene; returns the seconds it took.
+    load them, ~0.5 s) by solving a small synthetic scene; returns the seconds it took.
     ``make install`` runs it (:func:`main`): the first compilation takes ~20 s, which would
     otherwise land on the first refinement."""
     import time
 
     from hpp.refine.config import RefineConfig
-    from hpp.refine.refine import refine_plan
+    from hpp.refine.context import GridGeometry, RefineContext
+    from hpp.refine.problems import build_problem
 
     start = time.perf_counter()
     T = 10
@@ -581,10 +581,12 @@ def warm_up() -> float:
     predictions[:, 1, 0, :, 0] = 5.0 + 2.0 * t
     route = torch.zeros(1, 30, 5, dtype=torch.float64)
     route[..., 0] = route[..., 4] = torch.arange(30, dtype=torch.float64) - 5.0
-    refine_plan(plan, predictions, torch.ones(1, 2, 1, dtype=torch.float64),
-                torch.ones(1, 2, dtype=torch.bool), route=route,
-                route_valid=torch.ones(1, 30, dtype=torch.bool),
-                cfg=RefineConfig(solver_backend="compiled"))
+    ctx = RefineContext(predictions=predictions, scores=torch.ones(1, 2, 1, dtype=torch.float64),
+                        agent_valid=torch.ones(1, 2, dtype=torch.bool), route=route,
+                        route_valid=torch.ones(1, 30, dtype=torch.bool))
+    cfg = RefineConfig(solver_backend="compiled")
+    problem, _, _ = build_problem(plan, ctx, cfg, GridGeometry())
+    solve_motion(problem, problem.initial_variables(), **cfg.solver_kwargs())
     return time.perf_counter() - start
 
 

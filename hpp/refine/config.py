@@ -2,8 +2,10 @@
 
 The refinement minimises ``1/2 * sum_i || w_i * c_i ||^2`` over the plan (path problem) or over
 the controls of a kinematic bicycle model (motion problem). Every field below is documented; the
-defaults are the nuScenes refinement's fields (sigma = 1 m, alpha = 5) and DIPP-style
-comfort/rule weights.
+defaults are the nuScenes refinement's fields (sigma = 1 m, alpha = 5, D1 = 5 m, D2 = 3 m),
+DIPP-style comfort/rule weights, and an anchor weight and progress target chosen on training
+samples (``docs/results/refine_tuning_train.md``: with the old 0.3 and the speed limit as
+target, the refined plan's L2 @1 s was 1.8x the network plan's).
 """
 from __future__ import annotations
 
@@ -30,24 +32,35 @@ class RefineConfig:
         scores_are_logits: ``True`` softmax the scores, ``False`` use them as probabilities,
             ``None`` auto-detect per agent (probabilities when they are in [0, 1] and sum to 1).
 
-    Safety fields (paper's c^safe; phi(d) = alpha * exp(-d^2 / (2 sigma^2))):
-        sigma_occupancy, alpha_occupancy: field of each occupied cell (weighted by its
-            probability).
-        sigma_motion, alpha_motion: field of each predicted mode point (weighted by the mode's
-            probability).
-        d1_occupancy: only cells within D1 metres of the *input* plan point of the same step
-            count (the mask is fixed during the optimisation so the cost stays smooth).
-        d2_motion: the same for predicted mode points (D2).
-        occupancy_top_k: occupied cells kept per occupancy frame (top-K probabilities), bounds
-            the work per step.
+    Safety fields (paper's c^safe, :mod:`hpp.refine.fields` for the exact forms):
+        sigma_occupancy: smoothing (m) of the occupancy field; alpha_occupancy: its value for
+            the ego fully inside occupied cells (the cells are area-weighted, so the cost does
+            not depend on the grid resolution).
+        sigma_motion: sigma (m) of each predicted mode point when the predictions carry no
+            sigmas (eq. 8 uses the predicted ones); sigma_motion_min / max clamp the predicted
+            ones. alpha_motion: peak of a mode's field (times the mode's probability).
+        d1_occupancy: only cells within D1 metres of the *input* plan's footprint at the same
+            step count (the mask is fixed during the optimisation so the cost stays smooth).
+        d2_motion: the same for predicted mode points (D2, from the agent's edge: its radius is
+            added).
         occupancy_threshold: cells at or below this probability are ignored.
+        occupancy_max_cells: cap on the occupied cells kept per frame (most probable first).
+        footprint_circles: circles on the ego's long axis that make its footprint (1 = a disc).
+        ego_length, ego_width: footprint size (m) when the context has no ``ego_size``.
+        self_margin_m: sources inside the ego's current box grown by this margin are dropped
+            (occupancy or modes on the ego's own cells cannot be avoided by moving; they would
+            push a stopped ego sideways).
 
     Weights (w_i of eq. 15; residuals are scaled by them, so the cost grows with w_i^2):
         w_safety: safety field residual per step.
         w_anchor: distance to the network plan per step (keeps the refinement local; the path
             problem needs it to be well posed, as in UniAD's collision optimiser).
         w_smooth: second difference of positions (path problem only).
-        w_progress: speed minus the target speed (the route's speed limit, else the plan's).
+        w_progress: speed minus the target speed (``progress_target``).
+        progress_target: ``"plan"`` (default): the network plan's speed, which already carries
+            the driver's intent (traffic, curves, stops); ``"speed_limit"``: the route's speed
+            limit where known (DIPP-style progress), else the plan's. Speeding above a known
+            limit is ``w_speed_limit``'s either way.
         w_accel, w_jerk, w_steer, w_steer_rate, w_lat_accel: comfort terms.
         w_lane: lateral offset d from the route centre (Frenet).
         w_heading: heading error to the route tangent (Frenet).
@@ -74,8 +87,8 @@ class RefineConfig:
             theorem with the exact Hessian; ``"none"`` no gradient through the solver.
         solver_backend: who runs the solver's iterations. ``"torch"``: the batched torch
             solver, on the inputs' device, in their dtype. ``"compiled"``: the numba kernel of
-            :mod:`hpp.refine.compiled` (motion problem only, on the CPU in float64; ~4x faster
-            at batch 1, where eager torch is bound by its per-op overhead). ``"auto"``
+            :mod:`hpp.refine.compiled` (motion problem only, on the CPU in float64; faster
+            at small batches, where eager torch is bound by its per-op overhead). ``"auto"``
             (default): compiled for the motion problem on CPU tensors when numba imports,
             torch otherwise. Gradients are the same either way (the implicit step is torch).
     """
@@ -87,16 +100,23 @@ class RefineConfig:
     sigma_occupancy: float = 1.0
     alpha_occupancy: float = 5.0
     sigma_motion: float = 1.0
+    sigma_motion_min: float = 0.2
+    sigma_motion_max: float = 4.0
     alpha_motion: float = 5.0
     d1_occupancy: float = 5.0
     d2_motion: float = 3.0
-    occupancy_top_k: int = 256
     occupancy_threshold: float = 0.1
+    occupancy_max_cells: int = 4096
+    footprint_circles: int = 3
+    ego_length: float = 4.8
+    ego_width: float = 2.0
+    self_margin_m: float = 0.5
 
     w_safety: float = 3.0
-    w_anchor: float = 0.3
+    w_anchor: float = 1.0
     w_smooth: float = 1.0
     w_progress: float = 0.3
+    progress_target: Literal["plan", "speed_limit"] = "plan"
     w_accel: float = 0.3
     w_jerk: float = 0.1
     w_steer: float = 1.0
@@ -137,14 +157,21 @@ class RefineConfig:
                              f"{self.solver_backend!r}")
         if self.solver_backend == "compiled" and self.problem != "motion":
             raise ValueError("solver_backend='compiled' implements the motion problem only")
+        if self.progress_target not in ("plan", "speed_limit"):
+            raise ValueError(f"progress_target must be 'plan' or 'speed_limit', got "
+                             f"{self.progress_target!r}")
         if self.dt <= 0 or self.wheelbase <= 0:
             raise ValueError("dt and wheelbase must be positive")
         if self.sigma_occupancy <= 0 or self.sigma_motion <= 0:
             raise ValueError("field sigmas must be positive")
         if not self.min_accel < 0 < self.max_accel or self.max_steer <= 0:
             raise ValueError("need min_accel < 0 < max_accel and max_steer > 0")
-        if self.max_iterations < 0 or self.occupancy_top_k < 0:
-            raise ValueError("max_iterations and occupancy_top_k must be >= 0")
+        if self.max_iterations < 0 or self.occupancy_max_cells < 0:
+            raise ValueError("max_iterations and occupancy_max_cells must be >= 0")
+        if self.footprint_circles < 1 or self.ego_length <= 0 or self.ego_width <= 0:
+            raise ValueError("need footprint_circles >= 1 and a positive ego size")
+        if not 0 < self.sigma_motion_min <= self.sigma_motion_max:
+            raise ValueError("need 0 < sigma_motion_min <= sigma_motion_max")
 
     def solver_kwargs(self, **changes) -> dict:
         """The Levenberg-Marquardt settings as the solvers' keyword arguments
@@ -163,3 +190,23 @@ class RefineConfig:
 
     def with_(self, **changes) -> "RefineConfig":
         return replace(self, **changes)
+
+    def for_guidance(self, guidance: str) -> "RefineConfig":
+        """This config with one of :data:`GUIDANCE` (``hpp eval --guidance``): ``"both"`` =
+        occupancy + every mode (the paper's HPP, Table 11 row 0), ``"occupancy"`` (row 5),
+        ``"modes"`` (full motion, row 4), ``"most_likely"`` (row 3), ``"none"`` (rows 1-2)."""
+        if guidance not in GUIDANCE:
+            raise ValueError(f"guidance must be one of {GUIDANCE}, got {guidance!r}")
+        occupancy, motion = GUIDANCE[guidance]
+        return replace(self, use_occupancy=occupancy, motion_guidance=motion)
+
+    def for_model(self, model_cfg) -> "RefineConfig":
+        """This config with the guidance switches of a :class:`hpp.model.config.ModelConfig`
+        (Table 11's ``guide_occupancy`` / ``guide_motion``)."""
+        return replace(self, use_occupancy=bool(model_cfg.guide_occupancy),
+                       motion_guidance=model_cfg.guide_motion)
+
+
+#: Named guidance settings -> (use_occupancy, motion_guidance).
+GUIDANCE = {"both": (True, "full"), "occupancy": (True, "none"), "modes": (False, "full"),
+            "most_likely": (False, "most_likely"), "none": (False, "none")}

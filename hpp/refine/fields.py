@@ -1,50 +1,65 @@
 """Safety guidance: hybrid predictions -> Gaussian potential field sources (paper's c^safe).
 
-Two kinds of sources, both per plan step t:
+The ego is a footprint, not a point: ``RefineConfig.footprint_circles`` circles of radius ``r``
+on its long axis, covering its box (:func:`ego_footprint`). The safety field of plan step t is
+the mean over the circles of ``sum_k w_k exp(-sum_axis gamma_k,a (c_a - o_k,a)^2)`` at each circle
+centre c (:class:`SourceField`); both kinds of sources below are Gaussians whose variance per
+axis includes the circle's own spread (``r^2 / 4``, the variance of a disc), so the field is
+the predicted occupancy or agent presence *seen by the ego's area*.
 
-* **Occupancy cells** of the joint occupancy O_hat. Each occupancy frame keeps its top-K cells
-  (``RefineConfig.occupancy_top_k``) with probability above ``occupancy_threshold``; a cell
-  (row, col) becomes the point x = (ego_row - row) / ppm, y = (ego_col - col) / ppm (the grid
-  convention of :mod:`hpp.config`) weighted by ``alpha_occupancy * probability``. Plan step t
-  (1-based) uses the occupancy frame whose step in ``occupancy_frames`` is nearest to t (ties go
-  to the earlier frame; steps past the last frame use the last frame).
-* **Marginal prediction modes** of every valid agent except slot 0 (the ego), weighted by
-  ``alpha_motion * p(mode)`` (``"full"``) or ``alpha_motion`` for each agent's most likely
-  mode only (``"most_likely"``). Steps past the prediction horizon have no source.
+* **Occupancy cells** of the joint occupancy O_hat, in continuous time. Plan step t (time
+  ``t dt``) uses the two frames around it, linearly interpolated: frame times are
+  ``(0, *occupancy_frames)``, frame 0 being the occupancy of the agents observed *now*
+  (their boxes rasterised on the same grid, :func:`current_occupancy`). A step is never given a
+  later frame's occupancy as its own: with no current frame (``agent_boxes`` missing) the steps
+  before the first predicted frame have no occupancy source; after the last frame, the last
+  frame holds. Each cell above ``occupancy_threshold`` is a source at its centre with weight
+  ``alpha_occupancy * p * cell_area / (2 pi sigma_x sigma_y)``: the field is then ``alpha``
+  times the Gaussian-smoothed occupancy (an area integral), so the same scene gives the same
+  cost on a 1 px/m and a 2 px/m grid, and the cost is bounded by ``alpha`` per step however
+  many cells are occupied.
+* **Marginal prediction modes** of every valid agent except slot 0 (the ego), eq. 8's 2-D
+  Gaussians: the mode mean, its predicted sigma per axis (``RefineContext.sigmas``; else
+  ``sigma_motion``) widened by the ego circle's and the agent's own spread (``agent_radius =
+  sqrt(length * width) / 2``), peak ``alpha_motion * p(mode)`` (``"full"``) or ``alpha_motion``
+  for each agent's most likely mode (``"most_likely"``). Steps past the prediction horizon have
+  no source.
 
-A source only counts when it is within D1 (cells) / D2 (modes) of the *input* plan point of
-the same step; the mask is computed once, so the cost is smooth during the optimisation. The
-live sources are then compacted per step (K = the busiest step's count), which bounds the work
-of every solver iteration. The field at a plan point p is
-``c_t = sum_k w_k exp(-|p - o_k|^2 / (2 sigma_k^2))`` (the solver floors the exponent at -80,
-i.e. contributions below ~2e-35 w_k).
-Non-finite predictions, scores or probabilities are ignored (weight 0), never propagated; the
-checks cost one pass over the inputs when they are finite.
+Masks (fixed during the optimisation, so the cost stays smooth): a source counts at step t
+only within D1 (cells) / D2 (modes, plus the agent's radius) of a circle edge of the *input*
+plan's footprint at that step; and never inside the ego's own box now (inflated by
+``self_margin_m``): occupancy or modes predicted on the cells the ego stands on cannot be
+avoided by moving and would only push a stopped or slow ego sideways.
+The live sources are compacted per step (K = the busiest step's count). Non-finite
+predictions, scores or probabilities are ignored (weight 0), never propagated.
 """
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch
 
 from hpp.refine.config import RefineConfig
+from hpp.refine.context import GridGeometry, RefineContext
 
 
 @dataclass
 class FieldSources:
-    """Potential field sources per plan step.
+    """Potential field sources per plan step, and the ego footprint they are felt by.
 
     Attributes:
         positions: ``(B, T, K, 2)`` source xy in the ego frame (0 where unused).
-        weights: ``(B, T, K)`` amplitude (alpha * probability), 0 where masked or unused.
-        gamma: ``(B, T, K)`` ``1 / (2 sigma^2)`` of each source.
+        weights: ``(B, T, K)`` amplitude, 0 where masked or unused.
+        gamma: ``(B, T, K, 2)`` ``1 / (2 sigma^2)`` of each source along x and y.
+        circle_offsets: ``(B, C)`` the footprint circles' offsets along the ego's heading (m).
         sanitized: ``(B,)`` bool, some non-finite input was ignored for this sample.
     """
     positions: torch.Tensor
     weights: torch.Tensor
     gamma: torch.Tensor
+    circle_offsets: torch.Tensor
     sanitized: torch.Tensor
 
     @property
@@ -52,81 +67,181 @@ class FieldSources:
         return int(self.positions.shape[2])
 
 
-def occupancy_frame_for_steps(occupancy_frames: Sequence[int], num_steps: int,
-                              device: torch.device | None = None) -> torch.Tensor:
-    """``(T,)`` int64 index of the occupancy frame used by each plan step (nearest step,
-    ties to the earlier frame)."""
-    frames = torch.as_tensor(list(occupancy_frames), dtype=torch.float64, device=device)
+@dataclass
+class Footprint:
+    """The ego as circles on its long axis. ``offsets (B, C)`` from the reference point (the
+    box centre) along the heading, ``radius (B,)``, ``length``/``width (B,)``."""
+    offsets: torch.Tensor
+    radius: torch.Tensor
+    length: torch.Tensor
+    width: torch.Tensor
+
+
+def ego_footprint(ego_size: torch.Tensor | None, cfg: RefineConfig, B: int, dtype: torch.dtype,
+                  device: torch.device) -> Footprint:
+    """``footprint_circles`` circles whose union covers the ``length x width`` box: centres
+    evenly spaced over ``+-(length - width) / 2`` (one circle: the centre), radius
+    ``sqrt((length / 2C)^2 + (width / 2)^2)``. Missing or non-finite sizes take
+    ``cfg.ego_length / ego_width``."""
+    default = torch.tensor([cfg.ego_length, cfg.ego_width], dtype=dtype, device=device)
+    if ego_size is None:
+        size = default.expand(B, 2)
+    else:
+        size = ego_size.to(dtype)
+        size = torch.where(torch.isfinite(size) & (size > 0.1), size, default)
+    length, width = size.unbind(-1)
+    C = cfg.footprint_circles
+    half_span = (0.5 * (length - width)).clamp_min(0.0)
+    frac = torch.linspace(-1.0, 1.0, C, dtype=dtype, device=device) if C > 1 else \
+        torch.zeros(1, dtype=dtype, device=device)
+    offsets = half_span[:, None] * frac
+    radius = torch.sqrt((length / (2 * C)).square() + (0.5 * width).square())
+    return Footprint(offsets, radius, length, width)
+
+
+def circle_centres(xy: torch.Tensor, heading: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+    """``(B, T, C, 2)`` circle centres of the footprint at ``xy (B, T, 2)``, ``heading (B, T)``."""
+    direction = torch.stack((torch.cos(heading), torch.sin(heading)), -1)        # (B, T, 2)
+    return xy[:, :, None] + offsets[:, None, :, None] * direction[:, :, None]
+
+
+def frame_interpolation(frame_steps: tuple[int, ...], num_steps: int,
+                        device: torch.device | None = None
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """For each plan step 1..T, the two frames around it and their weights.
+
+    Args:
+        frame_steps: increasing step of each frame (0 = now).
+    Returns:
+        ``lo, hi (T,)`` int64 frame indices and ``w_lo, w_hi (T,)``: the step's occupancy is
+        ``w_lo O[lo] + w_hi O[hi]``. Steps at or after the last frame use it alone; steps
+        before the first frame get no occupancy (both weights 0), never a later frame's.
+    """
+    if not frame_steps or any(b <= a for a, b in zip(frame_steps, frame_steps[1:])) or \
+            frame_steps[0] < 0:
+        raise ValueError(f"occupancy frames must be increasing non-negative steps, got "
+                         f"{frame_steps}")
+    times = torch.tensor(frame_steps, dtype=torch.float64, device=device)
     steps = torch.arange(1, num_steps + 1, dtype=torch.float64, device=device)
-    return (steps[:, None] - frames[None]).abs().argmin(dim=1)
+    last = len(frame_steps) - 1
+    hi = torch.searchsorted(times, steps).clamp_max(last)        # first frame at or after t
+    lo = (hi - 1).clamp_min(0)
+    after = steps >= times[last]
+    lo = torch.where(after, hi, lo)
+    span = times[hi] - times[lo]
+    w_hi = torch.where(span > 0, (steps - times[lo]) / span.clamp_min(1e-9),
+                       torch.ones_like(steps))
+    w_hi = torch.where(steps < times[0], torch.zeros_like(w_hi), w_hi)
+    w_lo = torch.where((lo == hi) | (steps < times[0]), torch.zeros_like(w_hi), 1.0 - w_hi)
+    return lo, hi, w_lo, w_hi
 
 
 @functools.lru_cache(maxsize=64)
-def _frame_index(occupancy_frames: tuple[int, ...], num_steps: int, device: torch.device
-                 ) -> torch.Tensor:
-    # Cached constant (a normal tensor even if first asked for under inference_mode).
+def _interpolation(frame_steps: tuple[int, ...], num_steps: int, device: torch.device):
+    # Cached constants (normal tensors even if first asked for under inference_mode).
     with torch.inference_mode(False):
-        return occupancy_frame_for_steps(occupancy_frames, num_steps, device)
+        return frame_interpolation(frame_steps, num_steps, device)
 
 
-def occupied_cells(occupancy: torch.Tensor, top_k: int, threshold: float
-                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The occupied cells of each frame: the ``top_k`` most probable, those above ``threshold``.
+def cell_centres(H: int, W: int, grid: GridGeometry, dtype: torch.dtype, device: torch.device
+                 ) -> torch.Tensor:
+    """``(H, W, 2)`` ego-frame xy of the cell centres (grid convention of :mod:`hpp.config`)."""
+    rows = torch.arange(H, dtype=dtype, device=device)
+    cols = torch.arange(W, dtype=dtype, device=device)
+    x = (grid.ego_row - rows) / grid.pixels_per_meter
+    y = (grid.ego_col - cols) / grid.pixels_per_meter
+    return torch.stack(torch.meshgrid(x, y, indexing="ij"), -1)
+
+
+def current_occupancy(agent_boxes: torch.Tensor, occupies: torch.Tensor, H: int, W: int,
+                      grid: GridGeometry) -> torch.Tensor:
+    """``(B, H, W)`` occupancy now: 1 in the cells whose centre lies in the box of an agent that
+    ``occupies (B, N_A)`` (slot 0, the ego, never counts), else 0.
 
     Args:
-        occupancy: ``(B, T_occ, H, W)`` probabilities.
-    Returns:
-        flat cell index ``(B, T_occ, K)`` int64, probability ``(B, T_occ, K)`` (clamped to
-        [0, 1]; 0 where at or below the threshold) and ``sanitized (B,)`` (non-finite
-        probabilities were zeroed). K <= top_k is the largest count of occupied cells of any
-        frame (the rest of the top-k list is empty everywhere and dropped).
-
-    Non-finite values are zeroed first, but only when one pass finds any (a sum is finite iff
-    its terms are, barring overflow, which then just takes the exact path).
+        agent_boxes: ``(B, N_A, 5)`` [x, y, heading, length, width].
     """
-    B, T_occ, H, W = occupancy.shape
-    device = occupancy.device
-    flat = occupancy.flatten(2)                                                # (B, T_occ, HW)
-    sanitized = torch.zeros(B, dtype=torch.bool, device=device)
+    dtype, device = agent_boxes.dtype, agent_boxes.device
+    centres = cell_centres(H, W, grid, dtype, device)                          # (H, W, 2)
+    boxes = torch.nan_to_num(agent_boxes[:, 1:])
+    on = occupies[:, 1:].bool() & torch.isfinite(agent_boxes[:, 1:]).all(-1)
+    rel = centres[None, None] - boxes[:, :, None, None, :2]                      # (B,N,H,W,2)
+    c, s = torch.cos(boxes[..., 2])[..., None, None], torch.sin(boxes[..., 2])[..., None, None]
+    along = rel[..., 0] * c + rel[..., 1] * s
+    across = -rel[..., 0] * s + rel[..., 1] * c
+    inside = (along.abs() <= 0.5 * boxes[..., 3, None, None]) & \
+        (across.abs() <= 0.5 * boxes[..., 4, None, None]) & on[..., None, None]
+    return inside.any(1).to(dtype)
+
+
+def _occupied_cells(frames: torch.Tensor, threshold: float, max_cells: int
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The cells above ``threshold`` of each frame, most probable first.
+
+    Args:
+        frames: ``(B, F, H, W)`` probabilities.
+    Returns:
+        flat cell index ``(B, F, K)``, probability ``(B, F, K)`` (clamped to [0, 1], 0 in the
+        padding) and ``sanitized (B,)``. K is the largest count of any frame, at most
+        ``max_cells``.
+    """
+    B, F, H, W = frames.shape
+    flat = frames.flatten(2)
+    sanitized = torch.zeros(B, dtype=torch.bool, device=frames.device)
     if not bool(torch.isfinite(flat.sum((1, 2))).all()):
         finite = torch.isfinite(flat)
         sanitized = ~finite.flatten(1).all(1)
         flat = torch.where(finite, flat, torch.zeros_like(flat))
-    prob, index = torch.topk(flat, min(top_k, H * W), dim=2)      # sorted, most probable first
-    occupied = prob > threshold
-    K = int(occupied.sum(-1).max()) if occupied.numel() else 0
-    prob = torch.where(occupied, prob.clamp(0.0, 1.0), torch.zeros_like(prob))
-    return index[..., :K], prob[..., :K], sanitized
+    count = int((flat > threshold).sum(-1).max()) if flat.numel() else 0
+    K = min(count, max_cells)
+    prob, index = torch.topk(flat, K, dim=2) if K > 0 else (flat[..., :0], flat[..., :0].long())
+    prob = torch.where(prob > threshold, prob.clamp(0.0, 1.0), torch.zeros_like(prob))
+    return index, prob, sanitized
 
 
-def _cell_xy(index: torch.Tensor, W: int, pixels_per_meter: float, ego_row: int, ego_col: int,
-             dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-    """Ego-frame (x, y) of flat cell indices (grid convention of :mod:`hpp.config`)."""
-    cell = index.to(dtype)
-    row = torch.floor(cell / W)                         # exact for grids below 2^24 cells
-    col = cell - row * W
-    return (ego_row - row) / pixels_per_meter, (ego_col - col) / pixels_per_meter
-
-
-def occupancy_sources(occupancy: torch.Tensor, occupancy_frames: Sequence[int], num_steps: int,
-                      pixels_per_meter: float, ego_row: int, ego_col: int, top_k: int,
-                      threshold: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Occupied cells as coordinates, per plan step.
+def occupancy_sources(occupancy: torch.Tensor | None, current: torch.Tensor | None,
+                      num_steps: int, grid: GridGeometry, cfg: RefineConfig,
+                      footprint_radius: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Occupied cells as sources per plan step, interpolated in time (see module doc).
 
     Args:
-        occupancy: ``(B, T_occ, H, W)`` probabilities.
+        occupancy: ``(B, T_occ, H, W)`` predicted frames (``grid.occupancy_frames``) or None.
+        current: ``(B, H, W)`` occupancy now or None.
+        footprint_radius: ``(B,)`` ego circle radius (widens the Gaussians).
     Returns:
-        positions ``(B, T, K, 2)``, probabilities ``(B, T, K)`` (0 in the padding) and
-        ``sanitized (B,)`` (non-finite probabilities were zeroed); see :func:`occupied_cells`.
+        positions ``(B, T, K, 2)``, weights ``(B, T, K)``, gamma ``(B, T, K, 2)`` and
+        ``sanitized (B,)``.
     """
-    B, T_occ, H, W = occupancy.shape
-    if len(occupancy_frames) != T_occ:
-        raise ValueError(f"occupancy has {T_occ} frames but occupancy_frames lists "
-                         f"{len(occupancy_frames)}")
-    index, prob, sanitized = occupied_cells(occupancy, top_k, threshold)
-    x, y = _cell_xy(index, W, pixels_per_meter, ego_row, ego_col, occupancy.dtype)
-    frame = _frame_index(tuple(occupancy_frames), num_steps, occupancy.device)
-    return torch.stack((x, y), -1)[:, frame], prob[:, frame], sanitized
+    ref = occupancy if occupancy is not None else current
+    B, H, W = ref.shape[0], ref.shape[-2], ref.shape[-1]
+    dtype, device = ref.dtype, ref.device
+    frames_list = []
+    if current is not None:
+        frames_list.append(current[:, None])
+    if occupancy is not None:
+        if len(grid.occupancy_frames) != occupancy.shape[1]:
+            raise ValueError(f"occupancy has {occupancy.shape[1]} frames but occupancy_frames "
+                             f"lists {len(grid.occupancy_frames)}")
+        frames_list.append(occupancy)
+    frames = torch.cat(frames_list, 1)                                         # (B, F, H, W)
+    index, prob, sanitized = _occupied_cells(frames, cfg.occupancy_threshold,
+                                             cfg.occupancy_max_cells)
+    row = torch.div(index, W, rounding_mode="floor")
+    col = index - row * W
+    xy = torch.stack(((grid.ego_row - row.to(dtype)) / grid.pixels_per_meter,
+                      (grid.ego_col - col.to(dtype)) / grid.pixels_per_meter), -1)  # (B,F,K,2)
+    frame_steps = ((0,) if current is not None else ()) + \
+        (tuple(grid.occupancy_frames) if occupancy is not None else ())
+    lo, hi, w_lo, w_hi = _interpolation(frame_steps, num_steps, device)
+    w_lo, w_hi = w_lo.to(dtype), w_hi.to(dtype)
+    positions = torch.cat((xy[:, lo], xy[:, hi]), 2)                           # (B, T, 2K, 2)
+    weights = torch.cat((prob[:, lo] * w_lo[:, None], prob[:, hi] * w_hi[:, None]), 2)
+    var = cfg.sigma_occupancy ** 2 + footprint_radius.square() / 4.0             # (B,)
+    # Area weighting: sum_cells p * area * N(0, var) ~ the smoothed occupancy (see module doc).
+    weights = weights * (cfg.alpha_occupancy * grid.cell_area / (2 * math.pi * var))[:, None, None]
+    gamma = (0.5 / var)[:, None, None, None].expand(*weights.shape, 2)
+    return positions, weights, gamma, sanitized
 
 
 def mode_probabilities(scores: torch.Tensor, scores_are_logits: bool | None) -> torch.Tensor:
@@ -134,143 +249,158 @@ def mode_probabilities(scores: torch.Tensor, scores_are_logits: bool | None) -> 
     when they are in [0, 1] and sum to 1). Agents with a non-finite score get all zeros."""
     finite = torch.isfinite(scores)
     clean = torch.where(finite, scores, torch.full_like(scores, -1e4))
-    return _mode_probabilities(clean, scores_are_logits, finite)
-
-
-def _mode_probabilities(clean: torch.Tensor, scores_are_logits: bool | None,
-                        finite: torch.Tensor | None) -> torch.Tensor:
-    """:func:`mode_probabilities` of finite-cleaned scores (``finite=None``: all finite)."""
     if scores_are_logits is True:
         probs = torch.softmax(clean, dim=-1)
     elif scores_are_logits is False:
         probs = clean.clamp_min(0.0)
     else:
         looks_like_probs = ((clean >= 0) & (clean <= 1)).all(-1) & \
-            ((clean.sum(-1) - 1).abs() < 1e-3)
-        if finite is not None:
-            looks_like_probs &= finite.all(-1)
+            ((clean.sum(-1) - 1).abs() < 1e-3) & finite.all(-1)
         probs = torch.where(looks_like_probs[..., None], clean.clamp_min(0.0),
                             torch.softmax(clean, dim=-1))
-    if finite is None:
-        return probs
     return torch.where(finite.all(-1, keepdim=True), probs, torch.zeros_like(probs))
 
 
-def motion_sources(predictions: torch.Tensor, scores: torch.Tensor, agent_valid: torch.Tensor,
-                   num_steps: int, guidance: str, scores_are_logits: bool | None,
-                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Mode points of the other agents as sources.
+def motion_sources(ctx: RefineContext, num_steps: int, cfg: RefineConfig,
+                   footprint_radius: torch.Tensor
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Mode points of the other agents as eq. 8 Gaussians.
 
-    Args:
-        predictions: ``(B, N_A, M, T_pred, 2)`` mode means (slot 0 = ego, excluded).
-        scores: ``(B, N_A, M)`` probabilities or logits.
-        agent_valid: ``(B, N_A)`` bool.
-        guidance: ``"full"`` or ``"most_likely"``.
-    Returns:
-        positions ``(B, T, (N_A-1)*M, 2)``, weights ``(B, T, (N_A-1)*M)`` (mode probability, or 1
-        for the most likely mode) and ``sanitized (B,)``.
+    Returns positions ``(B, T, (N_A-1)*M, 2)``, weights ``(B, T, (N_A-1)*M)``, gamma
+    ``(B, T, (N_A-1)*M, 2)``, the agents' radius per source ``(B, T, (N_A-1)*M)`` and
+    ``sanitized (B,)``.
     """
+    predictions, scores, agent_valid = ctx.predictions, ctx.scores, ctx.agent_valid
     B, N_A, M, T_pred, _ = predictions.shape
+    if scores is None or agent_valid is None:
+        raise ValueError("predictions need scores and agent_valid")
     if scores.shape != (B, N_A, M) or agent_valid.shape != (B, N_A):
         raise ValueError(f"scores {tuple(scores.shape)} / agent_valid {tuple(agent_valid.shape)} "
                          f"do not match predictions {tuple(predictions.shape)}")
-    pred, sc = predictions[:, 1:], scores[:, 1:]
-    valid = agent_valid[:, 1:].bool()
+    dtype = footprint_radius.dtype
     T_use = min(num_steps, T_pred)
-    # Fast path when everything is finite (one check: a sum is finite iff its terms are,
-    # barring overflow, which just takes the exact path).
-    all_finite = bool(torch.isfinite(pred.sum() + sc.sum()))
-    prob = _mode_probabilities(sc, scores_are_logits, None) if all_finite else \
-        mode_probabilities(sc, scores_are_logits)                          # (B, N_A-1, M)
-    if guidance == "most_likely":
+    pred = predictions[:, 1:, :, :T_use].to(dtype)
+    valid = agent_valid[:, 1:].bool()
+    prob = mode_probabilities(scores[:, 1:].to(dtype), cfg.scores_are_logits)   # (B, N-1, M)
+    if cfg.motion_guidance == "most_likely":
         prob = torch.zeros_like(prob).scatter_(-1, prob.argmax(dim=-1, keepdim=True), 1.0)
-    if all_finite:
-        sanitized = torch.zeros(B, dtype=torch.bool, device=pred.device)
-        weight = (prob * valid[..., None])[..., None].expand(-1, -1, -1, T_use)
+    if ctx.sigmas is not None:
+        sigma = ctx.sigmas[:, 1:, :, :T_use].to(dtype)
     else:
-        point_finite = torch.isfinite(pred).all(-1)                        # (B, N_A-1, M, T)
-        sanitized = (~point_finite & valid[..., None, None]).flatten(1).any(1) | \
-            (~torch.isfinite(sc) & valid[..., None]).flatten(1).any(1)
-        pred = torch.where(point_finite[..., None], pred, torch.zeros_like(pred))
-        weight = prob[..., None] * (valid[..., None, None] & point_finite).to(pred.dtype)
-        weight = weight[:, :, :, :T_use]
-    pos = pred[:, :, :, :T_use].permute(0, 3, 1, 2, 4).reshape(B, T_use, -1, 2)
+        sigma = torch.full_like(pred, cfg.sigma_motion)
+    point_finite = torch.isfinite(pred).all(-1) & torch.isfinite(sigma).all(-1)   # (B,N-1,M,T)
+    sanitized = (~point_finite & valid[..., None, None]).flatten(1).any(1) | \
+        (~torch.isfinite(scores[:, 1:]) & valid[..., None]).flatten(1).any(1)
+    pred = torch.where(point_finite[..., None], pred, torch.zeros_like(pred))
+    sigma = torch.where(point_finite[..., None], sigma, torch.ones_like(sigma))
+    sigma = sigma.clamp(cfg.sigma_motion_min, cfg.sigma_motion_max)
+    if ctx.agent_boxes is not None:
+        size = torch.nan_to_num(ctx.agent_boxes[:, 1:, 3:5].to(dtype)).clamp_min(0.0)
+        agent_radius = 0.5 * (size[..., 0] * size[..., 1]).sqrt()                   # (B, N-1)
+    else:
+        agent_radius = torch.zeros(B, N_A - 1, dtype=dtype, device=pred.device)
+    spread = (footprint_radius[:, None].square() + agent_radius.square()) / 4.0    # (B, N-1)
+    var = sigma.square() + spread[:, :, None, None, None]                      # (B,N-1,M,T,2)
+    weight = cfg.alpha_motion * prob[..., None] * (valid[..., None, None] & point_finite)
+    pos = pred.permute(0, 3, 1, 2, 4).reshape(B, T_use, -1, 2)
     w = weight.permute(0, 3, 1, 2).reshape(B, T_use, -1)
+    gamma = (0.5 / var).permute(0, 3, 1, 2, 4).reshape(B, T_use, -1, 2)
+    radius = agent_radius[:, None, :, None].expand(B, T_use, N_A - 1, M).reshape(B, T_use, -1)
     if T_use < num_steps:  # past the prediction horizon: no source
         pad = num_steps - T_use
         pos = torch.cat((pos, pos.new_zeros(B, pad, pos.shape[2], 2)), 1)
         w = torch.cat((w, w.new_zeros(B, pad, w.shape[2])), 1)
-    return pos, w, sanitized
+        gamma = torch.cat((gamma, gamma.new_ones(B, pad, gamma.shape[2], 2)), 1)
+        radius = torch.cat((radius, radius.new_zeros(B, pad, radius.shape[2])), 1)
+    return pos, w, gamma, radius, sanitized
 
 
-def build_field_sources(plan_xy: torch.Tensor, cfg: RefineConfig,
-                        predictions: torch.Tensor | None, scores: torch.Tensor | None,
-                        agent_valid: torch.Tensor | None, occupancy: torch.Tensor | None,
-                        occupancy_frames: Sequence[int] | None, pixels_per_meter: float,
-                        ego_row: int, ego_col: int) -> FieldSources:
-    """All sources for the plan ``plan_xy (B, T, 2)``, masked by D1/D2 around it and compacted
-    to the largest number of live sources of any (sample, step), in their original order
-    (occupancy cells first, then the modes)."""
+def build_field_sources(plan_xy: torch.Tensor, plan_heading: torch.Tensor, ctx: RefineContext,
+                        cfg: RefineConfig, grid: GridGeometry) -> FieldSources:
+    """All sources for the plan ``plan_xy (B, T, 2)`` / ``plan_heading (B, T)``, masked (see
+    module doc) and compacted to the largest number of live sources of any (sample, step),
+    in their original order (occupancy cells first, then the modes)."""
     B, T, _ = plan_xy.shape
     dtype, device = plan_xy.dtype, plan_xy.device
-    px, py = plan_xy[..., 0, None], plan_xy[..., 1, None]                      # (B, T, 1)
+    foot = ego_footprint(ctx.ego_size, cfg, B, dtype, device)
+    centres = circle_centres(plan_xy, plan_heading, foot.offsets)                  # (B,T,C,2)
     parts = []
     sanitized = torch.zeros(B, dtype=torch.bool, device=device)
+    half_length = 0.5 * foot.length[:, None, None] + cfg.self_margin_m
+    half_width = 0.5 * foot.width[:, None, None] + cfg.self_margin_m
 
-    def add(x: torch.Tensor, y: torch.Tensor, w: torch.Tensor, reach: float, sigma: float):
-        # Only sources within `reach` of the input plan point of the same step count.
-        near = (x - px).square_() + (y - py).square_() < reach * reach
-        parts.append(torch.stack((x, y, w * near, torch.full_like(w, 0.5 / sigma ** 2)), -1))
+    def add(pos, w, gamma, reach):
+        # reach (B, T, K) or float: the source counts within reach of a circle's edge.
+        gap = (pos[:, :, :, None] - centres[:, :, None]).norm(dim=-1).amin(-1) - \
+            foot.radius[:, None, None]                                             # (B, T, K)
+        near = gap < reach
+        on_ego_now = (pos[..., 0].abs() <= half_length) & (pos[..., 1].abs() <= half_width)
+        parts.append(torch.cat((pos, (w * (near & ~on_ego_now))[..., None], gamma), -1))
 
-    if cfg.use_occupancy and occupancy is not None and occupancy.numel() > 0:
-        if occupancy_frames is None:
-            raise ValueError("occupancy needs occupancy_frames")
-        pos, prob, bad = occupancy_sources(occupancy.to(dtype), occupancy_frames, T, pixels_per_meter,
-                                           ego_row, ego_col, cfg.occupancy_top_k, cfg.occupancy_threshold)
-        add(pos[..., 0], pos[..., 1], cfg.alpha_occupancy * prob, cfg.d1_occupancy, cfg.sigma_occupancy)
+    occupancy = ctx.occupancy if cfg.use_occupancy else None
+    if occupancy is not None and occupancy.numel() == 0:
+        occupancy = None
+    current = None
+    # The current frame only brackets predicted ones (alone it would be a static obstacle).
+    occupies = ctx.agent_occupies if ctx.agent_occupies is not None else ctx.agent_valid
+    if occupancy is not None and ctx.agent_boxes is not None and occupies is not None:
+        current = current_occupancy(ctx.agent_boxes.to(dtype), occupies, *occupancy.shape[-2:],
+                                    grid)
+    if occupancy is not None:
+        pos, w, gamma, bad = occupancy_sources(None if occupancy is None else occupancy.to(dtype),
+                                               current, T, grid, cfg, foot.radius)
+        add(pos, w, gamma, cfg.d1_occupancy)
         sanitized |= bad
-    if cfg.motion_guidance != "none" and predictions is not None and predictions.shape[1] > 1 \
-            and predictions.shape[2] > 0:
-        if scores is None or agent_valid is None:
-            raise ValueError("predictions need scores and agent_valid")
-        pos, prob, bad = motion_sources(predictions.to(dtype), scores.to(dtype), agent_valid, T,
-                                        cfg.motion_guidance, cfg.scores_are_logits)
-        add(pos[..., 0], pos[..., 1], cfg.alpha_motion * prob, cfg.d2_motion, cfg.sigma_motion)
+    if cfg.motion_guidance != "none" and ctx.predictions is not None and \
+            ctx.predictions.shape[1] > 1 and ctx.predictions.shape[2] > 0:
+        pos, w, gamma, radius, bad = motion_sources(ctx, T, cfg, foot.radius)
+        add(pos, w, gamma, cfg.d2_motion + radius)
         sanitized |= bad
-    values = torch.cat(parts, 2) if parts else plan_xy.new_zeros(B, T, 0, 4)     # (B,T,N,4)
-    # Compact: keep only as many sources per step as the busiest (sample, step) needs, the
-    # live ones of each step in their original order (occupancy cells first, then modes).
+    values = torch.cat(parts, 2) if parts else plan_xy.new_zeros(B, T, 0, 5)    # (B,T,N,5)
     live = values[..., 2] > 0
     b, t, k = live.nonzero(as_tuple=True)                        # ordered by (sample, step, k)
     counts = live.sum(-1).flatten()                                                # (B * T,)
     K = int(counts.max()) if counts.numel() else 0
     slot = torch.arange(k.shape[0], device=device) - (torch.cumsum(counts, 0) - counts)[b * T + t]
-    out = values.new_zeros(B, T, K, 4)
+    out = values.new_zeros(B, T, K, 5)
+    out[..., 3:] = 1.0                           # unused slots: weight 0, a harmless gamma
     out[b, t, slot] = values[b, t, k]
-    return FieldSources(out[..., :2], out[..., 2], out[..., 3], sanitized)
+    return FieldSources(out[..., :2], out[..., 2], out[..., 3:], foot.offsets, sanitized)
 
 
 class SourceField:
-    """The safety field of :class:`FieldSources`, laid out for evaluation: ``sxy (B, 2, T, K)``
-    (x row, y row), ``w`` and ``neg_gamma`` (``-1 / (2 sigma^2)``) each ``(B, T, K)``."""
+    """The safety field of :class:`FieldSources` at the ego footprint, laid out for evaluation:
+    ``sxy (B, 2, T, K)`` (x row, y row), ``w (B, T, K)``, ``neg_gamma (B, 2, T, K)`` and the
+    circles' offsets ``(B, C)``."""
 
     def __init__(self, sources: FieldSources):
         self.sxy = sources.positions.permute(0, 3, 1, 2).contiguous()
         self.w = sources.weights
-        self.neg_gamma = -sources.gamma
-        self.neg_2gamma = 2.0 * self.neg_gamma
+        self.neg_gamma = -sources.gamma.permute(0, 3, 1, 2).contiguous()
+        self.offsets = sources.circle_offsets
+        self.inv_circles = 1.0 / sources.circle_offsets.shape[1]
 
-    def value(self, xy: torch.Tensor):
-        """Field ``c (B, T)`` at the points ``xy (B, 2, T)``, plus what :meth:`gradient`
-        needs."""
-        diff = xy[..., None] - self.sxy                                            # (B,2,T,K)
+    def value(self, xy: torch.Tensor, heading: torch.Tensor):
+        """Field ``c (B, T)`` at the footprint of ``xy (B, 2, T)`` with ``heading (B, 2, T)``
+        ([cos psi, sin psi]), plus what :meth:`gradient` needs."""
+        centres = xy[..., None] + self.offsets[:, None, None, :] * heading[..., None]  # (B,2,T,C)
+        diff = centres[..., None] - self.sxy[:, :, :, None]                        # (B,2,T,C,K)
         # The exponent is floored at -80 (exp(-80) ~ 2e-35, already a zero contribution):
         # far and padded sources would otherwise underflow, and exp's underflow path is
         # several times slower than the whole rest of the field.
-        e = torch.exp(((diff * diff).sum(1) * self.neg_gamma).clamp_min(-80.0)) * self.w
-        return e.sum(-1), (diff, e)
+        e = torch.exp(((diff * diff) * self.neg_gamma[:, :, :, None]).sum(1).clamp_min(-80.0)) \
+            * self.w[:, :, None]                                                     # (B,T,C,K)
+        return e.sum((-1, -2)) * self.inv_circles, (diff, e)
 
-    def gradient(self, cache) -> torch.Tensor:
-        """``dc/dxy (B, 2, T)``: ``-2 gamma e (p - o)`` summed over the sources."""
+    def gradient(self, cache, heading: torch.Tensor | None = None):
+        """``dc/dxy (B, 2, T)`` and, with ``heading (B, 2, T)``, ``dc/dpsi (B, T)``."""
         diff, e = cache
-        return (diff * (self.neg_2gamma * e)[:, None]).sum(-1)
+        per_circle = (diff * (2.0 * self.neg_gamma[:, :, :, None]) * e[:, None]).sum(-1) \
+            * self.inv_circles                                                   # (B, 2, T, C)
+        gxy = per_circle.sum(-1)
+        if heading is None:
+            return gxy, None
+        # d centre / d psi = offset * (-sin psi, cos psi).
+        normal = torch.stack((-heading[:, 1], heading[:, 0]), 1)                     # (B, 2, T)
+        gpsi = ((per_circle * normal[..., None]).sum(1) * self.offsets[:, None]).sum(-1)
+        return gxy, gpsi

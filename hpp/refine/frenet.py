@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 _EPS = 1e-9
@@ -88,6 +89,20 @@ class FrenetProjection:
     ds_dxy: torch.Tensor
     dd_dxy: torch.Tensor
     dheading_dxy: torch.Tensor
+
+
+@dataclass(frozen=True)
+class FrenetKernelTables:
+    """:class:`FrenetFrame` for the compiled backend: ``point_affine (B, 2, 2R)``,
+    ``point_const (B, 1, 2R)``, ``table (B, 39, S)``, ``first`` / ``last (B,)`` int64 valid
+    segment range, ``seg_valid (B, S)`` bool, ``gapless`` (valid segments form one block)."""
+    point_affine: np.ndarray
+    point_const: np.ndarray
+    table: np.ndarray
+    first: np.ndarray
+    last: np.ndarray
+    seg_valid: np.ndarray
+    gapless: bool
 
 
 class FrenetFrame:
@@ -240,6 +255,17 @@ class FrenetFrame:
         self._tiny = torch.full((), 1e-6, dtype=like.dtype, device=like.device)
         self._det_min = torch.full((), 1e-9, dtype=like.dtype, device=like.device)
         self._one_long = torch.ones((), dtype=torch.long, device=like.device)
+
+    def kernel_tables(self) -> "FrenetKernelTables":
+        """The frame's precomputed tables as float64 numpy arrays (the compiled backend's
+        interface, :mod:`hpp.refine.compiled`; row layout of ``table``: the ``_R0 .. _LIMIT``
+        class constants)."""
+        def arr(t: torch.Tensor, dtype=np.float64) -> np.ndarray:
+            return np.ascontiguousarray(t.detach().cpu().numpy(), dtype=dtype)
+
+        return FrenetKernelTables(arr(self._point_affine), arr(self._point_const), arr(self._table),
+                                  arr(self.first_segment, np.int64), arr(self.last_segment, np.int64),
+                                  arr(self.seg_valid, np.bool_), bool(self._gapless))
 
     # ------------------------------------------------------------------ Cartesian -> Frenet
     # (hot path of the motion problem: constants are 0-dim tensors, not Python numbers, since a

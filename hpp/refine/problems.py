@@ -35,12 +35,15 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 from types import SimpleNamespace
+from typing import Mapping
 
+import numpy as np
 import torch
 
 from hpp.refine import bicycle
-from hpp.refine.config import RefineConfig
-from hpp.refine.fields import FieldSources, SourceField
+from hpp.refine.config import WEIGHT_NAMES, RefineConfig
+from hpp.refine.context import GridGeometry, RefineContext
+from hpp.refine.fields import FieldSources, SourceField, build_field_sources
 from hpp.refine.frenet import FrenetFrame
 
 
@@ -141,6 +144,12 @@ class PathProblem:
         B, T = self.B, self.T
         dtype, device = anchor.dtype, anchor.device
         self._src = SourceField(sources)
+        # The footprint's circles sit on the network plan's headings (the path problem has no
+        # heading variable; the anchor keeps the refined path close to it).
+        full = torch.cat((torch.zeros_like(anchor[:, :1]), anchor), 1)
+        disp = full[:, 1:] - full[:, :-1]
+        psi = torch.atan2(disp[..., 1], disp[..., 0] + 1e-12)
+        self._heading = torch.stack((torch.cos(psi), torch.sin(psi)), 1)           # (B, 2, T)
         # Points before step 1: p_0 = origin, p_-1 = one step back at the current speed, so
         # step 1's second difference is p_1 - 2 p_0 + p_-1 = p_1 + (-v0 dt, 0).
         prev = torch.zeros(B, 2, 2, dtype=dtype, device=device)     # (B, [p_-1, p_0], xy)
@@ -178,7 +187,7 @@ class PathProblem:
     def _forward(self, x: torch.Tensor):
         xy = x.reshape(self.B, self.T, 2)
         planar = xy.transpose(1, 2)                                                # (B, 2, T)
-        field, cache = self._src.value(planar)
+        field, cache = self._src.value(planar, self._heading)
         r_local = (torch.cat((field[:, None], planar - self._anchor), 1)) * self._w_local
         r_lin = self._w_smooth * torch.diff(xy, n=2, dim=1, prepend=self._prev)  # (B, T, 2)
         return r_local, r_lin, cache
@@ -190,7 +199,7 @@ class PathProblem:
     def _local_jacobian(self, cache) -> torch.Tensor:
         """``(B, 3, 2, T)`` Jacobian of [safety, anchor x, anchor y] w.r.t. the point."""
         B, T = self.B, self.T
-        gf = self._src.gradient(cache)                                             # (B, 2, T)
+        gf, _ = self._src.gradient(cache)                                          # (B, 2, T)
         return torch.cat((gf, self._anchor_rows.expand(B, 4, T)), 1).view(B, 3, 2, T) * \
             self._w_local[..., None]
 
@@ -243,6 +252,51 @@ class MotionContext:
     stop_s: torch.Tensor
     stop_valid: torch.Tensor
     plan_states: torch.Tensor | None = None
+
+
+@dataclass(frozen=True)
+class MotionKernelConstants:
+    """:class:`MotionProblem`'s constants for the compiled backend (float64 numpy; ``B``
+    samples, ``T`` steps, ``K`` sources, ``C`` footprint circles).
+
+    Attributes:
+        T, dt, k: horizon, step (s), ``dt / wheelbase``.
+        v0, psi0: ``(B,)`` initial speed and heading; xy0 ``(B, 2)``.
+        weights: ``(B, 11)`` local residual weights (masks folded in); offset ``(B, 11, T)``.
+        u_prev: ``(B, 2)`` current [a, delta]; lin_scale ``(B, 2)`` jerk / steering-rate scale.
+        plan_speed: ``(B, T)``; stop_line, stop_on ``(B,)``; has_stop, has_sources: flags.
+        progress_to_limit: the progress target is the route's speed limit where known
+            (``RefineConfig.progress_target``), else the plan's speed.
+        source_xy ``(B, 2, T, K)``, source_weight ``(B, T, K)``, source_neg_gamma
+            ``(B, 2, T, K)``, circle_offsets ``(B, C)``: the safety field.
+        frenet: :meth:`hpp.refine.frenet.FrenetFrame.kernel_tables` or None.
+        jac_const: ``(B, 11, 6)`` constant entries of the local Jacobian.
+        lower, upper: ``(B, 2T)`` box limits.
+    """
+    T: int
+    dt: float
+    k: float
+    v0: np.ndarray
+    psi0: np.ndarray
+    xy0: np.ndarray
+    weights: np.ndarray
+    offset: np.ndarray
+    u_prev: np.ndarray
+    lin_scale: np.ndarray
+    plan_speed: np.ndarray
+    stop_line: np.ndarray
+    stop_on: np.ndarray
+    has_stop: bool
+    progress_to_limit: bool
+    has_sources: bool
+    source_xy: np.ndarray
+    source_weight: np.ndarray
+    source_neg_gamma: np.ndarray
+    circle_offsets: np.ndarray
+    frenet: object
+    jac_const: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
 
 
 @dataclass
@@ -324,6 +378,7 @@ class MotionProblem:
         self._H_lin = (scale.square()[:, :, None, None] * c.H_lin_unit).sum(1)   # (B, n, n)
         # Data-dependent simplifications decided once (one host sync at setup).
         self._has_stop = bool(self.stop_on.any())
+        self._progress_to_limit = cfg.progress_target == "speed_limit"
         self._has_sources = sources.num_sources > 0
         # Scratch buffers of the derivatives (normal_equations runs without autograd): the
         # constant entries are written here once, the others are overwritten in place by each
@@ -400,7 +455,7 @@ class MotionProblem:
         heading = torch.stack((torch.cos(psi), torch.sin(psi)), 1)                  # (B, 2, T)
         xy = torch.cumsum(heading * v[:, None], 2).mul_(self._dt).add_(self._xy0)  # (B, 2, T)
         if self._has_sources:
-            field, field_cache = self._src.value(xy)
+            field, field_cache = self._src.value(xy, heading)
         else:
             field, field_cache = torch.zeros_like(v), None
         frenet = ctx.frenet
@@ -420,7 +475,8 @@ class MotionProblem:
             past = (frenet.arc_length(loc) - self._stop_line).relu()
         else:
             past = torch.zeros_like(v)
-        values = torch.cat((field[:, None], xy, (v - torch.where(known, limit, ctx.plan_speed))
+        target = torch.where(known, limit, ctx.plan_speed) if self._progress_to_limit else ctx.plan_speed
+        values = torch.cat((field[:, None], xy, (v - target)
                             [:, None], u.transpose(1, 2), torch.stack(
                                 (vt * v, lateral, heading_err, over, past), 1)), 1)  # (B,11,T)
         r_local = (values - self._offset) * self._W
@@ -441,8 +497,10 @@ class MotionProblem:
         delta] (weights included), written into the scratch buffer (constant entries were set
         at construction). ``v_sec2 = v (1 + tan^2 delta)``."""
         Jl, w = self._Jl, self._jw
-        if self._has_sources:
-            torch.mul(self._src.gradient(f.field_cache), w[0], out=Jl[:, 0, 0:2])   # safety
+        if self._has_sources:                                         # safety: d/dxy, d/dpsi
+            gxy, gpsi = self._src.gradient(f.field_cache, f.heading)
+            torch.mul(gxy, w[0], out=Jl[:, 0, 0:2])
+            torch.mul(gpsi, w[0][:, 0], out=Jl[:, 0, 2])
         torch.mul(f.vt, self._jw_lat2, out=Jl[:, 6, 3])              # lateral accel: d/dv
         torch.mul(v_sec2 * f.v, w[6], out=Jl[:, 6, 5])               #   d/ddelta
         torch.mul(f.over > self._zero, w[9], out=Jl[:, 9, 3])        # speed limit: d/dv
@@ -499,6 +557,34 @@ class MotionProblem:
             (-self._lin_scale)
         return cost, Hg[..., n] + g_lin.reshape(B, n), Hg[..., :n] + self._H_lin
 
+    def kernel_constants(self) -> "MotionKernelConstants":
+        """Everything constant during a solve, as float64 numpy arrays: the interface of the
+        compiled backend (:mod:`hpp.refine.compiled`)."""
+        def arr(t: torch.Tensor, dtype=np.float64) -> np.ndarray:
+            return np.ascontiguousarray(t.detach().cpu().numpy(), dtype=dtype)
+
+        B, T = self.B, self.T
+        src = self._src
+        K = src.w.shape[-1]
+        has_sources = bool(self._has_sources and K > 0)
+        if has_sources:
+            sxy, sw, neg_gamma = arr(src.sxy), arr(src.w), arr(src.neg_gamma)
+        else:
+            sxy, sw, neg_gamma = np.zeros((B, 2, T, 1)), np.zeros((B, T, 1)), np.zeros((B, 2, T, 1))
+        Wd = arr(self._W[..., 0])
+        return MotionKernelConstants(
+            T=T, dt=float(self.cfg.dt), k=float(self.cfg.dt) / float(self.cfg.wheelbase),
+            v0=arr(self._v0[:, 0]), psi0=arr(self._psi0[:, 0]), xy0=arr(self._xy0[..., 0]),
+            weights=Wd, offset=arr(self._offset), u_prev=arr(self._u_prev[:, 0]),
+            lin_scale=arr(self._lin_scale[:, 0]), plan_speed=arr(self.ctx.plan_speed),
+            stop_line=arr(self._stop_line[:, 0]), stop_on=arr(self.stop_on),
+            has_stop=bool(self._has_stop), progress_to_limit=self._progress_to_limit,
+            has_sources=has_sources, source_xy=sxy,
+            source_weight=sw, source_neg_gamma=neg_gamma, circle_offsets=arr(src.offsets),
+            frenet=None if self.ctx.frenet is None else self.ctx.frenet.kernel_tables(),
+            jac_const=Wd[:, :, None] * arr(self._jac_mask[..., 0])[None],
+            lower=arr(self.lower), upper=arr(self.upper))
+
     def residuals_and_jacobian(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         with torch.no_grad():
             B, T, n = self.B, self.T, 2 * self.T
@@ -509,3 +595,85 @@ class MotionProblem:
                                    self._rollout_jacobian(f, v_sec2))
             J = torch.cat((J_local, self._J_lin), 1).reshape(B, (self.num_local + 2) * T, n)
         return r, J
+
+
+def problem_weights(cfg: RefineConfig, overrides: Mapping[str, torch.Tensor | float] | None,
+                    B: int, dtype: torch.dtype, device: torch.device) -> dict[str, torch.Tensor]:
+    """``(B,)`` tensor per weight name: the configured values, replaced by ``overrides``."""
+    overrides = dict(overrides or {})
+    unknown = set(overrides) - set(WEIGHT_NAMES)
+    if unknown:
+        raise KeyError(f"unknown weights {sorted(unknown)}; choose from {WEIGHT_NAMES}")
+    # The plain numbers in one tensor (one op instead of one per weight).
+    numbers = [float(overrides.get(name, cfg.weight(name)))
+               if not isinstance(overrides.get(name), torch.Tensor) else 0.0
+               for name in WEIGHT_NAMES]
+    rows = torch.tensor(numbers, dtype=dtype, device=device)[:, None].expand(-1, B).unbind(0)
+    out = dict(zip(WEIGHT_NAMES, rows))
+    for name, value in overrides.items():
+        if isinstance(value, torch.Tensor):
+            w = value.to(dtype=dtype, device=device)
+            out[name] = w.expand(B) if w.dim() == 0 else w.reshape(B)
+    return out
+
+
+def initial_state(plan_xy: torch.Tensor, ego_status: torch.Tensor | None, cfg: RefineConfig):
+    """``(B, 4)`` state [0, 0, 0, v], ``(B,)`` current acceleration and steering, from
+    ``ego_status (B, 5)`` (rows with a non-finite value: the plan's first-step speed)."""
+    B = plan_xy.shape[0]
+    plan_speed0 = plan_xy[:, 0].norm(dim=-1) / cfg.dt
+    if ego_status is None:
+        speed, accel, yaw_rate = plan_speed0, torch.zeros_like(plan_speed0), \
+            torch.zeros_like(plan_speed0)
+    else:
+        if ego_status.shape != (B, 5):
+            raise ValueError(f"ego_status must be (B, 5), got {tuple(ego_status.shape)}")
+        es = ego_status.to(plan_xy.dtype)
+        ok = torch.isfinite(es).all(-1)
+        speed = torch.where(ok, es[:, 2].clamp_min(0.0), plan_speed0)
+        accel = torch.where(ok, es[:, 3], torch.zeros_like(speed))
+        yaw_rate = torch.where(ok, es[:, 4], torch.zeros_like(speed))
+    moving = speed > 1.0
+    steer = torch.where(moving, torch.atan(cfg.wheelbase * yaw_rate / speed.clamp_min(1.0)),
+                        torch.zeros_like(speed)).clamp(-cfg.max_steer, cfg.max_steer)
+    accel = accel.clamp(cfg.min_accel, cfg.max_accel)
+    zero = torch.zeros_like(speed)
+    return torch.stack((zero, zero, zero, speed), -1), accel, steer
+
+
+def build_problem(plan: torch.Tensor, ctx: RefineContext, cfg: RefineConfig,
+                  grid: GridGeometry, weights: Mapping[str, torch.Tensor | float] | None = None):
+    """The least-squares problem :func:`hpp.refine.refine_plan` solves (arguments as there).
+
+    Returns ``(problem, sources, weights)``: a :class:`PathProblem` or :class:`MotionProblem`,
+    the :class:`hpp.refine.fields.FieldSources` and the weight tensors by name.
+    """
+    B, T, C = plan.shape
+    dtype, device = plan.dtype, plan.device
+    plan_xy = plan[..., :2]
+    w = problem_weights(cfg, weights, B, dtype, device)
+    state0, accel0, steer0 = initial_state(plan_xy.detach(), ctx.ego_status, cfg)
+    plan_states = bicycle.states_from_positions(plan_xy.detach(), state0, cfg.dt)
+    # The footprint of the input plan places the sources' masks: its heading column when
+    # given, else the heading of its displacements.
+    heading = plan[..., 2].detach() if C == 3 else plan_states[..., 2]
+    sources = build_field_sources(plan_xy.detach(), heading, ctx, cfg, grid)
+    if cfg.problem == "path":
+        return PathProblem(plan_xy, sources, w, state0[:, 3], cfg), sources, w
+    frenet = None
+    route, route_valid = ctx.route, ctx.route_valid
+    if route is not None and route.shape[1] > 0:
+        if route_valid is None:
+            route_valid = torch.ones(route.shape[:2], dtype=torch.bool, device=device)
+        frenet = FrenetFrame(route.to(dtype), route_valid, None if ctx.route_speed_limit is None
+                             else ctx.route_speed_limit.to(dtype))
+    if ctx.route_stop_s is None or ctx.route_stop_valid is None:
+        stop_s = torch.zeros(B, dtype=dtype, device=device)
+        stop_valid = torch.zeros(B, dtype=torch.bool, device=device)
+    else:
+        stop_valid = ctx.route_stop_valid.bool() & torch.isfinite(ctx.route_stop_s)
+        stop_s = torch.where(stop_valid, ctx.route_stop_s.to(dtype),
+                             torch.zeros_like(stop_valid, dtype=dtype))
+    motion_ctx = MotionContext(state0, accel0, steer0, plan_xy, plan_states[..., 3], frenet,
+                               stop_s, stop_valid, plan_states)
+    return MotionProblem(motion_ctx, sources, w, cfg), sources, w

@@ -92,16 +92,15 @@ class ConstantVelocityPlanner:
 
 def refine_with_hpp_outputs(data_cfg: Any, refine_cfg: Any = None) -> Callable[[Any, Any], Any]:
     """A ``refine(batch, output) -> plan (B, T, 3)`` callable using :func:`hpp.refine.refine_batch`
-    with the network's final-level marginal modes, their scores and the joint occupancy."""
-    import torch
+    with the network's final-level marginal modes (means, sigmas, scores) and the joint
+    occupancy, the same inputs as ``hpp eval --refine`` (:func:`hpp.inference.predict`)."""
+    from hpp.inference import prediction_from_output
     from hpp.refine import RefineConfig, refine_batch
 
     cfg = refine_cfg if refine_cfg is not None else RefineConfig()
 
     def refine(batch, output):
-        context = {"predictions": output.final_trajectories, "scores": output.final_scores,
-                   "occupancy": torch.sigmoid(output.occ_joint_logits)}
-        return refine_batch(output.plan, context, batch, data_cfg, cfg).plan
+        return refine_batch(output.plan, prediction_from_output(output), batch, data_cfg, cfg).plan
     return refine
 
 

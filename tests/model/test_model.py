@@ -194,7 +194,9 @@ def test_every_parameter_gets_gradient(make_batch):
 @pytest.mark.parametrize("switch", NETWORK_SWITCHES)
 def test_ablation_switch_changes_computation(make_batch, switch):
     full, dc = build()
-    ablated, _ = build(**{switch: False})
+    default = getattr(full.cfg, switch)
+    flipped = {"joint": "decode", "decode": "joint"}[default] if isinstance(default, str) else not default
+    ablated, _ = build(**{switch: flipped})
     shared_state(full, ablated)
     batch = make_batch(dc, 1, 4)
     with torch.no_grad():

@@ -1,8 +1,15 @@
 """Shared scenes for the refinement tests (small, fast, deterministic)."""
 from __future__ import annotations
 
+from dataclasses import fields
+
 import pytest
 import torch
+
+from hpp.refine import RefineContext, refine_plan
+
+#: Keys of a scene dict that are RefineContext fields (the rest go to refine_plan).
+CONTEXT_FIELDS = {f.name for f in fields(RefineContext)}
 
 
 @pytest.fixture(autouse=True)
@@ -41,6 +48,21 @@ def straight_scene(B: int = 1, T: int = 30, dt: float = 0.1, ego_speed: float = 
                 route=route, route_valid=route_valid,
                 route_speed_limit=torch.full((B, route_points), ego_speed, dtype=dtype),
                 ego_status=ego_status)
+
+
+def scene_context(scene: dict) -> RefineContext:
+    """The :class:`RefineContext` of a scene dict (its context keys)."""
+    return RefineContext(**{k: v for k, v in scene.items() if k in CONTEXT_FIELDS})
+
+
+def refine_scene(scene: dict, **kwargs):
+    """``refine_plan`` of a scene dict; ``kwargs`` may replace or add scene tensors (context
+    fields) and pass refine_plan's own arguments (cfg, grid, weights, counter)."""
+    values = {**scene, **kwargs}
+    plan = values.pop("plan")
+    context = scene_context(values)
+    rest = {k: v for k, v in values.items() if k not in CONTEXT_FIELDS}
+    return refine_plan(plan, context, **rest)
 
 
 def min_distance_to_agent(plan: torch.Tensor, predictions: torch.Tensor, agent: int = 1

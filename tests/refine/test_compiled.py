@@ -8,9 +8,10 @@ import torch
 
 from hpp.refine import RefineConfig, levenberg_marquardt_normal, refine_plan
 from hpp.refine import compiled
-from hpp.refine.refine import GridGeometry, build_problem
+from hpp.refine.context import GridGeometry
+from hpp.refine.problems import build_problem
 
-from tests.refine.conftest import min_distance_to_agent, straight_scene
+from tests.refine.conftest import refine_scene, scene_context, min_distance_to_agent, straight_scene
 
 pytestmark = pytest.mark.skipif(not compiled.available(), reason="numba is not installed")
 
@@ -44,9 +45,7 @@ def mixed_batch(seed: int = 0) -> dict:
 
 
 def _problem(scene: dict, cfg: RefineConfig = RefineConfig()):
-    keys = ("plan", "predictions", "scores", "agent_valid", "occupancy", "route", "route_valid",
-            "route_speed_limit", "route_stop_s", "route_stop_valid", "ego_status")
-    problem, _, _ = build_problem(*(scene.get(k) for k in keys), cfg, GRID)
+    problem, _, _ = build_problem(scene["plan"], scene_context(scene), cfg, GRID)
     return problem
 
 
@@ -118,8 +117,8 @@ def test_non_finite_start_is_reported_not_solved():
 
 def test_refine_plan_is_the_same_with_either_backend():
     scene = straight_scene()
-    torch_run = refine_plan(**scene, cfg=RefineConfig(solver_backend="torch"))
-    compiled_run = refine_plan(**scene, cfg=RefineConfig(solver_backend="compiled"))
+    torch_run = refine_scene(scene, cfg=RefineConfig(solver_backend="torch"))
+    compiled_run = refine_scene(scene, cfg=RefineConfig(solver_backend="compiled"))
     assert torch.allclose(torch_run.plan, compiled_run.plan, atol=2e-3)
     assert torch.allclose(torch_run.final_cost, compiled_run.final_cost, rtol=1e-3)
     assert not bool(compiled_run.fallback.any())

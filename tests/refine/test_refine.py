@@ -4,9 +4,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from hpp.refine import GridGeometry, RefineConfig, RefineCounter, refine_batch, refine_plan
+from hpp.refine import (GridGeometry, RefineConfig, RefineContext, RefineCounter, refine_batch,
+                        refine_plan)
 
-from tests.refine.conftest import min_distance_to_agent, straight_scene
+from tests.refine.conftest import refine_scene, min_distance_to_agent, straight_scene
 
 #: The clearance the fields ask for: at 2 sigma the field has fallen to alpha * e^-2 (13 %).
 CLEARANCE_M = 2.0
@@ -17,7 +18,7 @@ def test_avoids_predicted_vehicle_ahead(problem):
     scene = straight_scene()
     before = min_distance_to_agent(scene["plan"], scene["predictions"])
     assert float(before) < 0.5                                   # the network plan collides
-    res = refine_plan(**scene, cfg=RefineConfig(problem=problem))
+    res = refine_scene(scene, cfg=RefineConfig(problem=problem))
     after = min_distance_to_agent(res.plan, scene["predictions"])
     assert not res.fallback.any()
     assert float(after) >= CLEARANCE_M, float(after)
@@ -33,12 +34,13 @@ def test_avoids_predicted_vehicle_ahead(problem):
 def test_guidance_off_changes_nothing():
     scene = straight_scene()
     cfg = RefineConfig(problem="path", use_occupancy=False, motion_guidance="none")
-    res = refine_plan(**scene, cfg=cfg)
+    res = refine_scene(scene, cfg=cfg)
     assert torch.allclose(res.plan, scene["plan"], atol=1e-6)
-    # Sources farther than D2 from the plan do not count either.
+    # Sources farther than D2 from the plan's footprint (circles of radius 1.28 m on the
+    # ego's axis) do not count either.
     far = dict(scene, predictions=scene["predictions"].clone())
-    far["predictions"][:, 1, :, :, 1] = 3.5
-    res = refine_plan(**far, cfg=RefineConfig(problem="path"))
+    far["predictions"][:, 1, :, :, 1] = 4.5
+    res = refine_scene(far, cfg=RefineConfig(problem="path"))
     assert torch.allclose(res.plan, scene["plan"], atol=1e-6)
 
 
@@ -51,8 +53,8 @@ def test_occupancy_guidance_and_switch():
     # A static blob 15 m ahead, 0.5 m left: rows 64 - 30, cols 64 - 1.
     occ[:, :, 64 - 32:64 - 28, 64 - 2:64 + 1] = 0.9
     kw = dict(scene, occupancy=occ, grid=grid)
-    on = refine_plan(**kw, cfg=RefineConfig(problem="path"))
-    off = refine_plan(**kw, cfg=RefineConfig(problem="path", use_occupancy=False))
+    on = refine_scene(kw, cfg=RefineConfig(problem="path"))
+    off = refine_scene(kw, cfg=RefineConfig(problem="path", use_occupancy=False))
     blob = torch.tensor([15.0, 0.5])
     d_on = (on.plan[0] - blob).norm(dim=-1).min()
     d_off = (off.plan[0] - blob).norm(dim=-1).min()
@@ -64,8 +66,8 @@ def test_most_likely_mode_vs_full_guidance():
     # Mode 0 (the most likely) goes far to the left; the others stay in the lane.
     scene["predictions"][:, 1, 0, :, 1] = 8.0
     scene["scores"][:, 1] = torch.tensor([0.5, 0.1, 0.1, 0.1, 0.1, 0.1])
-    full = refine_plan(**scene, cfg=RefineConfig(problem="path", motion_guidance="full"))
-    likely = refine_plan(**scene, cfg=RefineConfig(problem="path",
+    full = refine_scene(scene, cfg=RefineConfig(problem="path", motion_guidance="full"))
+    likely = refine_scene(scene, cfg=RefineConfig(problem="path",
                                                    motion_guidance="most_likely"))
     assert (full.plan - scene["plan"]).abs().max() > 0.5          # in-lane modes are avoided
     assert torch.allclose(likely.plan, scene["plan"], atol=1e-5)   # mode 0 is out of reach
@@ -84,19 +86,19 @@ def test_batch_is_independent_and_never_worse(dtype):
     atol = 1e-6 if dtype == torch.float64 else 3e-3
     for problem in ("path", "motion"):
         cfg = RefineConfig(problem=problem)
-        res = refine_plan(**batched, cfg=cfg)
+        res = refine_scene(batched, cfg=cfg)
         assert (res.final_cost <= res.initial_cost + 1e-6).all()
         for i in (0, 3, 5):
-            single = refine_plan(**scenes[i], cfg=cfg)
+            single = refine_scene(scenes[i], cfg=cfg)
             assert torch.allclose(res.plan[i], single.plan[0], atol=atol), i
             assert torch.allclose(res.final_cost[i], single.final_cost[0], rtol=1e-5)
 
 
 def test_logit_scores_are_softmaxed():
     scene = straight_scene()
-    probs = refine_plan(**scene, cfg=RefineConfig(problem="path"))
+    probs = refine_scene(scene, cfg=RefineConfig(problem="path"))
     logits = dict(scene, scores=torch.zeros_like(scene["scores"]) + 3.0)  # uniform logits
-    res = refine_plan(**logits, cfg=RefineConfig(problem="path"))
+    res = refine_scene(logits, cfg=RefineConfig(problem="path"))
     assert torch.allclose(res.plan, probs.plan, atol=1e-5)
 
 
@@ -107,30 +109,31 @@ def test_garbage_inputs_never_give_nan():
     bad = dict(scene, predictions=scene["predictions"].clone(), scores=scene["scores"].clone())
     bad["predictions"][0, 1, 2:4] = float("nan")
     bad["scores"][1, 2, 0] = float("nan")
-    res = refine_plan(**bad, cfg=RefineConfig(), counter=counter)
+    res = refine_scene(bad, cfg=RefineConfig(), counter=counter)
     assert torch.isfinite(res.plan).all() and torch.isfinite(res.final_cost).all()
     assert res.sanitized.tolist() == [True, True]
     # Empty occupancy, empty agents and a zero-length route.
-    res = refine_plan(scene["plan"], scene["predictions"][:, :1], scene["scores"][:, :1],
-                      scene["agent_valid"][:, :1], torch.zeros(2, 3, 64, 64),
-                      torch.zeros(2, 0, 5), torch.zeros(2, 0, dtype=torch.bool),
-                      cfg=RefineConfig(), grid=GridGeometry((10, 20, 30), 1.0, 32, 32),
-                      counter=counter)
+    empty = RefineContext(predictions=scene["predictions"][:, :1], scores=scene["scores"][:, :1],
+                          agent_valid=scene["agent_valid"][:, :1],
+                          occupancy=torch.zeros(2, 3, 64, 64), route=torch.zeros(2, 0, 5),
+                          route_valid=torch.zeros(2, 0, dtype=torch.bool))
+    res = refine_plan(scene["plan"], empty, cfg=RefineConfig(),
+                      grid=GridGeometry((10, 20, 30), 1.0, 32, 32), counter=counter)
     assert torch.isfinite(res.plan).all() and not res.fallback.any()
     # A non-finite weight makes the cost non-finite: counted fallback to the network plan.
-    res = refine_plan(**scene, cfg=RefineConfig(), weights={"safety": float("nan")},
+    res = refine_scene(scene, cfg=RefineConfig(), weights={"safety": float("nan")},
                       counter=counter)
     assert res.fallback.all() and res.num_fallback == 2
     assert torch.equal(res.plan, scene["plan"])
     assert counter.calls == 3 and counter.fallbacks == 2 and counter.samples == 6
     # An empty batch: an empty result, not a crash.
-    res = refine_plan(**{k: v[:0] for k, v in scene.items()}, counter=counter)
+    res = refine_scene({k: v[:0] for k, v in scene.items()}, counter=counter)
     assert res.plan.shape == (0, 30, 2) and res.fallback.shape == (0,) and counter.calls == 4
     # A NaN plan cannot fall back to anything: clear error.
     nan_plan = scene["plan"].clone()
     nan_plan[0, 3, 0] = float("nan")
     with pytest.raises(ValueError, match="non-finite"):
-        refine_plan(**dict(scene, plan=nan_plan))
+        refine_scene(dict(scene, plan=nan_plan))
     with pytest.raises(ValueError, match="plan must be"):
         refine_plan(scene["plan"][..., :1])
 
@@ -140,9 +143,18 @@ def test_refine_batch_reads_an_hpp_batch():
 
     from hpp.config import get_data_config
 
+    from hpp.data.batch import AGENT_FEATURES
+
     scene = straight_scene()
     data_cfg = get_data_config("womd_planning")
-    batch = SimpleNamespace(agent_valid=scene["agent_valid"], route=scene["route"],
+    history = torch.zeros(1, 3, 1, len(AGENT_FEATURES))
+    col = AGENT_FEATURES.index
+    history[..., col("cos_heading")] = 1.0
+    history[..., col("length")], history[..., col("width")] = 4.5, 2.0
+    history[0, 1, 0, col("x")], history[0, 1, 0, col("y")] = 12.0, 0.4      # the lead car now
+    batch = SimpleNamespace(agent_history=history, agent_history_valid=torch.ones(1, 3, 1, dtype=torch.bool),
+                            agent_type=torch.ones(1, 3, dtype=torch.long),
+                            agent_valid=scene["agent_valid"], route=scene["route"],
                             route_valid=scene["route_valid"],
                             route_speed_limit=scene["route_speed_limit"],
                             route_stop_s=torch.tensor([100.0]),
@@ -157,32 +169,35 @@ def test_refine_batch_reads_an_hpp_batch():
 def test_red_light_stop_line_is_respected():
     scene = straight_scene()
     scene["predictions"][:, 1:, :, :, 0] = -60.0
-    res = refine_plan(**scene, route_stop_s=torch.tensor([15.0]),
+    res = refine_scene(scene, route_stop_s=torch.tensor([15.0]),
                       route_stop_valid=torch.tensor([True]), cfg=RefineConfig())
     # Without the stop line the plan reaches x = 30 m; with it the ego stays near the line.
     assert float(res.plan[0, :, 0].max()) < 15.0
 
 
-def test_occupied_cells_are_the_top_k_above_threshold_and_garbage_is_ignored():
-    from hpp.refine.fields import occupied_cells
+def test_occupied_cells_are_those_above_threshold_and_garbage_is_ignored():
+    from hpp.refine.fields import _occupied_cells
 
     g = torch.Generator().manual_seed(3)
     occ = torch.rand(2, 3, 16, 16, generator=g) ** 4                     # mostly small values
     occ[1, 2, 0, :5] = torch.tensor([float("nan"), float("inf"), -float("inf"), 2.0, -1.0])
-    index, prob, sanitized = occupied_cells(occ, top_k=20, threshold=0.3)
+    index, prob, sanitized = _occupied_cells(occ, threshold=0.3, max_cells=4096)
     assert sanitized.tolist() == [False, True]
     clean = torch.where(torch.isfinite(occ), occ, torch.zeros_like(occ)).clamp(0, 1).flatten(2)
     for b in range(2):
         for f in range(3):
-            expected = clean[b, f][clean[b, f] > 0.3].sort(descending=True).values[:20]
+            expected = clean[b, f][clean[b, f] > 0.3].sort(descending=True).values
             got = prob[b, f][prob[b, f] > 0]
             assert torch.allclose(got.sort(descending=True).values, expected)
             assert torch.equal(clean[b, f][index[b, f][prob[b, f] > 0]], got)
+    # The cap keeps the most probable.
+    _, capped, _ = _occupied_cells(occ, threshold=0.3, max_cells=5)
+    assert capped.shape[-1] == 5 and torch.equal(capped, prob[..., :5])
     # End to end: non-finite occupancy is flagged and never reaches the plan.
     scene = straight_scene(B=2)
     grid = GridGeometry(occupancy_frames=(10, 20, 30), pixels_per_meter=2.0, ego_row=8,
                         ego_col=8)
-    res = refine_plan(**scene, occupancy=occ, grid=grid, cfg=RefineConfig())
+    res = refine_scene(scene, occupancy=occ, grid=grid, cfg=RefineConfig())
     assert res.sanitized.tolist() == [False, True]
     assert torch.isfinite(res.plan).all() and not res.fallback.any()
 
@@ -196,6 +211,6 @@ def test_tiny_horizons_without_route_or_sources(T, problem):
     no_sources = dict(scene, predictions=scene["predictions"][:, :1],
                       scores=scene["scores"][:, :1], agent_valid=scene["agent_valid"][:, :1])
     for kw in (scene, no_route, no_sources):
-        res = refine_plan(**kw, cfg=RefineConfig(problem=problem))
+        res = refine_scene(kw, cfg=RefineConfig(problem=problem))
         assert res.plan.shape == (2, T, 2) and torch.isfinite(res.plan).all()
         assert (res.final_cost <= res.initial_cost + 1e-6).all() and not res.fallback.any()

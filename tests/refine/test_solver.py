@@ -7,14 +7,10 @@ import pytest
 import torch
 from scipy.optimize import least_squares
 
-from hpp.refine import RefineConfig, levenberg_marquardt, refine_plan
-from hpp.refine.fields import build_field_sources
-from hpp.refine.frenet import FrenetFrame
-from hpp.refine.problems import MotionContext, MotionProblem, PathProblem
-from hpp.refine.refine import _initial_state, _weights
-from hpp.refine import bicycle
+from hpp.refine import GridGeometry, RefineConfig, levenberg_marquardt
+from hpp.refine import problems
 
-from tests.refine.conftest import straight_scene
+from tests.refine.conftest import refine_scene, scene_context, straight_scene
 
 
 def random_scene(seed: int, T: int = 30, dtype=torch.float64) -> dict:
@@ -34,20 +30,13 @@ def random_scene(seed: int, T: int = 30, dtype=torch.float64) -> dict:
 
 
 def build_problem(kind: str, scene: dict, cfg: RefineConfig):
-    """The least-squares problem refine_plan would solve for this scene."""
-    plan = scene["plan"]
-    w = _weights(cfg, None, plan.shape[0], plan.dtype, plan.device)
-    sources = build_field_sources(plan, cfg, scene["predictions"], scene["scores"],
-                                  scene["agent_valid"], scene.get("occupancy"), (10, 20, 30),
-                                  1.0, 20, 20)
-    state, a0, d0 = _initial_state(plan, scene["ego_status"], cfg)
-    if kind == "path":
-        return PathProblem(plan, sources, w, state[:, 3], cfg)
-    frame = FrenetFrame(scene["route"], scene["route_valid"], scene["route_speed_limit"])
-    st = bicycle.states_from_positions(plan, state, cfg.dt)
-    ctx = MotionContext(state, a0, d0, plan, st[..., 3], frame, torch.tensor([25.0], dtype=plan.dtype),
-                        torch.tensor([True]))
-    return MotionProblem(ctx, sources, w, cfg)
+    """The least-squares problem refine_plan would solve for this scene (with a stop line at
+    25 m for the motion problem)."""
+    scene = dict(scene, route_stop_s=torch.tensor([25.0], dtype=scene["plan"].dtype),
+                 route_stop_valid=torch.tensor([True]))
+    problem, _, _ = problems.build_problem(scene["plan"], scene_context(scene),
+                                           cfg.with_(problem=kind), GridGeometry((10, 20, 30), 1.0, 20, 20))
+    return problem
 
 
 def scipy_least_squares(problem, x0: torch.Tensor):
@@ -118,7 +107,7 @@ def test_implicit_gradient_matches_finite_differences(kind):
 
     def loss(w_safety, pred):
         s = dict(scene, predictions=pred)
-        res = refine_plan(**s, cfg=cfg, weights={"safety": w_safety})
+        res = refine_scene(s, cfg=cfg, weights={"safety": w_safety})
         assert not res.fallback.any()
         return (res.plan * probe).sum()
 
@@ -142,7 +131,7 @@ def test_implicit_gradient_matches_finite_differences(kind):
 def test_gauss_newton_gradient_is_close_and_weights_learnable():
     scene = straight_scene(T=20, dtype=torch.float64)
     w = torch.tensor(1.0, dtype=torch.float64, requires_grad=True)
-    res = refine_plan(**scene, cfg=RefineConfig(problem="path", tolerance=1e-12,
+    res = refine_scene(scene, cfg=RefineConfig(problem="path", tolerance=1e-12,
                                                 max_iterations=100), weights={"safety": w})
     # Pushing harder on safety moves the path further from the lead vehicle (y < 0 side).
     (g,) = torch.autograd.grad(res.plan[0, :, 1].sum(), w)
