@@ -13,11 +13,15 @@ Choices (documented here because they decide the numbers):
   (the tiny preset's 3 s plan has no ``l2_5s``).
 * **Motion**: the target agents of a sample are its ``agent_predict`` slots when any non-ego slot
   has it set, otherwise every valid non-ego slot (the ego is the planner's, never a motion
-  target). minADE/minFDE are marginal over all given modes (FDE at each agent's last valid
-  step); JADE/JFDE share one mode index across a sample's targets (one scene per sample);
-  ``miss_rate`` is the WOMD velocity-scaled miss rate of each target at the largest WOMD
-  measurement time (3/5/8 s) inside the horizon (the 3 s thresholds at the last step when the
-  horizon is shorter), over its 6 best-scored modes.
+  target). The WOMD keys follow Waymo's official op (:mod:`hpp.metrics.womd`, challenge config:
+  predictions taken at 2 Hz, measured at every 3 / 5 / 8 s step the horizon allows; a target
+  whose ground truth is invalid at the measured step is left out of minFDE / miss rate / mAP):
+  ``{metric}@{s}s`` over all targets and ``{metric}@{s}s/{TYPE}`` per object type for minADE,
+  minFDE, miss_rate, overlap_rate and mAP; the bare keys (``minFDE`` ...) repeat the largest
+  step. One marginal prediction per target, the other agents of its sample being the overlap
+  objects. Our own conventions carry their name: ``minFDE_last_valid`` (UniAD: each agent at
+  its last valid step, all modes, native rate), ``JADE`` / ``JFDE_last_valid`` (one mode index
+  shared by a sample's targets).
 * **Occupancy** (Table 5, :mod:`hpp.metrics.occupancy_flow`): Waymo metrics per sample, averaged
   over samples, from ``occ_observed``, ``occ_occluded``, ``flow``, ``flow_origin_occupancy``.
 
@@ -27,6 +31,7 @@ DDP-correct when the suite is updated on every rank.
 from __future__ import annotations
 
 import math
+import re
 from typing import Optional
 
 import torch
@@ -34,11 +39,11 @@ import torch
 from hpp.config import DataConfig
 from hpp.data.batch import HPPBatch
 from hpp.metrics._common import step_index
-from hpp.metrics.motion import (WAYMO_MEASURE_SECONDS, WAYMO_MISS_THRESHOLDS, JointADE, JointFDE,
-                                MinADE, MinFDE, waymo_motion_step_stats)
+from hpp.metrics.motion import JointADE, JointFDE, MinADE, MinFDE
 from hpp.metrics.occupancy_flow import OccupancyFlowMetrics
-from hpp.metrics.planning import (MISS_THRESHOLD_M, CollisionRate, FlagRate, MissRate, PlanL2At,
-                                  heading_from_plan)
+from hpp.metrics.planning import MISS_THRESHOLD_M, CollisionRate, MissRate, PlanL2At, heading_from_plan
+from hpp.metrics.womd import (BREAKDOWN_TYPES, WOMD_METRICS, WaymoMotionChallengeMetrics,
+                              WaymoMotionConfig, flat_key, womd_inputs_from_batch)
 
 PLAN_SECONDS = (1.0, 3.0, 5.0)
 
@@ -50,15 +55,6 @@ def motion_targets(batch: HPPBatch) -> torch.Tensor:
     predict = batch.agent_predict.to(torch.bool) & valid
     use_predict = predict.any(-1, keepdim=True)
     return torch.where(use_predict, predict, valid)
-
-
-def waymo_horizon(num_steps: int, dt: float) -> tuple[int, tuple[float, float], float]:
-    """(step index, (lat, lon) thresholds, seconds) of the motion miss rate for a horizon."""
-    fitting = [s for s in WAYMO_MEASURE_SECONDS if step_index(s, dt) < num_steps]
-    if fitting:
-        s = fitting[-1]
-        return step_index(s, dt), WAYMO_MISS_THRESHOLDS[s], s
-    return num_steps - 1, WAYMO_MISS_THRESHOLDS[WAYMO_MEASURE_SECONDS[0]], num_steps * dt
 
 
 class EvalSuite:
@@ -80,7 +76,7 @@ class EvalSuite:
         self.plan_l2 = PlanL2At(PLAN_SECONDS, self.dt)
         self.min_ade, self.min_fde = MinADE(), MinFDE()
         self.jade, self.jfde = JointADE(), JointFDE()
-        self.motion_miss = FlagRate()
+        self.womd: Optional[WaymoMotionChallengeMetrics] = None  # built at the first motion update
         self.occupancy = OccupancyFlowMetrics(count_empty_scenarios=count_empty_scenarios)
         self.num_samples = 0
         self._plan_len: Optional[int] = None
@@ -89,7 +85,7 @@ class EvalSuite:
 
     def metrics(self) -> list:
         return [self.collision, self.plan_miss, self.plan_l2, self.min_ade, self.min_fde, self.jade,
-                self.jfde, self.motion_miss, self.occupancy]
+                self.jfde, self.occupancy] + ([self.womd] if self.womd is not None else [])
 
     def reset(self) -> None:
         for m in self.metrics():
@@ -147,19 +143,13 @@ class EvalSuite:
         self.min_fde.update(pred, gt, valid)
         self.jade.update(pred, gt, valid)
         self.jfde.update(pred, gt, valid)
-        # WOMD miss rate, one marginal prediction per target agent.
-        step, (lat, lon), _ = waymo_horizon(t, self.dt)
-        b, n, m = pred.shape[:3]
-        if scores is None:
-            scores = torch.ones(b, n, m, dtype=torch.float64)
-        sel = target.reshape(-1)
-        hist = batch.agent_history[:, :, -1].to(torch.float64)
-        speed = torch.linalg.vector_norm(hist[..., 4:6], dim=-1).reshape(-1, 1)[sel]
-        st = waymo_motion_step_stats(pred.reshape(b * n, m, 1, t, 2)[sel], scores.reshape(b * n, m)[sel],
-                                     gt.reshape(b * n, 1, t, 2)[sel],
-                                     fut[:, :, :t, 2].reshape(b * n, 1, t)[sel],
-                                     valid.reshape(b * n, 1, t)[sel], speed, step, lat, lon)
-        self.motion_miss.update(st["miss"], st["fde_ok"])
+        if self.womd is None:
+            config = WaymoMotionConfig.for_horizon(self.dt, batch.agent_history.shape[2], t)
+            self.womd = WaymoMotionChallengeMetrics(config)
+        elif self.womd.config.track_future_samples != t:
+            raise ValueError(f"motion horizon changed from {self.womd.config.track_future_samples} "
+                             f"to {t} steps between updates")
+        self.womd.update(womd_inputs_from_batch(batch, pred, scores, target, self.womd.config))
 
     def compute(self) -> dict:
         """Nested results (floats; NaN where nothing was measurable); groups whose output was
@@ -174,9 +164,14 @@ class EvalSuite:
                     plan[f"l2_{s:g}s"] = float(l2[i])
             out["planning"] = plan
         if self._motion_seen:
-            out["motion"] = {"minADE": float(self.min_ade.compute()), "minFDE": float(self.min_fde.compute()),
-                             "miss_rate": float(self.motion_miss.compute()),
-                             "JADE": float(self.jade.compute()), "JFDE": float(self.jfde.compute())}
+            table = self.womd.compute()
+            motion = {flat_key(*key): value for key, value in table.items()}
+            last = self.womd.config.measure_seconds[-1]
+            motion.update({m: table[("ALL", last, m)] for m in WOMD_METRICS})
+            motion.update({"minFDE_last_valid": float(self.min_fde.compute()),
+                           "minADE_all_steps": float(self.min_ade.compute()),
+                           "JADE": float(self.jade.compute()), "JFDE_last_valid": float(self.jfde.compute())})
+            out["motion"] = motion
         if self._occ_seen:
             out["occupancy"] = {k: float(v) for k, v in self.occupancy.compute().items()}
         return out
@@ -185,6 +180,9 @@ class EvalSuite:
 # ---------------------------------------------------------------------------------------------
 # Paper-style tables
 # ---------------------------------------------------------------------------------------------
+
+_WOMD_KEY = re.compile(r"^minADE@([0-9.]+)s$")
+
 
 def _get(res: Optional[dict], group: str, key: str) -> float:
     if res is None:
@@ -209,8 +207,8 @@ def format_table(results: dict, baseline: Optional[dict] = None, model_name: str
                  baseline_name: str = "Constant velocity") -> str:
     """Tables in the layout of the paper's Table 6 (open-loop planning: collision %, miss %,
     planning L2 @1/3/5 s, JADE/JFDE), Table 5 (occupancy flow: AUC-obs., AUC-occ., EPE-f., AUC-FT
-    in percent; soft-IoU columns appended) and a motion table (minADE, minFDE, MR %), one row per
-    method (``baseline`` as an extra row beside the model's). Groups absent from both results are
+    in percent; soft-IoU columns appended) and the WOMD motion table (minADE, minFDE, MR %, OR %,
+    mAP per measurement step and object type), one row per method (``baseline`` as an extra row beside the model's). Groups absent from both results are
     skipped; missing values print as ``-``."""
     methods = [(model_name, results)] + ([(baseline_name, baseline)] if baseline is not None else [])
     has = lambda g: any(r is not None and g in r for _, r in methods)  # noqa: E731
@@ -218,19 +216,31 @@ def format_table(results: dict, baseline: Optional[dict] = None, model_name: str
              + (f" (baseline: {baseline.get('num_samples', 0)})" if baseline is not None else "")]
     if has("planning") or has("motion"):
         header = ["Method", "Collision rate (%)", "Miss rate (%)", "L2 @1 s", "L2 @3 s", "L2 @5 s",
-                  "JADE", "JFDE"]
+                  "JADE", "JFDE (last valid)"]
         rows = [[name, _fmt(_get(r, "planning", "collision_rate"), 100, 2),
                  _fmt(_get(r, "planning", "miss_rate"), 100, 2),
                  _fmt(_get(r, "planning", "l2_1s")), _fmt(_get(r, "planning", "l2_3s")),
                  _fmt(_get(r, "planning", "l2_5s")), _fmt(_get(r, "motion", "JADE")),
-                 _fmt(_get(r, "motion", "JFDE"))] for name, r in methods]
+                 _fmt(_get(r, "motion", "JFDE_last_valid"))] for name, r in methods]
         parts.append(_render("Open-loop planning (Table 6 layout; planning error and prediction "
                              "error in m)", header, rows))
     if has("motion"):
-        header = ["Method", "minADE", "minFDE", "MR (%)"]
-        rows = [[name, _fmt(_get(r, "motion", "minADE")), _fmt(_get(r, "motion", "minFDE")),
-                 _fmt(_get(r, "motion", "miss_rate"), 100, 1)] for name, r in methods]
-        parts.append(_render("Motion prediction (m; MR = WOMD velocity-scaled miss rate)", header, rows))
+        seconds = sorted({float(m.group(1)) for _, r in methods if r is not None
+                          for k in r.get("motion", {}) for m in [_WOMD_KEY.match(k)] if m})
+        header = ["Method", "Step", "Type", "minADE", "minFDE", "MR (%)", "OR (%)", "mAP", "minFDE (last valid)"]
+        rows = []
+        for name, r in methods:
+            for sec in seconds:
+                for breakdown in BREAKDOWN_TYPES:
+                    key = lambda m: flat_key(breakdown, sec, m)  # noqa: E731
+                    last_valid = _fmt(_get(r, "motion", "minFDE_last_valid")) if breakdown == "ALL" else ""
+                    rows.append([name, f"{sec:g} s", breakdown, _fmt(_get(r, "motion", key("minADE"))),
+                                 _fmt(_get(r, "motion", key("minFDE"))),
+                                 _fmt(_get(r, "motion", key("miss_rate")), 100, 1),
+                                 _fmt(_get(r, "motion", key("overlap_rate")), 100, 1),
+                                 _fmt(_get(r, "motion", key("mAP"))), last_valid])
+        parts.append(_render("Motion prediction (WOMD official conventions: 2 Hz, measured at the step, "
+                             "targets invalid there left out of minFDE / MR / mAP; m)", header, rows))
     if has("occupancy"):
         header = ["Method", "AUC-obs.", "AUC-occ.", "EPE-f.", "AUC-FT", "sIoU-obs.", "sIoU-occ.",
                   "sIoU-FT"]

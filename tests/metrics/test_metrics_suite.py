@@ -35,13 +35,20 @@ def test_cv_on_cv_world_is_perfect():
     res = suite.compute()
     assert res["num_samples"] == 2
     assert set(res["planning"]) == {"collision_rate", "miss_rate", "l2_1s", "l2_3s", "l2_5s"}
-    assert set(res["motion"]) == {"minADE", "minFDE", "miss_rate", "JADE", "JFDE"}
+    womd = {f"{m}@{sec}s{t}" for m in ("minADE", "minFDE", "miss_rate", "overlap_rate", "mAP")
+            for sec in (3, 5) for t in ("", "/VEHICLE", "/PEDESTRIAN", "/CYCLIST")}
+    assert set(res["motion"]) == womd | {"minADE", "minFDE", "miss_rate", "overlap_rate", "mAP",
+                                          "minFDE_last_valid", "minADE_all_steps", "JADE", "JFDE_last_valid"}
     assert "occupancy" not in res
     assert res["planning"]["collision_rate"] == 0.0 and res["planning"]["miss_rate"] == 0.0
     for key in ("l2_1s", "l2_3s", "l2_5s"):
         assert res["planning"][key] == pytest.approx(0.0, abs=1e-5)
-    for key in ("minADE", "minFDE", "miss_rate", "JADE", "JFDE"):
-        assert res["motion"][key] == pytest.approx(0.0, abs=1e-5)
+    for key in ("minADE", "minFDE", "miss_rate", "overlap_rate", "minFDE_last_valid", "JADE",
+                "JFDE_last_valid", "minADE@3s", "miss_rate@5s/VEHICLE"):
+        assert res["motion"][key] == pytest.approx(0.0, abs=1e-5), key
+    assert res["motion"]["minFDE"] == res["motion"]["minFDE@5s"]  # the largest step of a 5 s horizon
+    assert res["motion"]["mAP"] == pytest.approx(1.0)  # every first mode is a hit
+    assert math.isnan(res["motion"]["minADE@5s/PEDESTRIAN"])  # no pedestrian target
 
 
 def test_standing_still_plan():
@@ -85,7 +92,7 @@ def test_motion_targets_and_joint():
     res = suite.compute()["motion"]
     assert res["minADE"] == pytest.approx(0.0, abs=1e-5)
     assert res["JADE"] == pytest.approx(1.0, abs=1e-5)
-    assert res["JFDE"] == pytest.approx(1.0, abs=1e-5)
+    assert res["JFDE_last_valid"] == pytest.approx(1.0, abs=1e-5)
     assert "planning" not in suite.compute()
 
 
@@ -131,7 +138,8 @@ def test_format_table():
     occ_suite.update(ob, None, None, None, occ, None, flow)
     baseline = occ_suite.compute()
     text = format_table(model, baseline)
-    assert "Collision rate (%)" in text and "L2 @5 s" in text and "JFDE" in text
+    assert "Collision rate (%)" in text and "L2 @5 s" in text and "JFDE (last valid)" in text
+    assert "mAP" in text and "OR (%)" in text and "PEDESTRIAN" in text
     assert "AUC-obs." in text and "Constant velocity" in text
     line = [l for l in text.splitlines() if l.startswith("HPP")][0]
     assert "100.00" in line and "50.000" in line
