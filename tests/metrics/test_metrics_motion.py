@@ -201,10 +201,40 @@ def test_boxes_overlap_and_overlap_rate():
     assert not bool(overlap_flags(xy, size, other, valid, step=3))
 
 
-def test_official_waymo_motion_metrics_if_tensorflow():
-    pytest.importorskip("tensorflow")
-    pytest.importorskip("waymo_open_dataset")
-    pytest.skip("cross-check recipe: spec §2.1 (tensorflow-cpu 2.13.1 + waymo-open-dataset 1.6.7 venv)")
+def test_official_waymo_motion_metrics(reference_env, tmp_path):
+    """The spec's toy scene (two agents, noisy modes) through Waymo's op: ours agrees on every
+    breakdown (more cases in test_metrics_waymo_reference.py)."""
+    from hpp.metrics.reference import motion_case, official_motion_table, run_reference
+    from hpp.metrics.womd import WaymoMotionConfig, WaymoMotionInputs, womd_motion_metrics
+    config = WaymoMotionConfig(prediction_steps_per_second=10, track_future_samples=30,
+                               step_configurations=((14, 1.0, 2.0), (29, 1.0, 2.0)))
+    rng = np.random.default_rng(11)
+    tg = config.num_track_steps
+    gt = np.zeros((1, 2, tg, 7), np.float32)
+    gt[0, :, :, 0] = np.arange(tg) * np.array([[0.8], [1.2]])  # 8 and 12 m/s along x
+    gt[0, 1, :, 1] = 6.0
+    gt[0, :, :, 2:4] = [4.5, 2.0]
+    gt[0, :, :, 5] = [[8.0], [12.0]]
+    valid = np.ones((1, 2, tg), bool)
+    valid[0, 1, -3:] = False  # agent 1 not measurable at 3 s
+    fut = gt[0][:, config.prediction_track_steps(), :2]  # (2, 30, 2)
+    pred = fut[None, :, None, None] + rng.normal(0, 1.2, (1, 2, 3, 1, 30, 2)).cumsum(-2) * 0.1
+    inputs = WaymoMotionInputs.from_numpy(dict(
+        prediction_trajectory=pred.astype(np.float32), prediction_score=np.array([[[0.5, 0.3, 0.2]] * 2], np.float32),
+        ground_truth_trajectory=gt, ground_truth_is_valid=valid,
+        prediction_ground_truth_indices=np.array([[[0], [1]]]), prediction_ground_truth_indices_mask=np.ones((1, 2, 1), bool),
+        object_type=np.array([[1, 3]])))
+    official = official_motion_table(run_reference([motion_case("toy", inputs, config, tmp_path)], tmp_path)["toy"], config)
+    ours = womd_motion_metrics(inputs, config)
+    assert set(ours) == set(official)
+    for key, value in official.items():
+        if math.isnan(ours[key]):  # nothing measured: the op prints -1 (no such type) or 0
+            assert math.isnan(value) or value == 0.0, key
+        else:
+            assert ours[key] == pytest.approx(value, rel=1e-6, abs=1e-7), key
+    # the cyclist's only target is invalid at 3 s: left out (the op's empty mean prints 0)
+    assert math.isnan(ours[("CYCLIST", 3.0, "minFDE")]) and official[("CYCLIST", 3.0, "minFDE")] == 0.0
+    assert ours[("CYCLIST", 1.5, "minFDE")] > 0
 
 
 def test_states_merge_like_ddp():

@@ -187,10 +187,26 @@ def test_metric_class_per_scenario_mean():
         assert float(m.compute()["auc_observed"]) == pytest.approx(expected)
 
 
-def test_official_waymo_occupancy_metrics_if_tensorflow():
-    tf = pytest.importorskip("tensorflow")
+def test_official_waymo_occupancy_metrics(reference_env, tmp_path):
+    """Waymo's ``compute_occupancy_flow_metrics`` (Keras AUC, soft IoU, EPE, waypoint skipping;
+    flow warp restated, see hpp/metrics/reference/waymo_official.py) on two random scenarios:
+    ours per scenario, averaged, agrees to 1e-6 (more in test_metrics_waymo_reference.py)."""
+    from hpp.metrics.reference import OCC_FIELD_KEYS, occupancy_case, run_reference
     rng = np.random.default_rng(7)
-    pred, true = rng.random((2, 16, 16)), rng.random((2, 16, 16)) > 0.8
-    keras_auc = tf.keras.metrics.AUC(num_thresholds=100, curve="PR", summation_method="interpolation")
-    keras_auc.update_state(true.reshape(-1, 1).astype(np.float32), pred.reshape(-1, 1).astype(np.float32))
-    assert occupancy_auc(pred, true) == pytest.approx(float(keras_auc.result()), abs=1e-6)
+    shape = (2, 3, 16, 16)
+    true_obs, true_occ = rng.random(shape) > 0.8, rng.random(shape) > 0.95
+    true_obs[1, 1] = False  # one empty waypoint
+    flow = rng.normal(0, 2, shape + (2,)) * true_obs[..., None]
+    origin = rng.random(shape) > 0.7
+    arrays = dict(true_observed=true_obs, true_occluded=true_occ, true_flow=flow, flow_origin=origin,
+                  pred_observed=rng.random(shape), pred_occluded=rng.random(shape) * 0.3,
+                  pred_flow=flow + rng.normal(0, 0.5, flow.shape))
+    official = run_reference([occupancy_case("occ", tmp_path, **arrays)], tmp_path)["occ"]["values"]
+    m = OccupancyFlowMetrics()
+    m.update(*(torch.tensor(arrays[k], dtype=torch.float32) for k in ("true_observed", "true_occluded", "true_flow",
+                                                                       "flow_origin", "pred_observed",
+                                                                       "pred_occluded", "pred_flow")))
+    ours = m.compute()
+    for field, key in OCC_FIELD_KEYS.items():
+        assert float(ours[key]) == pytest.approx(np.mean(official[field]), rel=1e-6, abs=1e-7), key
+    assert official["num_waypoints_with_observed_occupancy"] == [3, 2]
