@@ -1,10 +1,15 @@
-# Two set-up commands for a fresh machine: `make demo` and `make test`.
+# Two set-up commands for a fresh machine: `make demo` and `make test` (which also builds the
+# reference environment .venv-ref for the official-metric cross-checks).
 PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+REF_VENV := .venv-ref
+REF_PY := $(REF_VENV)/bin/python
+REF_STAMP := $(REF_VENV)/.installed
+REF_PINS := hpp/metrics/reference/requirements.txt hpp/metrics/reference/requirements-nodeps.txt
 
-.PHONY: demo test install clean
+.PHONY: demo test install reference-env clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -21,11 +26,25 @@ $(STAMP): $(PY) pyproject.toml
 
 install: $(STAMP)
 
+# Reference environment for the metric cross-checks (tests/metrics/*reference*, *official*):
+# Waymo's official code needs TensorFlow, which .venv never gets; the tests call this one as a
+# subprocess. About 1.2 GB; 1.5 min to build with pip's cache warm (plus ~300 MB to download).
+$(REF_STAMP): $(REF_PINS)
+	rm -rf $(REF_VENV)
+	$(PYTHON) -m venv $(REF_VENV)
+	$(REF_PY) -m pip install -q --upgrade pip
+	$(REF_PY) -m pip install -q -r hpp/metrics/reference/requirements.txt
+	$(REF_PY) -m pip install -q --no-deps -r hpp/metrics/reference/requirements-nodeps.txt
+	$(REF_PY) -c 'from waymo_open_dataset.metrics.ops import py_metrics_ops'
+	touch $(REF_STAMP)
+
+reference-env: $(REF_STAMP)
+
 demo: $(STAMP)
 	$(VENV)/bin/hpp demo --out demo_out
 
-test: $(STAMP)
+test: $(STAMP) $(REF_STAMP)
 	$(PY) -m pytest -q
 
 clean:
-	rm -rf $(VENV) demo_out
+	rm -rf $(VENV) $(REF_VENV) demo_out
