@@ -26,7 +26,10 @@ Conventions:
   (0.5 below 1.4 m/s, 1.0 above 11 m/s, linear between); only the ``max_predictions`` (6)
   highest-confidence modes; confidences normalised to sum 1 per prediction; mAP over trajectory
   buckets (``ClassifyTrack``, 2024 thresholds, right U-turn merged into right turn) accumulated
-  over the whole dataset (never per batch: waymo#545).
+  over the whole dataset (never per batch: waymo#545). This older per-step API normalises the
+  confidences for mAP and buckets joint predictions by their first agent; the official op's
+  exact semantics (raw confidences, bucket priorities, overlap rate, per-type breakdowns) are in
+  :mod:`hpp.metrics.womd`, which ``hpp eval`` uses and which is cross-checked against the op.
 """
 from __future__ import annotations
 
