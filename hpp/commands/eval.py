@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import asdict
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -77,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
     results["config"] = {"method": method, "preset": preset.name, "checkpoint": None if model is None else
                          str(args.checkpoint or "default"), "refine": bool(args.refine), "split": args.split,
                          "data": [str(p) for p in args.data], "skipped_inputs": dataset.skipped,
-                         "refine_fallbacks": fallbacks}
+                         "refine_fallbacks": fallbacks,
+                         "womd_motion_config": None if suite.womd is None else asdict(suite.womd.config)}
     baseline = None
     if baseline_suite is not None:
         baseline = baseline_suite.compute()
