@@ -36,8 +36,8 @@ Rules of the official op reproduced here (each decides numbers):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Optional, Sequence
+from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 import torch

@@ -21,13 +21,28 @@ import torch
 from hpp.metrics.occupancy_flow import OccupancyFlowMetrics
 from hpp.metrics.reference import (OCC_FIELD_KEYS, motion_case, occupancy_case, official_motion_table,
                                    run_reference)
-from hpp.metrics.womd import WOMD_METRICS, WaymoMotionConfig, WaymoMotionInputs, womd_inputs_from_batch
+from hpp.metrics.womd import (BREAKDOWN_TYPES, WOMD_METRICS, WaymoMotionConfig, WaymoMotionInputs, flat_key,
+                              womd_inputs_from_batch, womd_motion_metrics)
 
 
 def _rel(a: float, b: float) -> float:
     if math.isnan(a) and (math.isnan(b) or b == 0.0):
         return 0.0
     return abs(a - b) / max(abs(a), abs(b), 1e-12)
+
+
+def _cat(parts: list[WaymoMotionInputs]) -> WaymoMotionInputs:
+    return WaymoMotionInputs(**{f: torch.cat([getattr(x, f) for x in parts])
+                                for f in WaymoMotionInputs.__dataclass_fields__})
+
+
+def _case_name(method: str, label: str) -> str:
+    return f"{method}__{label}".replace(" ", "_")
+
+
+def _order(key: tuple[str, float, str]):
+    breakdown, seconds, metric = key
+    return seconds, list(BREAKDOWN_TYPES).index(breakdown), WOMD_METRICS.index(metric)
 
 
 def main(argv=None) -> int:
@@ -80,10 +95,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         cases = []
         for (name, label), parts in inputs.items():
-            cat = WaymoMotionInputs(**{f: torch.cat([getattr(x, f) for x in parts])
-                                       for f in WaymoMotionInputs.__dataclass_fields__})
-            cases.append(motion_case(f"{name}|{label}".replace(" ", "_").replace("|", "__"), cat,
-                                     configs[label], Path(tmp)))
+            cases.append(motion_case(_case_name(name, label), _cat(parts), configs[label], Path(tmp)))
         for name in methods:
             cases.append(occupancy_case(f"occ_{name.replace(' ', '_')}", Path(tmp),
                                         **{k: torch.cat(v).numpy() for k, v in occ[name].items()}))
@@ -107,18 +119,13 @@ def main(argv=None) -> int:
         lines += [f"## Motion, predictions at {label}: measured at {', '.join(f'{s:g} s' for s in config.measure_seconds)}",
                   "", "| method | type | metric | official | ours | rel |", "|---|---|---|---:|---:|---:|"]
         for name in methods:
-            key = f"{name}|{label}".replace(" ", "_").replace("|", "__")
-            table = official_motion_table(official[key], config)
-            if label.startswith("2 Hz"):
+            table = official_motion_table(official[_case_name(name, label)], config)
+            if label.startswith("2 Hz"):  # what `hpp eval` prints
                 motion = suites[name].compute()["motion"]
-                from hpp.metrics.womd import flat_key
                 ours = {k: motion[flat_key(*k)] for k in table}
             else:
-                from hpp.metrics.womd import womd_motion_metrics
-                cat = WaymoMotionInputs(**{f: torch.cat([getattr(x, f) for x in inputs[(name, label)]])
-                                           for f in WaymoMotionInputs.__dataclass_fields__})
-                ours = womd_motion_metrics(cat, config)
-            for (breakdown, sec, metric) in sorted(table, key=lambda k: (k[1], list(("ALL", "VEHICLE", "PEDESTRIAN", "CYCLIST")).index(k[0]), WOMD_METRICS.index(k[2]))):
+                ours = womd_motion_metrics(_cat(inputs[(name, label)]), config)
+            for (breakdown, sec, metric) in sorted(table, key=_order):
                 a, b = ours[(breakdown, sec, metric)], table[(breakdown, sec, metric)]
                 r = _rel(a, b)
                 worst = max(worst, r)
