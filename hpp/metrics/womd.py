@@ -277,7 +277,8 @@ def womd_prediction_stats(inputs: WaymoMotionInputs, config: WaymoMotionConfig) 
         in mAP order, ``is_tp (G, S, K')`` first-match true positives in that order.
     """
     cfg = config
-    pred = inputs.prediction_trajectory.to(torch.float64)
+    # The op reads float32 and computes in double: round to float32 first, then widen.
+    pred = inputs.prediction_trajectory.to(torch.float32).to(torch.float64)
     k_all = pred.shape[2]
     kk = min(k_all, cfg.max_predictions)
     pred = pred[:, :, :kk]
