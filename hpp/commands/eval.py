@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import asdict
 
 from hpp.refine.config import GUIDANCE
 
@@ -89,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
     results = suite.compute()
     method = args.baseline or ("HPP + refinement" if args.refine else "HPP")
     results["config"] = _run_config(args, model, preset, dataset)
-    results["config"].update(method=method, refine_fallbacks=fallbacks)
+    results["config"].update(method=method, refine_fallbacks=fallbacks,
+                             womd_motion_config=None if suite.womd is None else asdict(suite.womd.config))
     baseline = None
     if baseline_suite is not None:
         baseline = baseline_suite.compute()
