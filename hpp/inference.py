@@ -32,6 +32,8 @@ class Prediction:
         flow: ``(B, T_occ, H, W, 2)`` backward flow (d_col, d_row) in cells, or ``None``.
         sigmas: ``(B, N_A, M, T, 2)`` the modes' GMM standard deviations (x, y), or ``None``
             (baselines): the refinement's eq. 8 fields use them.
+        agent_occupancy: ``(B, T_occ, H, W, N_A)`` per-agent occupancy O^A (``occupancy`` is
+            its max over the agents that count), or ``None``.
     """
     trajectories: torch.Tensor
     scores: torch.Tensor
@@ -41,6 +43,7 @@ class Prediction:
     num_refine_fallbacks: int = 0
     flow: torch.Tensor | None = None
     sigmas: torch.Tensor | None = None
+    agent_occupancy: torch.Tensor | None = None
 
     @property
     def final_plan(self) -> torch.Tensor:
@@ -108,7 +111,9 @@ def prediction_from_output(output: Any) -> Prediction:
     the imitation loss clamps them, log sigma in [-2, 2])."""
     return Prediction(output.trajectories[-1].float(), output.scores[-1].float().softmax(-1),
                       output.plan[..., :2].float(), joint_occupancy_probability(output),
-                      sigmas=output.log_sigma[-1].float().clamp(-2.0, 2.0).exp())
+                      sigmas=output.log_sigma[-1].float().clamp(-2.0, 2.0).exp(),
+                      agent_occupancy=None if output.occ_agent_logits is None
+                      else output.occ_agent_logits.float().sigmoid())
 
 
 @torch.no_grad()

@@ -2,10 +2,11 @@
 
 The refinement minimises ``1/2 * sum_i || w_i * c_i ||^2`` over the plan (path problem) or over
 the controls of a kinematic bicycle model (motion problem). Every field below is documented; the
-defaults are the nuScenes refinement's fields (sigma = 1 m, alpha = 5, D1 = 5 m, D2 = 3 m),
-DIPP-style comfort/rule weights, and an anchor weight and progress target chosen on training
-samples (``docs/results/refine_tuning_train.md``: with the old 0.3 and the speed limit as
-target, the refined plan's L2 @1 s was 1.8x the network plan's).
+defaults are the nuScenes refinement's fields (alpha = 5, D1 = 5 m, D2 = 3 m; the occupancy
+sigma is 0.5 m on top of the footprint circles' own spread, ~0.8 m in all, where UniAD's point ego
+has 1 m), DIPP-style comfort/rule weights, and an anchor weight, progress target and occupancy
+sigma chosen on training samples (``docs/results/refine_tuning_train.md``: with the old anchor
+0.3 and the speed limit as target, the refined plan's L2 @1 s was 1.8x the network plan's).
 """
 from __future__ import annotations
 
@@ -50,6 +51,15 @@ class RefineConfig:
         self_margin_m: sources inside the ego's current box grown by this margin are dropped
             (occupancy or modes on the ego's own cells cannot be avoided by moving; they would
             push a stopped ego sideways).
+        ignore_followers: our addition (the paper guides with every agent): agents now behind
+            the ego in its corridor (rear behind the ego's rear, within
+            ``follower_corridor_m`` laterally, heading within 45 deg of the ego's) give no
+            safety source: their predictions run into the ego from behind (the joint
+            occupancy does not know the ego is there), and braking or swerving for them is
+            what gets a slow ego rear-ended. Their occupancy is left out through the
+            per-agent occupancy O^A (``RefineContext.agent_occupancy``; without it the joint
+            occupancy is used as it is).
+        follower_corridor_m: half-width of that corridor (m).
 
     Weights (w_i of eq. 15; residuals are scaled by them, so the cost grows with w_i^2):
         w_safety: safety field residual per step.
@@ -97,7 +107,7 @@ class RefineConfig:
     motion_guidance: Literal["full", "most_likely", "none"] = "full"
     scores_are_logits: bool | None = None
 
-    sigma_occupancy: float = 1.0
+    sigma_occupancy: float = 0.5
     alpha_occupancy: float = 5.0
     sigma_motion: float = 1.0
     sigma_motion_min: float = 0.2
@@ -111,6 +121,8 @@ class RefineConfig:
     ego_length: float = 4.8
     ego_width: float = 2.0
     self_margin_m: float = 0.5
+    ignore_followers: bool = True
+    follower_corridor_m: float = 1.5
 
     w_safety: float = 3.0
     w_anchor: float = 1.0

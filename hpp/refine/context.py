@@ -55,6 +55,9 @@ class RefineContext:
             (default: the valid ones).
         occupancy: ``(B, T_occ, H, W)`` joint occupancy probabilities (grid:
             :class:`GridGeometry`).
+        agent_occupancy: ``(B, T_occ, H, W, N_A)`` the per-agent (marginal-conditioned)
+            occupancy O^A the joint one is the max of, or None; lets the refinement leave out
+            single agents (``RefineConfig.ignore_followers``).
         route: ``(B, R, 5)`` [x, y, heading, curvature, s]; route_valid ``(B, R)`` bool;
             route_speed_limit ``(B, R)`` m/s (0 = unknown).
         route_stop_s: ``(B,)`` red-light stop line arc length; route_stop_valid ``(B,)`` bool.
@@ -70,6 +73,7 @@ class RefineContext:
     agent_boxes: torch.Tensor | None = None
     agent_occupies: torch.Tensor | None = None
     occupancy: torch.Tensor | None = None
+    agent_occupancy: torch.Tensor | None = None
     route: torch.Tensor | None = None
     route_valid: torch.Tensor | None = None
     route_speed_limit: torch.Tensor | None = None
@@ -99,8 +103,8 @@ class RefineContext:
                    occupancy_types: tuple[int, ...] | None = None) -> "RefineContext":
         """From an :class:`hpp.data.batch.HPPBatch` (agents now, route, ego status) and the
         network's predictions (a mapping or object with ``predictions`` (or ``trajectories``,
-        as :class:`hpp.inference.Prediction`), ``scores``, ``sigmas`` and ``occupancy``, any of
-        them missing). ``occupancy_types``: agent types that count in
+        as :class:`hpp.inference.Prediction`), ``scores``, ``sigmas``, ``occupancy`` and
+        ``agent_occupancy``, any of them missing). ``occupancy_types``: agent types that count in
         the joint occupancy (``DataConfig.occupancy_types``; ``None``: every valid agent)."""
         from hpp.data.batch import AGENT_FEATURES
 
@@ -127,7 +131,8 @@ class RefineContext:
         modes = get("trajectories") if modes is None else modes
         return cls(predictions=modes, scores=get("scores"), sigmas=get("sigmas"),
                    agent_valid=batch.agent_valid, agent_boxes=boxes, agent_occupies=occupies,
-                   occupancy=get("occupancy"), route=batch.route, route_valid=batch.route_valid,
+                   occupancy=get("occupancy"), agent_occupancy=get("agent_occupancy"),
+                   route=batch.route, route_valid=batch.route_valid,
                    route_speed_limit=batch.route_speed_limit, route_stop_s=batch.route_stop_s,
                    route_stop_valid=batch.route_stop_valid, ego_status=batch.ego_status,
                    ego_size=boxes[:, 0, 3:5])

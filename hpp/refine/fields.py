@@ -29,7 +29,9 @@ Masks (fixed during the optimisation, so the cost stays smooth): a source counts
 only within D1 (cells) / D2 (modes, plus the agent's radius) of a circle edge of the *input*
 plan's footprint at that step; and never inside the ego's own box now (inflated by
 ``self_margin_m``): occupancy or modes predicted on the cells the ego stands on cannot be
-avoided by moving and would only push a stopped or slow ego sideways.
+avoided by moving and would only push a stopped or slow ego sideways. With
+``ignore_followers`` (our addition), agents following the ego in its corridor give no source
+(:func:`followers`).
 The live sources are compacted per step (K = the busiest step's count). Non-finite
 predictions, scores or probabilities are ignored (weight 0), never propagated.
 """
@@ -315,6 +317,23 @@ def motion_sources(ctx: RefineContext, num_steps: int, cfg: RefineConfig,
     return pos, w, gamma, radius, sanitized
 
 
+def followers(agent_boxes: torch.Tensor, agent_valid: torch.Tensor, foot: Footprint,
+              corridor_m: float) -> torch.Tensor:
+    """``(B, N_A)`` bool: agents now behind the ego in its corridor, heading its way (see
+    ``RefineConfig.ignore_followers``). Slot 0 is never one.
+
+    Args:
+        agent_boxes: ``(B, N_A, 5)`` [x, y, heading, length, width] (ego frame).
+    """
+    x, y, heading, length = (agent_boxes[..., i] for i in range(4))
+    behind = x + 0.5 * length < -0.5 * foot.length[:, None]
+    inside = y.abs() < corridor_m
+    same_way = torch.cos(heading) > math.cos(math.pi / 4)
+    out = behind & inside & same_way & agent_valid.bool() & torch.isfinite(agent_boxes).all(-1)
+    out[:, 0] = False
+    return out
+
+
 def build_field_sources(plan_xy: torch.Tensor, plan_heading: torch.Tensor, ctx: RefineContext,
                         cfg: RefineConfig, grid: GridGeometry) -> FieldSources:
     """All sources for the plan ``plan_xy (B, T, 2)`` / ``plan_heading (B, T)``, masked (see
@@ -340,9 +359,23 @@ def build_field_sources(plan_xy: torch.Tensor, plan_heading: torch.Tensor, ctx: 
     occupancy = ctx.occupancy if cfg.use_occupancy else None
     if occupancy is not None and occupancy.numel() == 0:
         occupancy = None
+    occupies = ctx.agent_occupies if ctx.agent_occupies is not None else ctx.agent_valid
+    skip = None
+    if cfg.ignore_followers and ctx.agent_boxes is not None and ctx.agent_valid is not None:
+        skip = followers(ctx.agent_boxes.to(dtype), ctx.agent_valid, foot, cfg.follower_corridor_m)
+        if not bool(skip.any()):
+            skip = None
+    if skip is not None and occupancy is not None and ctx.agent_occupancy is not None \
+            and occupies is not None:
+        # The joint occupancy again (max over the agents that count), without the followers.
+        keep = occupies.bool() & ~skip
+        keep = torch.cat((torch.zeros_like(keep[:, :1]), keep[:, 1:]), 1)[:, None, None, None]
+        per_agent = ctx.agent_occupancy.to(dtype)
+        occupancy = torch.where(keep, per_agent, torch.zeros_like(per_agent)).amax(-1)
+    if skip is not None and occupies is not None:
+        occupies = occupies.bool() & ~skip
     current = None
     # The current frame only brackets predicted ones (alone it would be a static obstacle).
-    occupies = ctx.agent_occupies if ctx.agent_occupies is not None else ctx.agent_valid
     if occupancy is not None and ctx.agent_boxes is not None and occupies is not None:
         current = current_occupancy(ctx.agent_boxes.to(dtype), occupies, *occupancy.shape[-2:],
                                     grid)
@@ -353,7 +386,8 @@ def build_field_sources(plan_xy: torch.Tensor, plan_heading: torch.Tensor, ctx: 
         sanitized |= bad
     if cfg.motion_guidance != "none" and ctx.predictions is not None and \
             ctx.predictions.shape[1] > 1 and ctx.predictions.shape[2] > 0:
-        pos, w, gamma, radius, bad = motion_sources(ctx, T, cfg, foot.radius)
+        mode_ctx = ctx if skip is None else ctx.replace(agent_valid=ctx.agent_valid.bool() & ~skip)
+        pos, w, gamma, radius, bad = motion_sources(mode_ctx, T, cfg, foot.radius)
         add(pos, w, gamma, cfg.d2_motion + radius)
         sanitized |= bad
     values = torch.cat(parts, 2) if parts else plan_xy.new_zeros(B, T, 0, 5)    # (B,T,N,5)

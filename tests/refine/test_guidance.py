@@ -64,19 +64,25 @@ def test_occupancy_cost_does_not_depend_on_the_grid_resolution():
     """Cause 2: the same car on a 1 px/m and a 2 px/m grid gives the same cost (cells are
     area-weighted; before, every cell counted alpha and the cost grew 4x on the finer grid), and
     a fully occupied footprint costs at most alpha per step. The box rasterises to 8 m^2 on
-    both grids (their cell centres are offset by a quarter metre, which is the residual)."""
+    every grid."""
     scene = straight_scene()
+    # 1 vs 2 px/m with a 1 m field (the grids' quarter-metre offset matters less), and 2 vs
+    # 4 px/m with the default 0.5 m one.
+    for sigma, resolutions in ((1.0, ((1.0, 64), (2.0, 128))), (0.5, ((2.0, 128), (4.0, 256)))):
+        cfg = RefineConfig(motion_guidance="none", sigma_occupancy=sigma)
+        costs = []
+        for ppm, size in resolutions:
+            grid = GridGeometry((10, 20, 30), ppm, size // 2, size // 2)
+            occ = box_occupancy(grid, size, size, 3, x=12.3, y=0.3, length=4.0, width=2.0)
+            assert abs(float(occ[0, 0].sum()) * grid.cell_area - 0.9 * 8.0) < 1e-4
+            costs.append(float(refine_scene(scene, occupancy=occ, grid=grid, cfg=cfg).initial_cost))
+            sources = build_field_sources(scene["plan"], torch.zeros(1, 30), RefineContext(
+                occupancy=occ), cfg, grid)
+            assert float(sources.weights.sum(-1).max()) < 50 * cfg.alpha_occupancy
+        # (was 4x apart; the residual is the grids' cell centres being an eighth to a quarter
+        # of a metre apart, which moves the rasterised box's edge by as much)
+        assert abs(costs[0] - costs[1]) <= 0.1 * costs[1], (sigma, costs)
     cfg = RefineConfig(motion_guidance="none")
-    costs = []
-    for ppm, size in ((1.0, 64), (2.0, 128)):
-        grid = GridGeometry((10, 20, 30), ppm, size // 2, size // 2)
-        occ = box_occupancy(grid, size, size, 3, x=12.25, y=0.25, length=4.0, width=2.0)
-        assert abs(float(occ[0, 0].sum()) * grid.cell_area - 0.9 * 8.0) < 1e-4
-        costs.append(float(refine_scene(scene, occupancy=occ, grid=grid, cfg=cfg).initial_cost))
-        sources = build_field_sources(scene["plan"], torch.zeros(1, 30), RefineContext(
-            occupancy=occ), cfg, grid)
-        assert float(sources.weights.sum(-1).max()) < 50 * cfg.alpha_occupancy
-    assert abs(costs[0] - costs[1]) <= 0.08 * costs[1], costs          # (was 4x apart)
     # A large occupied area seen by the footprint is at most alpha (the smoothed occupancy).
     grid = GridGeometry((10, 20, 30), 1.0, 32, 32)
     full = torch.full((1, 3, 64, 64), 1.0)
@@ -159,3 +165,31 @@ def test_every_guidance_setting_changes_what_it_names(guidance):
         float(sources.weights.sum()) > float(occ_only.weights.sum()) + 1e-6
     assert has_occupancy == (guidance in ("occupancy", "both"))
     assert has_modes == (guidance in ("modes", "most_likely", "both"))
+
+
+def test_a_follower_in_the_ego_corridor_gives_no_source():
+    """Agents behind the ego in its corridor (ignore_followers, our addition) give neither mode
+    nor occupancy sources (their per-agent occupancy is left out of the joint one); an agent
+    ahead, or behind in the next lane, still does."""
+    grid = GridGeometry((10, 20, 30), 1.0, 32, 32)
+    scene = straight_scene(ego_speed=1.0)
+    boxes = torch.tensor([[[0.0, 0.0, 0.0, 4.8, 2.0], [-8.0, 0.3, 0.1, 4.5, 2.0],
+                           [-8.0, 3.5, 0.0, 4.5, 2.0]]])
+    # Both rear agents predicted through the ego's path (the follower) and beside it.
+    pred = scene["predictions"].clone()
+    pred[:, 1, :, :, 0], pred[:, 1, :, :, 1] = 5.0, 0.3
+    pred[:, 2, :, :, 0], pred[:, 2, :, :, 1] = 5.0, 3.5
+    per_agent = torch.zeros(1, 3, 64, 64, 3)
+    per_agent[..., 1] = box_occupancy(grid, 64, 64, 3, x=5.0, y=0.3)
+    per_agent[..., 2] = box_occupancy(grid, 64, 64, 3, x=5.0, y=3.5)
+    ctx = RefineContext(predictions=pred, scores=scene["scores"], agent_valid=scene["agent_valid"],
+                        agent_boxes=boxes, occupancy=per_agent.amax(-1), agent_occupancy=per_agent)
+    plan = scene["plan"]
+    for guidance in ("occupancy", "modes"):
+        cfg = RefineConfig().for_guidance(guidance)
+        on = build_field_sources(plan, torch.zeros(1, 30), ctx, cfg, grid)
+        off = build_field_sources(plan, torch.zeros(1, 30), ctx, cfg.with_(ignore_followers=False), grid)
+        near_follower = lambda s: float((s.weights * ((s.positions[..., 1] - 0.3).abs() < 1.0)).sum())  # noqa: E731
+        beside = lambda s: float((s.weights * ((s.positions[..., 1] - 3.5).abs() < 1.0)).sum())  # noqa: E731
+        assert near_follower(off) > 0 and near_follower(on) == 0.0, guidance
+        assert beside(on) > 0 and abs(beside(on) - beside(off)) < 1e-5 * beside(off), guidance
