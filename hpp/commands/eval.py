@@ -36,7 +36,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
     from torch.utils.data import DataLoader, Subset
     from tqdm import tqdm
 
@@ -118,12 +117,15 @@ def _run_config(args: argparse.Namespace, model, preset, dataset) -> dict:
 
 def _compare_guidance(args: argparse.Namespace, model, preset, dataset, loader) -> int:
     """One network pass per batch; the raw plan and each guidance's refined plan scored on the
-    same samples (Table 11 at inference)."""
+    same samples (Table 11 at inference), with paired differences and 95 % intervals from a
+    scenario-level bootstrap."""
+    import numpy as np
     import torch
     from tqdm import tqdm
 
     from hpp.inference import prediction_from_output
-    from hpp.metrics.suite import EvalSuite, format_planning_rows
+    from hpp.metrics.bootstrap import scenario_bootstrap
+    from hpp.metrics.suite import EvalSuite, format_planning_rows, planning_per_sample
     from hpp.refine import refine_batch
 
     data_cfg = preset.data
@@ -131,23 +133,56 @@ def _compare_guidance(args: argparse.Namespace, model, preset, dataset, loader) 
     suites = {name: EvalSuite(data_cfg) for name in names}
     fallbacks = dict.fromkeys(names[1:], 0)
     configs = {g: preset.refine.for_guidance(g) for g in names[1:]}
+    per_sample = {name: {"collision": [], "l2_1s": [], "l2_3s": []} for name in names}
+    scenarios: list[str] = []
+    steps = {"l2_1s": round(1.0 / data_cfg.dt) - 1, "l2_3s": round(3.0 / data_cfg.dt) - 1}
+
+    def record(name: str, batch, plan) -> None:
+        outcome = planning_per_sample(batch, plan)
+        per_sample[name]["collision"] += outcome["collision"].double().tolist()
+        for key, step in steps.items():
+            l2 = outcome["l2"][:, step] if step < outcome["l2"].shape[1] else \
+                torch.full((batch.batch_size,), float("nan"), dtype=torch.float64)
+            per_sample[name][key] += l2.tolist()
+
     for batch in tqdm(loader, desc="eval (guidance)", unit="batch", file=sys.stderr):
         with torch.no_grad():
             output = model(batch)
         pred = prediction_from_output(output)
+        scenarios += list(batch.scenario_id)
         suites["raw"].update(batch, pred.trajectories, pred.scores, pred.plan, pred.occupancy, None, None)
+        record("raw", batch, pred.plan)
         for g, cfg in configs.items():
             result = refine_batch(output.plan.float(), pred, batch, data_cfg, cfg)
             fallbacks[g] += result.num_fallback
-            suites[g].update(batch, pred.trajectories, pred.scores, result.plan[..., :2], pred.occupancy,
-                             None, None)
+            plan = result.plan[..., :2]
+            suites[g].update(batch, pred.trajectories, pred.scores, plan, pred.occupancy, None, None)
+            record(g, batch, plan)
+    # Paired differences with 95 % intervals over scenarios: each guidance against the raw
+    # plan and against refinement without guidance.
+    paired = {}
+    for base in [b for b in ("raw", "none") if b in names]:
+        for g in names[1:]:
+            if g == base:
+                continue
+            paired[f"{g} - {base}"] = {
+                key: scenario_bootstrap(np.array(per_sample[g][key]) - np.array(per_sample[base][key]),
+                                        scenarios) for key in per_sample[g]}
     results = {"config": _run_config(args, model, preset, dataset),
                "guidance": {name: suite.compute() for name, suite in suites.items()},
-               "refine_fallbacks": fallbacks}
+               "paired_differences_95ci": paired, "refine_fallbacks": fallbacks,
+               "num_scenarios": len(set(scenarios))}
     with open(args.out, "w") as handle:
         json.dump(results, handle, indent=1, default=float)
     print(format_planning_rows([(name, results["guidance"][name]) for name in names],
                                "Refinement guidance (Table 11 at inference; raw = the network plan)"))
+    print(f"\nPaired differences, mean [95 % interval, scenario bootstrap over "
+          f"{len(set(scenarios))} scenarios]: collision in percentage points, L2 in m")
+    for name, diff in paired.items():
+        c, a, b = diff["collision"], diff["l2_1s"], diff["l2_3s"]
+        print(f"{name:>22}: collision {100 * c['mean']:+.2f} [{100 * c['low']:+.2f}, {100 * c['high']:+.2f}]"
+              f"  L2@1s {a['mean']:+.3f} [{a['low']:+.3f}, {a['high']:+.3f}]"
+              f"  L2@3s {b['mean']:+.3f} [{b['low']:+.3f}, {b['high']:+.3f}]")
     print(f"{suites['raw'].num_samples} samples, {len(dataset.skipped)} skipped inputs; "
           f"refinement fallbacks {fallbacks}; wrote {args.out}")
     return 0

@@ -41,7 +41,8 @@ from hpp.data.batch import HPPBatch
 from hpp.metrics._common import step_index
 from hpp.metrics.motion import JointADE, JointFDE, MinADE, MinFDE
 from hpp.metrics.occupancy_flow import OccupancyFlowMetrics
-from hpp.metrics.planning import MISS_THRESHOLD_M, CollisionRate, MissRate, PlanL2At, heading_from_plan
+from hpp.metrics.planning import (MISS_THRESHOLD_M, CollisionRate, MissRate, PlanL2At, circle_collision_steps,
+                                  heading_from_plan)
 from hpp.metrics.womd import (BREAKDOWN_TYPES, WOMD_METRICS, WaymoMotionChallengeMetrics,
                               WaymoMotionConfig, flat_key, womd_inputs_from_batch)
 
@@ -125,10 +126,7 @@ class EvalSuite:
         self._plan_len = t if self._plan_len is None else min(self._plan_len, t)
         plan = plan[:, :t]
         gt, gt_valid = fut[:, 0, :t, :2], fut_valid[:, 0, :t]
-        size = batch.agent_history[:, :, -1, 6:8].to(torch.float64)
-        ego_xyh = torch.cat([plan, heading_from_plan(plan).unsqueeze(-1)], -1)
-        others_valid = fut_valid[:, 1:, :t] & batch.agent_valid[:, 1:, None].to(torch.bool)
-        self.collision.update(ego_xyh, size[:, 0], fut[:, 1:, :t, :3], size[:, 1:], others_valid)
+        self.collision.update(*_collision_inputs(batch, plan, fut, fut_valid))
         self.plan_miss.update(plan, gt, gt_valid)
         self.plan_l2.update(plan, gt, gt_valid)
 
@@ -201,6 +199,29 @@ def _render(title: str, header: list[str], rows: list[list[str]]) -> str:
 
 def _fmt(v: float, scale: float = 1.0, digits: int = 3) -> str:
     return "-" if v is None or math.isnan(v) else f"{v * scale:.{digits}f}"
+
+
+def _collision_inputs(batch: HPPBatch, plan: torch.Tensor, fut: torch.Tensor, fut_valid: torch.Tensor):
+    """:class:`CollisionRate`'s arguments for ``plan (B, t, 2)`` (float64) against the logged
+    agents ``fut``/``fut_valid`` (the batch's futures)."""
+    t = plan.shape[1]
+    size = batch.agent_history[:, :, -1, 6:8].to(torch.float64)
+    ego_xyh = torch.cat([plan, heading_from_plan(plan).unsqueeze(-1)], -1)
+    others_valid = fut_valid[:, 1:, :t] & batch.agent_valid[:, 1:, None].to(torch.bool)
+    return ego_xyh, size[:, 0], fut[:, 1:, :t, :3], size[:, 1:], others_valid
+
+
+def planning_per_sample(batch: HPPBatch, plan: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Per-sample planning outcomes of ``plan (B, T_p, 2)``, as :class:`EvalSuite` counts them
+    (for paired comparisons and intervals over scenarios): ``collision (B,)`` bool (circle
+    model, logged agents) and ``l2 (B, t)`` per step, NaN where the logged ego is invalid."""
+    fut = batch.agent_future.to(torch.float64)
+    fut_valid = batch.agent_future_valid.to(torch.bool)
+    t = min(plan.shape[1], fut.shape[2])
+    plan = plan[:, :t].to(torch.float64)
+    hit = circle_collision_steps(*_collision_inputs(batch, plan, fut, fut_valid)).any(-1)
+    l2 = (plan - fut[:, 0, :t, :2]).norm(dim=-1)
+    return {"collision": hit, "l2": torch.where(fut_valid[:, 0, :t], l2, torch.full_like(l2, math.nan))}
 
 
 def format_planning_rows(methods: list[tuple[str, dict]], title: str) -> str:

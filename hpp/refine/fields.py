@@ -216,7 +216,7 @@ def occupancy_sources(occupancy: torch.Tensor | None, current: torch.Tensor | No
         ``sanitized (B,)``.
     """
     ref = occupancy if occupancy is not None else current
-    B, H, W = ref.shape[0], ref.shape[-2], ref.shape[-1]
+    W = ref.shape[-1]
     dtype, device = ref.dtype, ref.device
     frames_list = []
     if current is not None:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from hpp.refine import RefineConfig, levenberg_marquardt_normal, refine_plan
+from hpp.refine import RefineConfig, levenberg_marquardt_normal
 from hpp.refine import compiled
 from hpp.refine.context import GridGeometry
 from hpp.refine.problems import build_problem
