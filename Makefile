@@ -15,7 +15,7 @@ $(PY):
 $(STAMP): $(PY) pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[dev,train,sim]'
+	$(PY) -m pip install -q -e '.[dev,train,sim,metadrive]'
 	$(PY) -c 'from hpp.refine import compiled; compiled.main()'
 	touch $(STAMP)
 

@@ -5,7 +5,14 @@ Log replay on WOMD (paper Table 7 protocol, :mod:`hpp.sim.log_replay`)::
     hpp simulate --data PATH... --out closed_loop.json [--planner hpp|constant-velocity|log]
                  [--checkpoint CKPT] [--refine] [--replan-hz 2] [--gif DIR]
 
-Interactive, reactive traffic (highway-env, :mod:`hpp.sim.interactive`)::
+Real maps with replayed or reactive traffic (MetaDrive's ScenarioEnv, :mod:`hpp.sim.metadrive_sim`;
+needs ``pip install '.[metadrive]'``, runs headless and offline)::
+
+    hpp simulate --sim metadrive --data PATH... --traffic replay|reactive --out metadrive.json \
+                 [--planner ...] [--refine] [--replan-hz 2] [--gif DIR] [--cache-dir DIR]
+
+Interactive, reactive traffic (highway-env, :mod:`hpp.sim.interactive`; ``--sim highway`` or
+just ``--interactive SCENE``)::
 
     hpp simulate --interactive highway|merge|roundabout|intersection --episodes 20 --seed 0 \
                  --out interactive.json [--planner ...] [--duration 15] [--gif DIR]
@@ -20,11 +27,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 #: Where ``hpp simulate --planner hpp`` looks for a checkpoint when none is given: the shipped one.
 from hpp.paths import DEFAULT_CHECKPOINT  # noqa: E402
 PLANNERS = ("hpp", "constant-velocity", "log")
+SIMS = ("log-replay", "metadrive", "highway")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -32,7 +41,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "simulate", help="closed-loop evaluation: WOMD log replay or interactive highway-env traffic",
         description="Drive the ego with a planner in closed loop and report success, collision, "
                     "off-route, progress, comfort and position error to the expert.")
-    parser.add_argument("--data", nargs="+", metavar="PATH", help="scenario files or directories (log replay)")
+    parser.add_argument("--sim", choices=SIMS, default=None,
+                        help="simulator (default: log-replay with --data, highway with --interactive)")
+    parser.add_argument("--data", nargs="+", metavar="PATH",
+                        help="scenario files or directories (log-replay, metadrive)")
+    parser.add_argument("--traffic", choices=("replay", "reactive"), default="replay",
+                        help="metadrive: other agents replay the log or react (MetaDrive's IDM)")
+    parser.add_argument("--cache-dir", default=None,
+                        help="metadrive: where its dataset index and asset markers go "
+                             "(default $HPP_CACHE/metadrive or ~/.cache/hpp/metadrive)")
     parser.add_argument("--interactive", choices=("highway", "merge", "roundabout", "intersection"),
                         help="run seeded highway-env episodes instead of log replay")
     parser.add_argument("--out", required=True, help="output JSON path")
@@ -82,11 +99,23 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(max(1, args.threads))
-    if (args.data is None) == (args.interactive is None):
-        print("hpp simulate: give either --data PATH... (log replay) or --interactive ENV", file=sys.stderr)
+    sim = args.sim or ("highway" if args.interactive else "log-replay")
+    if sim == "highway":
+        args.interactive = args.interactive or "highway"
+    if (args.data is None) != (sim == "highway") or (args.interactive and sim != "highway"):
+        print("hpp simulate: give either --data PATH... (--sim log-replay|metadrive) or --interactive ENV "
+              "(--sim highway)", file=sys.stderr)
         return 2
+    if sim == "metadrive":
+        from hpp.sim.metadrive_setup import require_metadrive
+        try:
+            require_metadrive()
+        except RuntimeError as error:
+            print(f"hpp simulate: --sim metadrive: {error}", file=sys.stderr)
+            return 2
     planner, data_cfg = _planner(args)
-    summary = _run_interactive(args, planner, data_cfg) if args.interactive else _run_log_replay(args, planner, data_cfg)
+    run_sim = {"highway": _run_interactive, "log-replay": _run_log_replay, "metadrive": _run_metadrive}[sim]
+    summary = run_sim(args, planner, data_cfg)
     if summary is None:
         return 2
     out = Path(args.out)
@@ -141,7 +170,9 @@ def _run_log_replay(args, planner, data_cfg):
                 skipped.append({"scenario_id": str(scenario.scenario_id), "source": str(scenario.source),
                                 "reason": reason})
                 continue
+            tic = time.perf_counter()
             result = simulate_log_replay(scenario, planner, cfg, data_cfg=data_cfg, follower=follower)
+            result.stats["wall_seconds"] = round(time.perf_counter() - tic, 4)
             records.append(result.stats)
             if args.gif:
                 gif = Path(args.gif) / f"{scenario.scenario_id}_{planner.name}_{args.replan_hz:g}hz.gif"
@@ -151,9 +182,21 @@ def _run_log_replay(args, planner, data_cfg):
                 s = result.stats
                 print(f"{s['scenario_id']}: {s['end_reason']} after {s['duration_s']:.1f}s, progress "
                       f"{s['progress_m']:.1f} m, calls {s['planner_calls']}", file=sys.stderr)
-    return summarize(records, mode="log_replay", planner=planner.name, replan_hz=args.replan_hz,
-                     follower=args.follower, preset=data_cfg.name, skipped=skipped,
-                     rates_are_fractions=True)
+    summary = summarize(records, mode="log_replay", planner=planner.name, replan_hz=args.replan_hz,
+                        follower=args.follower, preset=data_cfg.name, skipped=skipped,
+                        rates_are_fractions=True)
+    _add_timing(summary, records)
+    return summary
+
+
+def _add_timing(summary, records) -> None:
+    """Wall time per simulated second (planner included) over the run."""
+    wall = sum(float(r.get("wall_seconds", 0.0)) for r in records)
+    simulated = sum(float(r.get("simulated_seconds", r.get("duration_s", 0.0))) for r in records)
+    summary["wall_seconds"] = round(wall, 4)
+    summary["simulated_seconds"] = round(simulated, 4)
+    summary["wall_per_simulated_second"] = wall / simulated if simulated else None
+    summary["per_scenario"] = summary.pop("per_scenario")  # keep it last
 
 
 def _run_interactive(args, planner, data_cfg):
@@ -187,4 +230,93 @@ def _run_interactive(args, planner, data_cfg):
     summary["off_road_rate"] = summary.get("off_route_rate")
     for key in ("log_progress_m", "log_acc", "log_jerk", "log_lat_acc"):  # no expert here
         summary.pop(key, None)
+    return summary
+
+
+def _run_metadrive(args, planner, data_cfg):
+    """Every ScenarioNet pickle under ``--data`` in one MetaDrive ScenarioEnv; files MetaDrive
+    cannot run (other formats, other step lengths, maps it cannot build) are reported in
+    ``skipped`` by name and the run goes on."""
+    from hpp.data.readers import iter_scenario_files, read_scenarios
+    from hpp.errors import DataError
+    from hpp.sim.follower import BicycleFollower, ExactFollower
+    from hpp.sim.log_replay import LogReplayConfig, episode_start
+    from hpp.sim.metadrive_sim import METADRIVE_DT, MetaDriveConfig, MetaDriveScenarioError, \
+        MetaDriveSimulator, metadrive_gif
+    from hpp.sim.report import summarize
+
+    try:
+        files = list(iter_scenario_files(args.data))
+    except FileNotFoundError as error:
+        print(f"hpp simulate: {error}", file=sys.stderr)
+        return None
+    cfg = MetaDriveConfig(traffic=args.traffic, replan_hz=args.replan_hz, max_steps=args.max_steps,
+                          record=args.gif is not None, cache_dir=args.cache_dir)
+    follower = {"auto": None, "bicycle": BicycleFollower(), "exact": ExactFollower()}[args.follower]
+    skipped, runnable = [], []
+    for path in files:  # read and check first, so MetaDrive's index holds only runnable files
+        if args.max_scenarios is not None and len(runnable) >= args.max_scenarios:
+            break
+        if path.suffix != ".pkl":
+            skipped.append({"source": str(path), "reason": "not a ScenarioNet pickle (MetaDrive reads .pkl only)"})
+            continue
+        try:
+            scenario = next(iter(read_scenarios(path)))
+        except (DataError, OSError, StopIteration) as error:
+            skipped.append({"source": str(path), "reason": f"unreadable: {error}"})
+            continue
+        start = episode_start(scenario, LogReplayConfig(), data_cfg)
+        ego = scenario.sdc_index
+        reason = None
+        if abs(float(scenario.dt) - METADRIVE_DT) > 1e-3:
+            reason = f"step {scenario.dt:g} s (MetaDrive replays logs at {METADRIVE_DT:g} s per step)"
+        elif start >= scenario.num_steps - 1:
+            reason = "no logged step after the first history window"
+        elif not scenario.valid[ego, start]:
+            reason = "SDC invalid at the start"
+        elif not scenario.valid[ego, start + 1:].any():
+            reason = "no logged SDC future after the first history window"
+        if reason:
+            skipped.append({"scenario_id": str(scenario.scenario_id), "source": str(path), "reason": reason})
+            continue
+        runnable.append((path, scenario))
+    records = []
+    if runnable:
+        try:
+            sim = MetaDriveSimulator([p for p, _ in runnable], cfg, data_cfg=data_cfg, quiet=args.quiet)
+        except (RuntimeError, ValueError) as error:
+            print(f"hpp simulate: --sim metadrive: {error}", file=sys.stderr)
+            return None
+        with sim:
+            for i, (path, scenario) in enumerate(runnable):
+                try:
+                    episode = sim.run_episode(i, planner, scenario=scenario, follower=follower)
+                except (MetaDriveScenarioError, ValueError) as error:
+                    skipped.append({"scenario_id": str(scenario.scenario_id), "source": str(path),
+                                    "reason": str(error)})
+                    print(f"[{i + 1}/{len(runnable)}] {scenario.scenario_id}: skipped: {error}", file=sys.stderr)
+                    continue
+                s = episode.stats
+                if args.gif:
+                    gif = Path(args.gif) / (f"{scenario.scenario_id}_metadrive_{args.traffic}_{planner.name}_"
+                                            f"{args.replan_hz:g}hz.gif")
+                    metadrive_gif(gif, scenario, episode)
+                    s["gif"] = str(gif)
+                records.append(s)
+                if not args.quiet:
+                    crashes = ",".join(k for k in ("vehicle", "object", "human") if s[f"crash_{k}"]) or "none"
+                    print(f"[{i + 1}/{len(runnable)}] {s['scenario_id']}: {s['end_reason']} after "
+                          f"{s['duration_s']:.1f}s, route {s['route_completion']:.2f}, crash {crashes}, "
+                          f"progress {s['progress_m']:.1f} m, {s['wall_seconds']:.1f}s wall", file=sys.stderr)
+    summary = summarize(records, mode="metadrive", sim="metadrive", traffic=args.traffic, planner=planner.name,
+                        replan_hz=args.replan_hz, follower=args.follower, preset=data_cfg.name, skipped=skipped,
+                        rates_are_fractions=True)
+    for key in ("arrive_dest", "success_no_crash", "crash_vehicle", "crash_object", "crash_human", "out_of_road",
+                "route_completion", "pos_err_mean"):
+        vals = [r[key] for r in records if r.get(key) is not None and r[key] == r[key]]
+        summary[f"{key}_rate" if key.startswith(("crash", "out", "arrive", "success")) else key] = \
+            (sum(vals) / len(vals)) if vals else None
+    for key in ("log_progress_m", "log_acc", "log_jerk", "log_lat_acc"):  # no expert statistics here
+        summary.pop(key, None)
+    _add_timing(summary, records)
     return summary
