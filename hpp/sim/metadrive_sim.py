@@ -36,7 +36,9 @@
   ``out_of_road`` (more than ``max_lateral_dist`` from the logged path, MetaDrive's relaxed
   criterion), the final ``route_completion``, and on the executed ego trajectory from the start:
   progress, mean |acc|, |jerk|, |lat acc| (:func:`hpp.metrics.closed_loop.closed_loop_statistics`)
-  and the position error to the log at 3 / 5 / 8 s and averaged over the episode.
+  and the position error to the log at 3 / 5 / 8 s (padded with the last state after a crash or
+  out-of-road end as in log replay; NaN past an *arrival*, where MetaDrive ends the episode) and
+  averaged over the episode.
 
 A scenario whose map or objects MetaDrive cannot build raises :class:`MetaDriveScenarioError`
 from :meth:`MetaDriveSimulator.run_episode` naming the file; the simulator rebuilds its env so
@@ -390,12 +392,16 @@ class MetaDriveSimulator:
         log[~scenario.valid[ego, log_steps]] = np.nan
         crashed = any(v is not None for v in crash.values())
         out_of_road = out_of_road_step is not None
+        arrived = bool(info.get("arrive_dest", False)) or arrive_step is not None
         stats = closed_loop_statistics(ex[:, :3], log, crashed, out_of_road, dt=dt, seconds=())
         errors = closed_loop_statistics(ex[1:, :3] if len(ex) > 1 else ex[:, :3], log[1:], crashed, out_of_road,
                                         dt=dt, seconds=CLOSED_LOOP_SECONDS)
+        if arrived:  # MetaDrive ends the episode on arrival: no position to compare after it
+            for s_ in CLOSED_LOOP_SECONDS:
+                if int(round(s_ / dt)) > len(ex) - 1:
+                    errors[f"l2_{s_:g}s"] = float("nan")
         n_cmp = min(len(ex), len(log))
         d = np.hypot(*(ex[:n_cmp, :2] - log[:n_cmp, :2]).T)
-        arrived = bool(info.get("arrive_dest", False)) or arrive_step is not None
         end_reason = ("arrive_dest" if arrived else "out_of_road" if out_of_road else
                       "crash" if crashed and cfg.crash_done else
                       "end_of_log" if end >= scenario.num_steps - 1 else "max_steps" if cfg.max_steps else "terminated")
