@@ -234,9 +234,10 @@ def _run_interactive(args, planner, data_cfg):
 
 
 def _run_metadrive(args, planner, data_cfg):
-    """Every ScenarioNet pickle under ``--data`` in one MetaDrive ScenarioEnv; files MetaDrive
-    cannot run (other formats, other step lengths, maps it cannot build) are reported in
-    ``skipped`` by name and the run goes on."""
+    """Every scenario under ``--data`` in one MetaDrive ScenarioEnv: 10 Hz ScenarioNet pickles as
+    they are, TFRecords and other rates as 10 Hz copies in the cache
+    (:mod:`hpp.sim.metadrive_convert`); scenarios that cannot be driven or that MetaDrive cannot
+    build are reported in ``skipped`` by name and the run goes on."""
     from hpp.data.readers import iter_scenario_files, read_scenarios
     from hpp.errors import DataError
     from hpp.sim.follower import BicycleFollower, ExactFollower
@@ -253,42 +254,48 @@ def _run_metadrive(args, planner, data_cfg):
     cfg = MetaDriveConfig(traffic=args.traffic, replan_hz=args.replan_hz, max_steps=args.max_steps,
                           record=args.gif is not None, cache_dir=args.cache_dir)
     follower = {"auto": None, "bicycle": BicycleFollower(), "exact": ExactFollower()}[args.follower]
-    skipped, runnable = [], []
-    for path in files:  # read and check first, so MetaDrive's index holds only runnable files
-        if args.max_scenarios is not None and len(runnable) >= args.max_scenarios:
-            break
-        if path.suffix != ".pkl":
-            skipped.append({"source": str(path), "reason": "not a ScenarioNet pickle (MetaDrive reads .pkl only)"})
-            continue
+    from hpp.sim.metadrive_convert import resample_scenario, write_converted
+    from hpp.sim.metadrive_setup import default_cache_dir
+
+    cache = Path(args.cache_dir) if args.cache_dir else default_cache_dir()
+    skipped, runnable = [], []  # runnable: (file MetaDrive reads, Scenario, original source)
+
+    def scenarios_of(path):
         try:
-            scenario = next(iter(read_scenarios(path)))
-        except (DataError, OSError, StopIteration) as error:
+            return list(read_scenarios(path))
+        except (DataError, OSError) as error:
             skipped.append({"source": str(path), "reason": f"unreadable: {error}"})
-            continue
-        start = episode_start(scenario, LogReplayConfig(), data_cfg)
-        ego = scenario.sdc_index
-        reason = None
-        if abs(float(scenario.dt) - METADRIVE_DT) > 1e-3:
-            reason = f"step {scenario.dt:g} s (MetaDrive replays logs at {METADRIVE_DT:g} s per step)"
-        elif start >= scenario.num_steps - 1:
-            reason = "no logged step after the first history window"
-        elif not scenario.valid[ego, start]:
-            reason = "SDC invalid at the start"
-        elif not scenario.valid[ego, start + 1:].any():
-            reason = "no logged SDC future after the first history window"
-        if reason:
-            skipped.append({"scenario_id": str(scenario.scenario_id), "source": str(path), "reason": reason})
-            continue
-        runnable.append((path, scenario))
+            return []
+
+    for path in files:  # read and check first, so MetaDrive's index holds only runnable files
+        for scenario in scenarios_of(path):
+            if args.max_scenarios is not None and len(runnable) >= args.max_scenarios:
+                break
+            native = path.suffix == ".pkl" and abs(float(scenario.dt) - METADRIVE_DT) <= 1e-3
+            if not native:  # TFRecords, 2 Hz logs: a 10 Hz ScenarioNet copy in the cache
+                scenario = resample_scenario(scenario, METADRIVE_DT)
+            start = episode_start(scenario, LogReplayConfig(), data_cfg)
+            ego = scenario.sdc_index
+            reason = None
+            if start >= scenario.num_steps - 1:
+                reason = "no logged step after the first history window"
+            elif not scenario.valid[ego, start]:
+                reason = "SDC invalid at the start"
+            elif not scenario.valid[ego, start + 1:].any():
+                reason = "no logged SDC future after the first history window"
+            if reason:
+                skipped.append({"scenario_id": str(scenario.scenario_id), "source": str(path), "reason": reason})
+                continue
+            runnable.append((path if native else write_converted(scenario, cache), scenario, path))
     records = []
     if runnable:
         try:
-            sim = MetaDriveSimulator([p for p, _ in runnable], cfg, data_cfg=data_cfg, quiet=args.quiet)
+            sim = MetaDriveSimulator([p for p, _, _ in runnable], cfg, data_cfg=data_cfg, quiet=args.quiet)
         except (RuntimeError, ValueError) as error:
             print(f"hpp simulate: --sim metadrive: {error}", file=sys.stderr)
             return None
         with sim:
-            for i, (path, scenario) in enumerate(runnable):
+            for i, (md_path, scenario, path) in enumerate(runnable):
                 try:
                     episode = sim.run_episode(i, planner, scenario=scenario, follower=follower)
                 except (MetaDriveScenarioError, ValueError) as error:
@@ -297,6 +304,10 @@ def _run_metadrive(args, planner, data_cfg):
                     print(f"[{i + 1}/{len(runnable)}] {scenario.scenario_id}: skipped: {error}", file=sys.stderr)
                     continue
                 s = episode.stats
+                s["source"] = str(path)
+                if md_path != path:
+                    s["converted"] = str(md_path)
+                    s["resampled_from_dt"] = scenario.metadata.get("resampled_from_dt")
                 if args.gif:
                     gif = Path(args.gif) / (f"{scenario.scenario_id}_metadrive_{args.traffic}_{planner.name}_"
                                             f"{args.replan_hz:g}hz.gif")

@@ -31,7 +31,9 @@
   traffic-light states are the recorded ones MetaDrive builds from. So HPP sees the *reacting*
   traffic.
 * **Metrics** (per episode, :attr:`MetaDriveEpisode.stats`): MetaDrive's ``arrive_dest``
-  (= ``success``: route completion > 0.95 along the logged ego path), crashes with vehicles,
+  (= ``success``: route completion > 0.95 along the logged ego path; MetaDrive counts a logged
+  ego path under 2 m as arrived at once — ``static_sdc``, such episodes run on to the log's end
+  so that crashes and leaving the road still count), crashes with vehicles,
   objects and humans (pedestrians / cyclists) at any step from the planner's start,
   ``out_of_road`` (more than ``max_lateral_dist`` from the logged path, MetaDrive's relaxed
   criterion), the final ``route_completion``, and on the executed ego trajectory from the start:
@@ -318,6 +320,9 @@ class MetaDriveSimulator:
             raw0 = scenario.states[ego, 0, :2]
             self._offset = raw0 - np.asarray(md["tracks"][sdc]["state"]["position"][0][:2], np.float64)
             self._record()
+            # MetaDrive's own reference: the logged ego path it measures route completion on.
+            path_m = float(env.agent.navigation.reference_trajectory.length)
+            static = path_m < 2.0
         except MetaDriveScenarioError:
             self.close()
             raise
@@ -376,7 +381,12 @@ class MetaDriveSimulator:
                     if cfg.record:
                         frames.append(self._frame(k + 1, plan_world, state, start))
                 if terminated or truncated:
-                    break
+                    # A (nearly) static logged ego "arrives" at once (MetaDrive: path < 2 m); drive
+                    # such scenes to the log's end so crashes and leaving the road still count.
+                    arrival_only = bool(info.get("arrive_dest")) and not info.get("out_of_road") and not (
+                        cfg.crash_done and info.get("crash"))
+                    if not (static and arrival_only):
+                        break
         except Exception as error:  # noqa: BLE001
             self.close()
             raise MetaDriveScenarioError(f"{path}: MetaDrive failed at step {k}: "
@@ -384,6 +394,8 @@ class MetaDriveSimulator:
         wall = time.perf_counter() - wall0
         if not executed:  # MetaDrive ended the episode during the warm-up
             executed.append(state.copy())
+            if cfg.record:
+                frames.append(self._frame(k + 1, None, state, start))
         ex = np.asarray(executed)
         end = start + len(ex) - 1
 
@@ -402,7 +414,7 @@ class MetaDriveSimulator:
                     errors[f"l2_{s_:g}s"] = float("nan")
         n_cmp = min(len(ex), len(log))
         d = np.hypot(*(ex[:n_cmp, :2] - log[:n_cmp, :2]).T)
-        end_reason = ("arrive_dest" if arrived else "out_of_road" if out_of_road else
+        end_reason = ("arrive_dest" if arrived and not static else "out_of_road" if out_of_road else
                       "crash" if crashed and cfg.crash_done else
                       "end_of_log" if end >= scenario.num_steps - 1 else "max_steps" if cfg.max_steps else "terminated")
         record: dict[str, Any] = {
@@ -425,6 +437,7 @@ class MetaDriveSimulator:
             "pos_err_8s": errors.get("l2_8s", float("nan")),
             "pos_err_mean": float(np.nanmean(d)) if np.isfinite(d).any() else float("nan"),
             "sdc_is_proxy": bool(scenario.metadata.get("sdc_is_proxy", False)),
+            "ego_path_m": round(path_m, 3), "static_sdc": static,
             "follower": getattr(follower, "name", type(follower).__name__),
             "planner_calls": calls, "plan_seconds": round(plan_seconds, 4),
             "wall_seconds": round(wall, 4), "simulated_seconds": round(k * dt + dt, 6),
