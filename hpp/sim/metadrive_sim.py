@@ -32,8 +32,9 @@
   traffic.
 * **Metrics** (per episode, :attr:`MetaDriveEpisode.stats`): MetaDrive's ``arrive_dest``
   (= ``success``: route completion > 0.95 along the logged ego path; MetaDrive counts a logged
-  ego path under 2 m as arrived at once — ``static_sdc``, such episodes run on to the log's end
-  so that crashes and leaving the road still count), crashes with vehicles,
+  ego path under 2 m as arrived at once — ``static_sdc``: such episodes run on to the log's end
+  so that crashes and leaving the road still count, and out of road is only the lateral
+  criterion, route completion being undefined), crashes with vehicles,
   objects and humans (pedestrians / cyclists) at any step from the planner's start,
   ``out_of_road`` (more than ``max_lateral_dist`` from the logged path, MetaDrive's relaxed
   criterion), the final ``route_completion``, and on the executed ego trajectory from the start:
@@ -342,7 +343,7 @@ class MetaDriveSimulator:
         rollout, j, calls, plan_seconds, plan_world = None, 0, 0, 0.0, None
         state = np.array([s_log[start, 0], s_log[start, 1], s_log[start, HEADING],
                           math.hypot(s_log[start, VX], s_log[start, VY])])
-        k = 0
+        k, warmup_end = 0, None
         try:
             for k in range(last):  # step k -> k + 1
                 if k < start:  # warm-up: the ego replays its log
@@ -368,6 +369,8 @@ class MetaDriveSimulator:
                 self._command(cmd)
                 _, _, terminated, truncated, info = env.step([0.0, 0.0])
                 self._record()
+                if static:  # MetaDrive's route completion (and its < -0.1 rule) is undefined here
+                    info["out_of_road"] = abs(float(env.agent.navigation.current_lateral)) > cfg.max_lateral_dist
                 if k >= start:
                     state = cmd
                     executed.append(state.copy())
@@ -383,9 +386,8 @@ class MetaDriveSimulator:
                 if terminated or truncated:
                     # A (nearly) static logged ego "arrives" at once (MetaDrive: path < 2 m); drive
                     # such scenes to the log's end so crashes and leaving the road still count.
-                    arrival_only = bool(info.get("arrive_dest")) and not info.get("out_of_road") and not (
-                        cfg.crash_done and info.get("crash"))
-                    if not (static and arrival_only):
+                    if not static or info["out_of_road"] or (cfg.crash_done and info.get("crash")):
+                        warmup_end = k + 1 if k < start else None
                         break
         except Exception as error:  # noqa: BLE001
             self.close()
@@ -414,7 +416,8 @@ class MetaDriveSimulator:
                     errors[f"l2_{s_:g}s"] = float("nan")
         n_cmp = min(len(ex), len(log))
         d = np.hypot(*(ex[:n_cmp, :2] - log[:n_cmp, :2]).T)
-        end_reason = ("arrive_dest" if arrived and not static else "out_of_road" if out_of_road else
+        end_reason = (f"warmup_end_at_step_{warmup_end}" if warmup_end is not None else
+                      "arrive_dest" if arrived and not static else "out_of_road" if out_of_road else
                       "crash" if crashed and cfg.crash_done else
                       "end_of_log" if end >= scenario.num_steps - 1 else "max_steps" if cfg.max_steps else "terminated")
         record: dict[str, Any] = {

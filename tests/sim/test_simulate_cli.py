@@ -61,3 +61,17 @@ def test_hpp_planner_plugs_in(womd_pickles):
         assert res.stats["planner_calls"] == 2
         assert np.isfinite(res.executed).all()
         assert planner.name == ("hpp" if refine is None else "hpp+refine")
+
+
+def test_cli_sim_flag(womd_pickles, tmp_path, capsys):
+    """``--sim`` picks the simulator; inconsistent combinations are refused, and ``--sim
+    log-replay`` is today's default."""
+    out = tmp_path / "lr.json"
+    assert main(["simulate", "--sim", "highway", "--data", str(womd_pickles[0]), "--out", str(out)]) == 2
+    assert main(["simulate", "--sim", "metadrive", "--interactive", "merge", "--out", str(out)]) == 2
+    assert "give either" in capsys.readouterr().err
+    rc = main(["simulate", "--sim", "log-replay", "--data", str(womd_pickles[0]), "--planner", "log",
+               "--max-steps", "5", "--out", str(out), "--quiet"])
+    assert rc == 0
+    summary = json.loads(out.read_text())
+    assert summary["mode"] == "log_replay" and summary["wall_per_simulated_second"] > 0
