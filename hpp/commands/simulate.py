@@ -10,6 +10,7 @@ needs ``pip install '.[metadrive]'``, runs headless and offline)::
 
     hpp simulate --sim metadrive --data PATH... --traffic replay|reactive --out metadrive.json \
                  [--planner ...] [--refine] [--replan-hz 2] [--gif DIR] [--cache-dir DIR]
+                 [--ego-control kinematic|physics]
 
 Interactive, reactive traffic (highway-env, :mod:`hpp.sim.interactive`; ``--sim highway`` or
 just ``--interactive SCENE``)::
@@ -47,6 +48,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="scenario files or directories (log-replay, metadrive)")
     parser.add_argument("--traffic", choices=("replay", "reactive"), default="replay",
                         help="metadrive: other agents replay the log or react (MetaDrive's IDM)")
+    parser.add_argument("--ego-control", choices=("kinematic", "physics"), default="kinematic",
+                        help="metadrive: ego placed on the follower's rollout every step (kinematic) or "
+                             "driven through MetaDrive's vehicle dynamics by a pure-pursuit tracker (physics)")
     parser.add_argument("--cache-dir", default=None,
                         help="metadrive: where its dataset index and asset markers go "
                              "(default $HPP_CACHE/metadrive or ~/.cache/hpp/metadrive)")
@@ -252,7 +256,7 @@ def _run_metadrive(args, planner, data_cfg):
         print(f"hpp simulate: {error}", file=sys.stderr)
         return None
     cfg = MetaDriveConfig(traffic=args.traffic, replan_hz=args.replan_hz, max_steps=args.max_steps,
-                          record=args.gif is not None, cache_dir=args.cache_dir)
+                          record=args.gif is not None, cache_dir=args.cache_dir, ego_control=args.ego_control)
     follower = {"auto": None, "bicycle": BicycleFollower(), "exact": ExactFollower()}[args.follower]
     from hpp.sim.metadrive_convert import resample_scenario, write_converted
     from hpp.sim.metadrive_setup import default_cache_dir
@@ -320,6 +324,7 @@ def _run_metadrive(args, planner, data_cfg):
                           f"{s['duration_s']:.1f}s, route {s['route_completion']:.2f}, crash {crashes}, "
                           f"progress {s['progress_m']:.1f} m, {s['wall_seconds']:.1f}s wall", file=sys.stderr)
     summary = summarize(records, mode="metadrive", sim="metadrive", traffic=args.traffic, planner=planner.name,
+                        ego_control=args.ego_control,
                         replan_hz=args.replan_hz, follower=args.follower, preset=data_cfg.name, skipped=skipped,
                         rates_are_fractions=True)
     for key in ("arrive_dest", "success_no_crash", "crash_vehicle", "crash_object", "crash_human", "out_of_road",

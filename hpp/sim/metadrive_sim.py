@@ -22,6 +22,9 @@
   :class:`CommandedStatePolicy`, a MetaDrive policy that holds the ego as a kinematic body
   (``set_static``) so the physics step does not move it again: the ego follows the rollout
   exactly (tested to 1e-3 m) while MetaDrive's contact tests, navigation and IDM traffic see it.
+  ``ego_control="physics"`` instead drives the ego through MetaDrive's vehicle dynamics:
+  :class:`~hpp.sim.follower.PurePursuitTracker` acceleration / yaw rate -> steering and
+  throttle-brake actions (tested: the log followed within 0.2 m mean at 10 Hz replanning).
 * **Observation.** :meth:`MetaDriveSimulator.observe` converts MetaDrive's world — position,
   heading, velocity, length / width / height of every vehicle, pedestrian, cyclist and traffic
   cone/barrier it simulates, recorded after reset and after every step — back into the recorded
@@ -60,12 +63,18 @@ import numpy as np
 from hpp.config import DataConfig, get_data_config
 from hpp.data.features import ego_to_world
 from hpp.data.scenario import HEADING, HEIGHT, LENGTH, VX, VY, WIDTH, Scenario
-from hpp.sim.follower import BicycleFollower, ExactFollower, resample_plan
+from hpp.sim.follower import BicycleFollower, ExactFollower, PurePursuitTracker, resample_plan
 from hpp.sim.log_replay import LogReplayConfig, episode_start, reference_path
 from hpp.sim.metadrive_setup import ensure_offline_assets, write_dataset_index
 from hpp.sim.planners import Planner
 
 TRAFFIC_MODES = ("replay", "reactive")
+EGO_CONTROLS = ("kinematic", "physics")
+#: Deceleration of a full brake of MetaDrive's ego (m/s^2), for ``ego_control="physics"``.
+PHYSICS_BRAKE_DECEL = 12.0
+#: Speed-loop gain of the physics tracker: it closes a speed error in 1 / (gain / dt) = 0.5 s
+#: (a one-step loop, as used for kinematic models, makes MetaDrive's brakes chatter).
+PHYSICS_SPEED_GAIN = 0.2
 #: Step of MetaDrive's ScenarioEnv (s); scenarios with another ``dt`` are refused.
 METADRIVE_DT = 0.1
 
@@ -87,6 +96,9 @@ class MetaDriveConfig:
             run on; crashes are counted either way).
         max_lateral_dist: MetaDrive's out-of-road distance from the logged ego path (m).
         record: keep per-step frames for a GIF.
+        ego_control: ``kinematic`` (the follower's rollout, the ego placed on it every step) or
+            ``physics`` (MetaDrive's vehicle dynamics: :class:`~hpp.sim.follower.PurePursuitTracker`
+            acceleration / yaw rate -> throttle-brake and steering actions every step).
         cache_dir: where the asset markers and dataset index go (default
             :func:`hpp.sim.metadrive_setup.default_cache_dir`).
         extra_env_config: more ``ScenarioEnv`` config keys (override the ones set here).
@@ -98,6 +110,7 @@ class MetaDriveConfig:
     crash_done: bool = False
     max_lateral_dist: float = 4.0
     record: bool = False
+    ego_control: str = "kinematic"
     cache_dir: str | None = None
     extra_env_config: tuple[tuple[str, Any], ...] = ()
 
@@ -106,6 +119,8 @@ class MetaDriveConfig:
             raise ValueError(f"traffic must be one of {TRAFFIC_MODES}, got {self.traffic!r}")
         if self.replan_hz <= 0:
             raise ValueError("replan_hz must be positive")
+        if self.ego_control not in EGO_CONTROLS:
+            raise ValueError(f"ego_control must be one of {EGO_CONTROLS}, got {self.ego_control!r}")
 
     def replan_every(self, dt: float = METADRIVE_DT) -> int:
         return max(1, int(round(1.0 / (self.replan_hz * dt))))
@@ -132,17 +147,22 @@ def _commanded_state_policy():
         (MetaDrive frame) at every step and holds it there as a kinematic body (one ego per
         engine, so a class slot is enough)."""
         target: np.ndarray | None = None
+        #: ``(2,)`` [steering, throttle_brake] in [-1, 1] for MetaDrive's dynamics (``target`` None).
+        action: np.ndarray | None = None
 
         def act(self, *args, **kwargs):
-            t = type(self).target
+            t, obj = type(self).target, self.control_object
             if t is not None:
-                obj = self.control_object
                 obj.set_position([float(t[0]), float(t[1])])
                 obj.set_heading_theta(float(t[2]))
                 obj.set_velocity([float(t[3]), float(t[4])], in_local_frame=False)
                 obj.set_angular_velocity(0.0)
                 obj.set_static(True)  # the physics step must not move it on
-            return None  # no throttle / steering
+                return None  # no throttle / steering
+            if type(self).action is not None:
+                obj.set_static(False)  # released with the velocity set last
+                return [float(a) for a in type(self).action]
+            return None
 
     return CommandedStatePolicy
 
@@ -274,7 +294,33 @@ class MetaDriveSimulator:
         """Ego target for the next step from a world ``[x, y, heading, speed]``."""
         x, y = state[:2] - self._offset
         h, v = float(state[2]), float(state[3])
-        commanded_state_policy().target = np.array([x, y, h, v * math.cos(h), v * math.sin(h)])
+        policy = commanded_state_policy()
+        policy.target, policy.action = np.array([x, y, h, v * math.cos(h), v * math.sin(h)]), None
+
+    def _physics_action(self, accel: float, yaw_rate: float) -> None:
+        """MetaDrive action for an acceleration / yaw rate: steering through the kinematic
+        bicycle of the ego's wheelbase (``max_steering`` is in degrees), throttle-brake as the
+        acceleration over the engine's (4 wheels * ``max_engine_force`` / mass) or the brakes'
+        authority."""
+        ego = self.env.agent
+        v = max(float(ego.speed), 1.0)
+        wheelbase = float(ego.FRONT_WHEELBASE + ego.REAR_WHEELBASE)
+        delta = math.atan(yaw_rate * wheelbase / v)
+        steer = float(np.clip(math.degrees(delta) / float(ego.max_steering), -1.0, 1.0))
+        # Engine: 4 driven wheels * max_engine_force / mass (2.8 m/s^2 for the default ego, as
+        # measured); brakes: bullet's wheel brake is far stronger than its nominal force suggests
+        # (full brake measured at about -14 m/s^2 at 3 m/s), so a fixed authority is used.
+        authority = (4.0 * float(ego.config["max_engine_force"]) / float(ego.MASS) if accel >= 0
+                     else PHYSICS_BRAKE_DECEL)
+        throttle = float(np.clip(accel / max(authority, 1e-3), -1.0, 1.0))
+        policy = commanded_state_policy()
+        policy.target, policy.action = None, np.array([steer, throttle])
+
+    def _ego_state(self) -> np.ndarray:
+        """MetaDrive's ego as world ``[x, y, heading, speed]``."""
+        ego = self.env.agent
+        pos = np.asarray(ego.position, np.float64) + self._offset
+        return np.array([pos[0], pos[1], float(ego.heading_theta), float(ego.speed)])
 
     def run_episode(self, index: int, planner: Planner, scenario: Scenario | None = None,
                     follower: Any = None) -> MetaDriveEpisode:
@@ -308,7 +354,9 @@ class MetaDriveSimulator:
         self._row_of = {tid: r for r, tid in enumerate(scenario.track_ids)}
         self._snapshots = []
         policy = commanded_state_policy()
-        policy.target = None
+        policy.target = policy.action = None
+        physics = cfg.ego_control == "physics"
+        tracker = PurePursuitTracker(dt=METADRIVE_DT, speed_gain=PHYSICS_SPEED_GAIN) if physics else None
         wall0 = time.perf_counter()
         env = self._open()
         try:
@@ -363,16 +411,22 @@ class MetaDriveSimulator:
                                              if plan.shape[1] > 2 else np.full((len(plan), 1), pose[2])], -1)
                         n = max(every, int(math.floor(len(plan) * planner.dt / dt + 1e-9)))
                         plan_world = resample_plan(pw, planner.dt, dt, n, start=pose)
-                        rollout, j = follower.follow(plan_world, state, dt), 0
-                    cmd = rollout[j].copy()
+                        rollout, j = (plan_world if physics else follower.follow(plan_world, state, dt)), 0
+                        plan_start = state.copy()
+                    cmd = rollout[min(j, len(rollout) - 1)].copy()
+                    if physics:
+                        accel, yaw_rate = tracker.control(plan_world[:, :2], plan_start[:2], j, state)
                     j += 1
-                self._command(cmd)
+                if physics and k >= start:
+                    self._physics_action(accel, yaw_rate)
+                else:
+                    self._command(cmd)
                 _, _, terminated, truncated, info = env.step([0.0, 0.0])
                 self._record()
                 if static:  # MetaDrive's route completion (and its < -0.1 rule) is undefined here
                     info["out_of_road"] = abs(float(env.agent.navigation.current_lateral)) > cfg.max_lateral_dist
                 if k >= start:
-                    state = cmd
+                    state = self._ego_state() if physics else cmd
                     executed.append(state.copy())
                     for key in crash:
                         if crash[key] is None and info.get(f"crash_{key}", False):
@@ -441,7 +495,8 @@ class MetaDriveSimulator:
             "pos_err_mean": float(np.nanmean(d)) if np.isfinite(d).any() else float("nan"),
             "sdc_is_proxy": bool(scenario.metadata.get("sdc_is_proxy", False)),
             "ego_path_m": round(path_m, 3), "static_sdc": static,
-            "follower": getattr(follower, "name", type(follower).__name__),
+            "follower": "pure-pursuit" if physics else getattr(follower, "name", type(follower).__name__),
+            "ego_control": cfg.ego_control,
             "planner_calls": calls, "plan_seconds": round(plan_seconds, 4),
             "wall_seconds": round(wall, 4), "simulated_seconds": round(k * dt + dt, 6),
         }

@@ -140,3 +140,20 @@ def test_unbuildable_map_is_skipped_by_name(cache, womd_file, tmp_path):
     with pytest.raises(MetaDriveScenarioError, match="sd_broken_map.pkl"):
         with MetaDriveSimulator([broken], MetaDriveConfig(max_steps=5, cache_dir=str(cache)), quiet=True) as sim:
             sim.run_episode(0, LogPlanner())
+
+
+def test_physics_ego_tracks_the_log(cache, womd_file):
+    """``ego_control="physics"``: MetaDrive's own vehicle dynamics driven by the pure-pursuit
+    tracker (throttle-brake / steering actions). Tolerance: following the logged ego at 10 Hz
+    replanning over 4 s, mean position error < 0.2 m, max < 0.5 m, no crash."""
+    scenario = next(read_scenarios(womd_file))
+    cfg = MetaDriveConfig(replan_hz=10.0, max_steps=40, ego_control="physics", cache_dir=str(cache))
+    with MetaDriveSimulator([womd_file], cfg, quiet=True) as sim:
+        ep = sim.run_episode(0, LogPlanner(horizon_s=3.0), scenario=scenario)
+    s = ep.stats
+    assert s["ego_control"] == "physics" and s["follower"] == "pure-pursuit"
+    ego, start = scenario.sdc_index, s["start_index"]
+    log = scenario.states[ego, start:start + len(ep.executed), :2]
+    err = np.hypot(*(ep.executed[:, :2] - log).T)
+    assert err.mean() < 0.2 and err.max() < 0.5, err
+    assert s["collision"] == 0.0 and s["out_of_road"] == 0.0
