@@ -332,6 +332,7 @@ def _run_metadrive(args, planner, data_cfg):
         vals = [r[key] for r in records if r.get(key) is not None and r[key] == r[key]]
         summary[f"{key}_rate" if key.startswith(("crash", "out", "arrive", "success")) else key] = \
             (sum(vals) / len(vals)) if vals else None
+    summary["static_sdc_count"] = sum(bool(r.get("static_sdc")) for r in records)
     for key in ("log_progress_m", "log_acc", "log_jerk", "log_lat_acc"):  # no expert statistics here
         summary.pop(key, None)
     _add_timing(summary, records)

@@ -488,7 +488,9 @@ class MetaDriveSimulator:
             "crash_human": float(crash["human"] is not None),
             "crash_step": min([v for v in crash.values() if v is not None], default=None),
             "out_of_road_step": out_of_road_step, "arrive_step": arrive_step,
-            "route_completion": float(info.get("route_completion", float("nan"))),
+            # Undefined for a static logged ego (MetaDrive divides by a path under 2 m).
+            "route_completion": float("nan") if static else float(info.get("route_completion", float("nan"))),
+            "route_completion_metadrive": float(info.get("route_completion", float("nan"))),
             "progress_m": stats["progress"], "acc": stats["acc"], "jerk": stats["jerk"], "lat_acc": stats["lat_acc"],
             "pos_err_3s": errors.get("l2_3s", float("nan")), "pos_err_5s": errors.get("l2_5s", float("nan")),
             "pos_err_8s": errors.get("l2_8s", float("nan")),
