@@ -394,8 +394,9 @@ class MetaDriveSimulator:
         k, warmup_end = 0, None
         try:
             for k in range(last):  # step k -> k + 1
-                if k < start:  # warm-up: the ego replays its log
-                    nxt = s_log[k + 1] if scenario.valid[ego, k + 1] else s_log[k]
+                if k < start:  # warm-up: the ego replays its log (holding its last valid state)
+                    seen = np.flatnonzero(scenario.valid[ego, :k + 2])
+                    nxt = s_log[seen[-1]] if len(seen) else s_log[start]
                     cmd = np.array([nxt[0], nxt[1], nxt[HEADING], math.hypot(nxt[VX], nxt[VY])])
                 else:
                     if k == start:
