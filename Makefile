@@ -11,7 +11,9 @@ $(PY):
 
 # torch is pinned to the local CPU wheel first so the `torch>=2.11` requirement is already met
 # and pip never pulls a CUDA build. The last step compiles the refinement's numba kernels once
-# (~20 s) into their cache, so no later run pays for it.
+# (~20 s) into their cache, so no later run pays for it. The metadrive extra (metadrive-simulator
+# 0.4.3, for `hpp simulate --sim metadrive` and tests/sim/test_metadrive.py) leaves the numpy,
+# torch, numba and highway-env versions as they are (checked with pip freeze before / after).
 $(STAMP): $(PY) pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0

@@ -39,7 +39,7 @@ SIMS = ("log-replay", "metadrive", "highway")
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "simulate", help="closed-loop evaluation: WOMD log replay or interactive highway-env traffic",
+        "simulate", help="closed-loop evaluation: WOMD log replay, MetaDrive (real maps, reactive traffic) or highway-env",
         description="Drive the ego with a planner in closed loop and report success, collision, "
                     "off-route, progress, comfort and position error to the expert.")
     parser.add_argument("--sim", choices=SIMS, default=None,
