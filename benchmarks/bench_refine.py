@@ -154,10 +154,11 @@ def scipy_agreement(cfg: RefineConfig, num: int = 1) -> dict:
         t0 = time.perf_counter()
         ref = least_squares(lambda x: ev(x)[0].copy(), x0[0].numpy(), jac=lambda x: ev(x)[1].copy(),
                             bounds=(problem.lower[0].numpy(), problem.upper[0].numpy()),
-                            method="trf", ftol=1e-15, xtol=1e-15, gtol=1e-15, max_nfev=1000)
+                            method="trf", ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=4000)
         t_scipy.append(time.perf_counter() - t0)
         # The reference must itself have converged (status > 0: a tolerance was met; 0: it ran
-        # out of evaluations, e.g. 372 were needed here where 300 used to be allowed).
+        # out of evaluations: with the footprint and interpolated frames 1,000 at 1e-15 were
+        # not enough).
         statuses.append(int(ref.status))
         nfevs.append(int(ref.nfev))
         diffs.append(abs(float(ours.cost[0]) - ref.cost) / max(ref.cost, 1e-12))
@@ -242,8 +243,15 @@ def avoidance_png(path: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests", "refine"))
-    from conftest import min_distance_to_agent, refine_scene, straight_scene
+    import importlib.util
+    # The refinement tests' scenes (tests/refine/conftest.py, loaded by path: bench_model puts
+    # tests/model, whose conftest has the same module name, on sys.path).
+    spec = importlib.util.spec_from_file_location(
+        "refine_scenes", os.path.join(os.path.dirname(__file__), "..", "tests", "refine", "conftest.py"))
+    scenes = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(scenes)
+    min_distance_to_agent, refine_scene, straight_scene = (scenes.min_distance_to_agent, scenes.refine_scene,
+                                                           scenes.straight_scene)
 
     scene = straight_scene()
     fig, ax = plt.subplots(figsize=(10, 3.8))

@@ -340,6 +340,12 @@ def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices
         # file again): mmap leaves the weights and optimiser tensors on disk.
         saved_ckpt = torch.load(last, map_location="cpu", weights_only=False, mmap=True)
         saved_epoch = int(saved_ckpt.get("epoch", 0))
+        # Lightning's CSV logger deletes an existing metrics.csv when it starts: keep the part
+        # logged before this resume beside it (hpp.viz.training.read_metrics joins the parts).
+        metrics_csv = out_dir / "logs" / "metrics.csv"
+        if metrics_csv.exists():
+            metrics_csv.rename(metrics_csv.with_name(
+                f"metrics_before_step{int(saved_ckpt.get('global_step', 0))}.csv"))
         saved_fit_loop = saved_ckpt.get("loops", {}).get("fit_loop", {})
         # A run saved before a later network switch resumes with its own network (switch off).
         overrides = with_later_switches(cfg.model_overrides, saved_ckpt.get("state_dict", {}), prefix="model.")

@@ -47,6 +47,8 @@ class RefineConfig:
         occupancy_threshold: cells at or below this probability are ignored.
         occupancy_max_cells: cap on the occupied cells kept per frame (most probable first).
         footprint_circles: circles on the ego's long axis that make its footprint (1 = a disc).
+        footprint_covering: circles whose union covers the ego's box (they overhang its sides);
+            default off: circles of the box's width (:func:`hpp.refine.fields.ego_footprint`).
         ego_length, ego_width: footprint size (m) when the context has no ``ego_size``.
         self_margin_m: sources inside the ego's current box grown by this margin are dropped
             (occupancy or modes on the ego's own cells cannot be avoided by moving; they would
@@ -118,6 +120,7 @@ class RefineConfig:
     occupancy_threshold: float = 0.1
     occupancy_max_cells: int = 4096
     footprint_circles: int = 3
+    footprint_covering: bool = False
     ego_length: float = 4.8
     ego_width: float = 2.0
     self_margin_m: float = 0.5

@@ -81,9 +81,11 @@ class Footprint:
 
 def ego_footprint(ego_size: torch.Tensor | None, cfg: RefineConfig, B: int, dtype: torch.dtype,
                   device: torch.device) -> Footprint:
-    """``footprint_circles`` circles whose union covers the ``length x width`` box: centres
-    evenly spaced over ``+-(length - width) / 2`` (one circle: the centre), radius
-    ``sqrt((length / 2C)^2 + (width / 2)^2)``. Missing or non-finite sizes take
+    """``footprint_circles`` circles on the ``length x width`` box's long axis: centres evenly
+    spaced over ``+-(length - width) / 2`` (one circle: the centre), radius ``width / 2``
+    (inscribed: the box's sides are its sides; the corners are left to the fields' smoothing) or,
+    with ``cfg.footprint_covering``, ``sqrt((length / 2C)^2 + (width / 2)^2)`` (the union covers
+    the box, and overhangs its sides by as much). Missing or non-finite sizes take
     ``cfg.ego_length / ego_width``."""
     default = torch.tensor([cfg.ego_length, cfg.ego_width], dtype=dtype, device=device)
     if ego_size is None:
@@ -97,7 +99,10 @@ def ego_footprint(ego_size: torch.Tensor | None, cfg: RefineConfig, B: int, dtyp
     frac = torch.linspace(-1.0, 1.0, C, dtype=dtype, device=device) if C > 1 else \
         torch.zeros(1, dtype=dtype, device=device)
     offsets = half_span[:, None] * frac
-    radius = torch.sqrt((length / (2 * C)).square() + (0.5 * width).square())
+    if cfg.footprint_covering:
+        radius = torch.sqrt((length / (2 * C)).square() + (0.5 * width).square())
+    else:
+        radius = 0.5 * width
     return Footprint(offsets, radius, length, width)
 
 

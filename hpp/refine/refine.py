@@ -1,4 +1,5 @@
-"""Entry points: :func:`refine_plan` (explicit tensors) and :func:`refine_batch` (HPPBatch).
+"""Entry points: :func:`refine_plan` (a plan and its :class:`RefineContext`) and :func:`refine_batch`
+(the context read from an HPPBatch and the network's predictions).
 
 Pipeline: a :class:`hpp.refine.context.RefineContext` -> field sources from the hybrid
 predictions (:mod:`hpp.refine.fields`) -> path or motion least-squares problem

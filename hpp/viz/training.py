@@ -12,6 +12,26 @@ VAL_KEYS = ("val/loss", "val/motion/minADE", "val/motion/minFDE", "val/planning/
             "val/occupancy/auc_observed")
 
 
+def read_metrics(metrics_csv: str | os.PathLike) -> list[dict[str, str]]:
+    """The rows of a run's ``metrics.csv`` and of the parts logged before each ``--resume``
+    (``metrics_before_step{N}.csv`` beside it, written by :func:`hpp.train.train`), in step
+    order; an earlier part's rows at or after the step its successor resumed from are dropped
+    (they were logged after the checkpoint the run went on from)."""
+    path = Path(metrics_csv)
+    parts = sorted(path.parent.glob("metrics_before_step*.csv"),
+                   key=lambda p: int(p.stem.removeprefix("metrics_before_step")))
+    rows: list[dict[str, str]] = []
+    for part in parts:
+        resumed_at = int(part.stem.removeprefix("metrics_before_step"))
+        with open(part, newline="") as handle:
+            rows = [r for r in rows if int(r["step"]) < resumed_at]
+            rows += [r for r in csv.DictReader(handle) if int(r["step"]) < resumed_at]
+    if path.exists():
+        with open(path, newline="") as handle:
+            rows += list(csv.DictReader(handle))
+    return rows
+
+
 def plot_training_curves(metrics_csv: str | os.PathLike, out_png: str | os.PathLike, smooth: int = 25,
                          baseline: dict[str, float] | None = None) -> Path:
     """Left: every training loss term per step (moving average over ``smooth`` steps); right:
@@ -22,8 +42,7 @@ def plot_training_curves(metrics_csv: str | os.PathLike, out_png: str | os.PathL
     import matplotlib.pyplot as plt
     import numpy as np
 
-    with open(metrics_csv, newline="") as handle:
-        rows = list(csv.DictReader(handle))
+    rows = read_metrics(metrics_csv)
     fig, (ax_train, ax_val) = plt.subplots(1, 2, figsize=(13, 4.8))
     for term in LOSS_TERMS:
         key = f"train/{term}_step"

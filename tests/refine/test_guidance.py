@@ -135,7 +135,7 @@ def test_the_footprint_feels_a_car_beside_it():
     """The ego is a footprint, not a point: an occupied cell beside its rear circle (1.4 m
     behind the reference point) is within D1 of the footprint; from a point ego it is not."""
     grid = GridGeometry((10, 20, 30), 2.0, 64, 64)
-    cfg = RefineConfig(motion_guidance="none", d1_occupancy=1.0)
+    cfg = RefineConfig(motion_guidance="none", d1_occupancy=1.2)            # circles of r = 1 m
     occ = box_occupancy(grid, 128, 128, 3, x=-1.4, y=1.9, length=0.5, width=0.5)
     assert abs(float(occ.sum()) - 0.9 * 3) < 1e-5                        # one cell, (-1.5, 2.0)
     plan = torch.zeros(1, 30, 2)

@@ -36,8 +36,8 @@ def test_guidance_off_changes_nothing():
     cfg = RefineConfig(problem="path", use_occupancy=False, motion_guidance="none")
     res = refine_scene(scene, cfg=cfg)
     assert torch.allclose(res.plan, scene["plan"], atol=1e-6)
-    # Sources farther than D2 from the plan's footprint (circles of radius 1.28 m on the
-    # ego's axis) do not count either.
+    # Sources farther than D2 from the plan's footprint (circles of the ego's width, 2 m, on
+    # its axis) do not count either.
     far = dict(scene, predictions=scene["predictions"].clone())
     far["predictions"][:, 1, :, :, 1] = 4.5
     res = refine_scene(far, cfg=RefineConfig(problem="path"))

@@ -153,6 +153,12 @@ def test_kill_minus_nine_then_resume_matches_an_uninterrupted_run(shared_data, t
     reference = torch.load(ref / "checkpoints" / "last.ckpt", weights_only=False)
     assert final["global_step"] == reference["global_step"] == 12
     assert final["lr_schedulers"][0]["last_epoch"] == reference["lr_schedulers"][0]["last_epoch"]
+    # Nothing of the log is lost: the part written before the kill is kept beside metrics.csv
+    # (Lightning's CSV logger deletes it when it starts) and read back in step order.
+    from hpp.viz.training import read_metrics
+    logged = sorted({int(r["step"]) for r in read_metrics(run / "logs" / "metrics.csv") if r.get("train/loss_step")})
+    expected = sorted({int(r["step"]) for r in read_metrics(ref / "logs" / "metrics.csv") if r.get("train/loss_step")})
+    assert logged == expected and list((run / "logs").glob("metrics_before_step*.csv"))
     # The resumed run continues on the next unseen batch: the weights equal an uninterrupted run's.
     for key, value in reference["state_dict"].items():
         torch.testing.assert_close(final["state_dict"][key], value, rtol=1e-5, atol=1e-6, msg=key)
