@@ -136,3 +136,20 @@ def test_auto_picks_the_compiled_backend_on_cpu_for_the_motion_problem():
     assert not use_compiled_solver(RefineConfig(solver_backend="torch"), cpu)
     with pytest.raises(ValueError, match="motion problem only"):
         RefineConfig(problem="path", solver_backend="compiled")
+
+
+def test_the_kernel_reads_the_problem_through_its_public_interface_only():
+    """The compiled backend imports neither the entry point (no refine <-> compiled cycle) nor
+    any private attribute of the problem or the Frenet frame: it gets
+    ``MotionProblem.kernel_constants()`` (which holds ``FrenetFrame.kernel_tables()``)."""
+    import ast
+    import inspect
+    import re
+
+    source = inspect.getsource(compiled)
+    imported = {node.module for node in ast.walk(ast.parse(source))
+                if isinstance(node, ast.ImportFrom) and node.module}
+    assert "hpp.refine.refine" not in imported
+    assert not re.search(r"(problem|frenet|ctx)\._[a-z]", source)
+    constants = _problem(mixed_batch()).kernel_constants()
+    assert constants.frenet is not None and constants.source_neg_gamma.shape[1] == 2
