@@ -146,3 +146,24 @@ def test_format_table():
     occ_line = [l for l in text.splitlines() if l.startswith("Constant velocity")][-1]
     assert "100.0" in occ_line
     assert "-" in text  # missing values
+
+
+def test_per_sample_planning_outcomes_add_up_to_the_suite():
+    """planning_per_sample (what hpp eval --guidance pairs) gives the suite's collision rate and
+    L2 @1 s / @3 s when averaged: one sample drives into the car ahead, one drives 1 m/s slower
+    than the logged ego (no collision within the plan, L2 growing with time)."""
+    from hpp.metrics.suite import planning_per_sample
+
+    b = _batch()
+    t = torch.arange(1, CFG.plan_steps + 1, dtype=torch.float32) * CFG.dt
+    plan = torch.zeros(2, CFG.plan_steps, 2)
+    plan[0, :, 0] = 30.0 * t                                     # catches the car 20 m ahead
+    plan[1, :, 0] = 9.0 * t
+    suite = EvalSuite(CFG)
+    suite.update(b, None, None, plan)
+    res = suite.compute()["planning"]
+    out = planning_per_sample(b, plan)
+    assert out["collision"].tolist() == [True, False]
+    assert float(out["collision"].double().mean()) == pytest.approx(res["collision_rate"])
+    assert float(out["l2"][:, 9].mean()) == pytest.approx(res["l2_1s"], rel=1e-6)
+    assert float(out["l2"][:, 29].mean()) == pytest.approx(res["l2_3s"], rel=1e-6)
