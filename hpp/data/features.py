@@ -31,8 +31,6 @@ BEV rasters come from :func:`hpp.data.raster.rasterize_sample`.
 """
 from __future__ import annotations
 
-import math
-import weakref
 from dataclasses import dataclass
 from typing import Any
 
@@ -40,74 +38,18 @@ import numpy as np
 
 from hpp.config import DataConfig
 from hpp.data import raster as _raster
-from hpp.data.raster import world_to_ego  # the one world→ego transform (re-exported here)
-from hpp.data.batch import AGENT_FEATURES, MAP_TYPES, TRAFFIC_LIGHT_STATES, HPPSample
-from hpp.data.scenario import HEADING, HEIGHT, LENGTH, VX, VY, WIDTH, LaneState, MapKind, ObjectType, Scenario
+from hpp.data.batch import AGENT_FEATURES, MAP_TYPES, HPPSample
+# Re-exported: the ego-frame, time and signal helpers this module's callers have always used.
+from hpp.data.geometry import (ego_pose_of, ego_to_world, future_steps_of, heading_ego_to_world,  # noqa: F401
+                               heading_world_to_ego, history_steps_of, native_stride, rotate_ego_to_world,
+                               rotate_world_to_ego, world_to_ego, wrap_angle)
+from hpp.data.lights import LIGHT_GROUP, LIGHT_STOP, light_columns, light_groups_at  # noqa: F401
+from hpp.data.route import build_route
+from hpp.data.scenario import (HEADING, HEIGHT, LENGTH, MPH_TO_MPS, VX, VY, WIDTH, MapKind, ObjectType, Scenario,  # noqa: F401
+                               scenario_cache)
 from hpp.errors import ScenarioContentError
 
-# --------------------------------------------------------------------------------------------
-# Ego-frame geometry
-# --------------------------------------------------------------------------------------------
-
-
-def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
-    """Angles wrapped to [-pi, pi)."""
-    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
-
-
-def ego_to_world(points: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`world_to_ego`."""
-    points = np.asarray(points, np.float64)
-    cos, sin = math.cos(ego_pose[2]), math.sin(ego_pose[2])
-    x, y = points[..., 0], points[..., 1]
-    return np.stack([cos * x - sin * y + ego_pose[0], sin * x + cos * y + ego_pose[1]], axis=-1)
-
-
-def rotate_world_to_ego(vectors: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
-    """World ``(..., 2)`` direction/velocity vectors → ego frame (rotation only)."""
-    vectors = np.asarray(vectors, np.float64)
-    cos, sin = math.cos(ego_pose[2]), math.sin(ego_pose[2])
-    return np.stack([cos * vectors[..., 0] + sin * vectors[..., 1],
-                     -sin * vectors[..., 0] + cos * vectors[..., 1]], axis=-1)
-
-
-def rotate_ego_to_world(vectors: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`rotate_world_to_ego`."""
-    return rotate_world_to_ego(vectors, np.array([0.0, 0.0, -float(ego_pose[2])]))
-
-
-def heading_world_to_ego(heading: np.ndarray | float, ego_pose: np.ndarray) -> np.ndarray:
-    return wrap_angle(np.asarray(heading, np.float64) - ego_pose[2])
-
-
-def heading_ego_to_world(heading: np.ndarray | float, ego_pose: np.ndarray) -> np.ndarray:
-    return wrap_angle(np.asarray(heading, np.float64) + ego_pose[2])
-
-
-def ego_pose_of(scenario: Scenario, current_index: int, ego_row: int) -> np.ndarray:
-    """``(3,)`` float64 world [x, y, heading] of track ``ego_row`` at ``current_index``."""
-    state = scenario.states[ego_row, current_index]
-    return np.array([state[0], state[1], state[HEADING]], np.float64)
-
-
-# --------------------------------------------------------------------------------------------
-# Time indexing
-# --------------------------------------------------------------------------------------------
-
-
-def native_stride(scenario: Scenario, cfg: DataConfig) -> int:
-    """Native steps per subsampled step (see the module docstring)."""
-    return cfg.native_stride(scenario.dt)
-
-
-def history_steps_of(current_index: int, stride: int, cfg: DataConfig) -> np.ndarray:
-    """``(T_h,)`` native history steps, oldest first; may be negative (→ invalid)."""
-    return current_index - (cfg.history_steps - 1 - np.arange(cfg.history_steps)) * stride
-
-
-def future_steps_of(current_index: int, stride: int, num_steps: int) -> np.ndarray:
-    """``(num_steps,)`` native future steps 1 … num_steps after the current one."""
-    return current_index + np.arange(1, num_steps + 1) * stride
+# Ego-frame geometry and time indexing live in hpp.data.geometry (re-exported here).
 
 
 def _gather_steps(scenario: Scenario, rows: np.ndarray, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -228,33 +170,6 @@ def map_type_index(kind: MapKind, type_name: str) -> int:
     return _MAP_TYPE_INDEX[name]
 
 
-#: :class:`LaneState` → index into :data:`TRAFFIC_LIGHT_STATES`.
-LIGHT_GROUP = np.zeros(len(LaneState), np.int64)
-for _state, _group in ((LaneState.ARROW_STOP, "STOP"), (LaneState.STOP, "STOP"), (LaneState.FLASHING_STOP, "STOP"),
-                       (LaneState.ARROW_CAUTION, "CAUTION"), (LaneState.CAUTION, "CAUTION"),
-                       (LaneState.FLASHING_CAUTION, "CAUTION"), (LaneState.ARROW_GO, "GO"), (LaneState.GO, "GO")):
-    LIGHT_GROUP[_state] = TRAFFIC_LIGHT_STATES.index(_group)
-LIGHT_STOP = TRAFFIC_LIGHT_STATES.index("STOP")
-MPH_TO_MPS = 0.44704
-
-
-def light_groups_at(scenario: Scenario, step: int) -> np.ndarray:
-    """``(L,)`` coarse signal state (index into TRAFFIC_LIGHT_STATES) of each controlled lane."""
-    lights = scenario.traffic_lights
-    if not len(lights.lane_ids):
-        return np.zeros(0, np.int64)
-    states = np.clip(lights.states[step].astype(np.int64), 0, len(LaneState) - 1)
-    return np.where(lights.observed[step], LIGHT_GROUP[states], 0)
-
-
-def light_columns(scenario: Scenario) -> dict[str, int]:
-    """Lane id → column of :attr:`TrafficLights.states` (first signal of a lane)."""
-    columns: dict[str, int] = {}
-    for column, lane_id in enumerate(scenario.traffic_lights.lane_ids):
-        columns.setdefault(lane_id, column)
-    return columns
-
-
 def resample_polylines(polylines: list[np.ndarray], segment_m: float, num_points: int
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Split polylines into equal pieces of at most ``segment_m`` and resample each to
@@ -320,18 +235,6 @@ class MapPieces:
     speed_limit: np.ndarray   # (M,) float32 m/s, 0 unknown
     light_column: np.ndarray  # (M,) int64 traffic-light column, -1 none
     feature: np.ndarray       # (M,) int64 index into scenario.map_features
-
-
-_MAP_CACHE: "weakref.WeakKeyDictionary[Scenario, dict[Any, Any]]" = weakref.WeakKeyDictionary()
-
-
-def scenario_cache(scenario: Scenario) -> dict[Any, Any]:
-    """A per-scenario-object cache dict (dropped with the scenario)."""
-    cache = _MAP_CACHE.get(scenario)
-    if cache is None:
-        cache = {}
-        _MAP_CACHE[scenario] = cache
-    return cache
 
 
 def map_pieces(scenario: Scenario, segment_m: float, num_points: int) -> MapPieces:
@@ -420,7 +323,6 @@ def build_sample_with_info(scenario: Scenario, current_index: int, ego_row: int,
 
     ``rasters=False`` leaves the raster fields as zeros (for tests/benchmarks of the vector part).
     """
-    from hpp.data.route import build_route  # local: route imports this module
 
     current_index, ego_row = int(current_index), int(ego_row)
     if not 0 <= current_index < scenario.num_steps:

@@ -45,10 +45,10 @@ from typing import Any
 import numpy as np
 
 from hpp.config import DataConfig
-from hpp.data.features import (LIGHT_STOP, MPH_TO_MPS, ego_pose_of, future_steps_of, light_columns,
-                               light_groups_at, native_stride, rotate_world_to_ego, scenario_cache,
-                               world_to_ego, wrap_angle)
-from hpp.data.scenario import HEADING, VX, VY, MapKind, Scenario
+from hpp.data.geometry import (ego_pose_of, future_steps_of, native_stride, rotate_world_to_ego, world_to_ego,
+                               wrap_angle)
+from hpp.data.lights import LIGHT_STOP, light_columns, light_groups_at
+from hpp.data.scenario import HEADING, MPH_TO_MPS, VX, VY, MapKind, Scenario, scenario_cache
 
 #: Route sources, in the order they are tried.
 ROUTE_SOURCES = ("lane_graph", "lane_graph_inferred", "trajectory")

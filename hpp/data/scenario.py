@@ -7,6 +7,7 @@ identical values.
 from __future__ import annotations
 
 import enum
+import weakref
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -178,3 +179,18 @@ class Scenario:
             "map_feature_counts": self.map_feature_counts(),
             "num_traffic_light_steps": self.traffic_lights.num_observed_steps,
         }
+
+
+#: Lane speed limits of WOMD / ScenarioNet maps are in miles per hour.
+MPH_TO_MPS = 0.44704
+
+_MAP_CACHE: "weakref.WeakKeyDictionary[Scenario, dict[Any, Any]]" = weakref.WeakKeyDictionary()
+
+
+def scenario_cache(scenario: Scenario) -> dict[Any, Any]:
+    """A per-scenario-object cache dict (dropped with the scenario)."""
+    cache = _MAP_CACHE.get(scenario)
+    if cache is None:
+        cache = {}
+        _MAP_CACHE[scenario] = cache
+    return cache

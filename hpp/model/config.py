@@ -34,9 +34,7 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 from hpp.config import DataConfig, get_data_config
-
-#: Number of WOMD object types (UNSET, VEHICLE, PEDESTRIAN, CYCLIST, OTHER).
-NUM_AGENT_TYPES = 5
+from hpp.data.batch import NUM_AGENT_TYPES  # noqa: F401  (re-exported: hpp.model uses it from here)
 #: Roadgraph channels appended to the raster history in ``bev_raster``
 #: (lane centres, road lines, road edges, crosswalks).
 NUM_ROADGRAPH_CHANNELS = 4
