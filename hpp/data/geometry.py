@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import torch
 
 from hpp.config import DataConfig
 from hpp.data.raster import world_to_ego  # the one world→ego transform (re-exported here)
@@ -21,8 +22,14 @@ __all__ = ["wrap_angle", "world_to_ego", "ego_to_world", "rotate_world_to_ego", 
            "heading_world_to_ego", "heading_ego_to_world", "ego_pose_of", "native_stride",
            "history_steps_of", "future_steps_of"]
 
-def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
-    """Angles wrapped to [-pi, pi)."""
+def wrap_angle(angle: np.ndarray | float | torch.Tensor) -> np.ndarray | torch.Tensor:
+    """Angles wrapped to one turn around 0 (the one implementation in the package).
+
+    numpy arrays and floats: ``(a + pi) mod 2 pi - pi``, in [-pi, pi); torch tensors:
+    ``atan2(sin a, cos a)``, in (-pi, pi], differentiable everywhere (the refinement's costs and
+    the metrics use it on tensors)."""
+    if isinstance(angle, torch.Tensor):
+        return torch.atan2(torch.sin(angle), torch.cos(angle))
     return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
 
 

@@ -7,6 +7,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from hpp.data.geometry import wrap_angle  # noqa: F401  (re-exported)
+
 ArrayLike = Any  # numpy array, torch tensor or nested sequence
 
 
@@ -51,5 +53,3 @@ def step_index(seconds: float, dt: float) -> int:
     return int(round(seconds / dt)) - 1
 
 
-def wrap_angle(a: torch.Tensor) -> torch.Tensor:
-    return torch.atan2(torch.sin(a), torch.cos(a))

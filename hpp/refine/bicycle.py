@@ -19,10 +19,7 @@ from __future__ import annotations
 
 import torch
 
-
-def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
-    """Angles wrapped to (-pi, pi]."""
-    return torch.atan2(torch.sin(angle), torch.cos(angle))
+from hpp.data.geometry import wrap_angle
 
 
 def clamp_controls(controls: torch.Tensor, min_accel: float, max_accel: float,
