@@ -7,7 +7,7 @@ the same script), parameter count, peak memory (CPU: peak RSS increase over the 
 RSS during the first forward, sampled every 1 ms; CUDA: ``max_memory_allocated``) and a per-module breakdown (latency
 from forward hooks, FLOPs from the counter's module tree).
 
-Inputs are random batches of the preset's shapes (``tests/model/conftest.py``): the network's
+Inputs are random batches of the preset's shapes (``tests/helpers/model.py``): the network's
 cost does not depend on the values. On a shared machine the load changes during a run, so the
 ceiling is measured again right before each row and that row's fraction uses it (the JSON keeps
 both the start-of-run and the per-row ceilings).
@@ -32,9 +32,8 @@ from torch.utils.flop_counter import FlopCounterMode
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests" / "model"))
 
-from conftest import random_batch  # noqa: E402
+from tests.helpers.model import random_batch  # noqa: E402
 
 from hpp.config import get_data_config  # noqa: E402
 from hpp.model import HPP, MODEL_INPUTS, get_model_config  # noqa: E402

@@ -243,15 +243,7 @@ def avoidance_png(path: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import importlib.util
-    # The refinement tests' scenes (tests/refine/conftest.py, loaded by path: bench_model puts
-    # tests/model, whose conftest has the same module name, on sys.path).
-    spec = importlib.util.spec_from_file_location(
-        "refine_scenes", os.path.join(os.path.dirname(__file__), "..", "tests", "refine", "conftest.py"))
-    scenes = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(scenes)
-    min_distance_to_agent, refine_scene, straight_scene = (scenes.min_distance_to_agent, scenes.refine_scene,
-                                                           scenes.straight_scene)
+    from tests.helpers.refine import min_distance_to_agent, refine_scene, straight_scene
 
     scene = straight_scene()
     fig, ax = plt.subplots(figsize=(10, 3.8))

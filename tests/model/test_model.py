@@ -13,7 +13,7 @@ from hpp.losses.hpp_loss import HPPLoss, LossConfig
 from hpp.model import (ABLATIONS, HPP, MODEL_INPUTS, NETWORK_SWITCHES, HPPExportable, HPPOutput,
                        get_model_config)
 from hpp.model.config import NUM_AGENT_TYPES, bev_in_channels
-from tests.model.conftest import shared_state
+from tests.helpers.model import shared_state
 
 torch.set_num_threads(2)
 

@@ -78,7 +78,7 @@ def test_mask_prior_enters_every_head_with_its_scale_weight_and_offset(make_batc
     parameters (old checkpoints load with it off, see hpp.inference.LATER_SWITCHES)."""
     from hpp.model import HPP
     from hpp.model.config import get_data_config
-    from tests.model.conftest import shared_state
+    from tests.helpers.model import shared_state
     dc = get_data_config("tiny")
     cfg = get_model_config("tiny", dc, dropout=0.0)
     torch.manual_seed(0)

@@ -10,7 +10,7 @@ from hpp.model import HPP
 from hpp.model.config import get_model_config
 from hpp.presets import get_preset
 
-from tests.model.conftest import shared_state
+from tests.helpers.model import shared_state
 
 
 def build(**changes) -> tuple[HPP, object]:

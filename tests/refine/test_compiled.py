@@ -11,7 +11,7 @@ from hpp.refine import compiled
 from hpp.refine.context import GridGeometry
 from hpp.refine.problems import build_problem
 
-from tests.refine.conftest import refine_scene, scene_context, min_distance_to_agent, straight_scene
+from tests.helpers.refine import refine_scene, scene_context, min_distance_to_agent, straight_scene
 
 pytestmark = pytest.mark.skipif(not compiled.available(), reason="numba is not installed")
 

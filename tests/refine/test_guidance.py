@@ -11,7 +11,7 @@ from hpp.refine import GridGeometry, RefineConfig, RefineContext
 from hpp.refine.fields import (build_field_sources, current_occupancy, ego_footprint,
                                frame_interpolation)
 
-from tests.refine.conftest import min_distance_to_agent, refine_scene, straight_scene
+from tests.helpers.refine import min_distance_to_agent, refine_scene, straight_scene
 
 
 def box_occupancy(grid: GridGeometry, H: int, W: int, frames: int, x: float, y: float,

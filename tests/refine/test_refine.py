@@ -7,7 +7,7 @@ import torch
 from hpp.refine import (GridGeometry, RefineConfig, RefineContext, RefineCounter, refine_batch,
                         refine_plan)
 
-from tests.refine.conftest import refine_scene, min_distance_to_agent, straight_scene
+from tests.helpers.refine import refine_scene, min_distance_to_agent, straight_scene
 
 #: The clearance the fields ask for: at 2 sigma the field has fallen to alpha * e^-2 (13 %).
 CLEARANCE_M = 2.0

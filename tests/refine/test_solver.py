@@ -10,7 +10,7 @@ from scipy.optimize import least_squares
 from hpp.refine import GridGeometry, RefineConfig, levenberg_marquardt
 from hpp.refine import problems
 
-from tests.refine.conftest import refine_scene, scene_context, straight_scene
+from tests.helpers.refine import refine_scene, scene_context, straight_scene
 
 
 def random_scene(seed: int, T: int = 30, dtype=torch.float64) -> dict:

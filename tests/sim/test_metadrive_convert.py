@@ -10,7 +10,7 @@ import pytest
 from hpp.data.readers import read_scenarios
 from hpp.data.scenario import HEADING
 from hpp.sim.metadrive_convert import resample_scenario, write_converted
-from tests.sim.conftest import make_scenario, track
+from tests.helpers.sim import make_scenario, track
 
 
 def test_resample_2hz_to_10hz_interpolates_and_masks_gaps():
