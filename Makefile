@@ -46,6 +46,7 @@ demo: $(STAMP)
 	$(VENV)/bin/hpp demo --out demo_out
 
 test: $(STAMP) $(REF_STAMP)
+	$(VENV)/bin/ruff check hpp tests benchmarks
 	$(PY) -m pytest -q
 
 clean:

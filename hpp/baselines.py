@@ -7,7 +7,6 @@ agents, modes and frames.
 """
 from __future__ import annotations
 
-from typing import Optional
 
 import torch
 

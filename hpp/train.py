@@ -378,7 +378,10 @@ def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices
         default_root_dir=out_dir, max_epochs=cfg.epochs, max_steps=max_steps, devices=devices, num_nodes=num_nodes,
         strategy=strategy, precision=precision, accelerator=accelerator, gradient_clip_val=cfg.grad_clip,
         deterministic=True, use_distributed_sampler=False, enable_progress_bar=enable_progress_bar,
-        logger=[CSVLogger(out_dir, name="logs", version=""), TensorBoardLogger(out_dir, name="tb", version="")],
+        # The CSV log is flushed every step, so a killed run loses at most the step it was in
+        # (the resumed part continues from the last checkpoint, hpp.viz.training.read_metrics).
+        logger=[CSVLogger(out_dir, name="logs", version="", flush_logs_every_n_steps=1),
+                TensorBoardLogger(out_dir, name="tb", version="")],
         callbacks=[step_ckpt, best_ckpt, LearningRateMonitor("step")],
         limit_val_batches=limit_val_batches, val_check_interval=val_check_interval, log_every_n_steps=1,
         limit_train_batches=cfg.train_batches_per_epoch or 1.0, plugins=[_atomic_checkpoint_io()])

@@ -21,6 +21,22 @@ AGENT_FEATURES = ("x", "y", "cos_heading", "sin_heading", "vx", "vy", "length", 
                   "is_vehicle", "is_pedestrian", "is_cyclist", "is_other")
 #: Columns of ``agent_future``.
 FUTURE_FEATURES = ("x", "y", "heading", "vx", "vy")
+
+
+def feature_columns(*names: str, features: tuple[str, ...] = AGENT_FEATURES) -> slice:
+    """The slice of the consecutive columns ``names`` of ``features`` (the layout is defined
+    once, by the tuples above; code slices by name, never by number)."""
+    first = features.index(names[0])
+    if tuple(features[first:first + len(names)]) != names:
+        raise ValueError(f"{names} are not consecutive columns of {features}")
+    return slice(first, first + len(names))
+
+
+#: Named column groups of ``agent_history``.
+AGENT_XY = feature_columns("x", "y")
+AGENT_POSE = feature_columns("x", "y", "cos_heading", "sin_heading")
+AGENT_VELOCITY = feature_columns("vx", "vy")
+AGENT_SIZE = feature_columns("length", "width")
 #: Columns of ``map_points`` (per point; the tangent is the unit direction to the next point).
 MAP_POINT_FEATURES = ("x", "y", "tangent_cos", "tangent_sin")
 #: Values of ``map_type``.

@@ -51,6 +51,9 @@ class MapKind(str, enum.Enum):
 #: Column order of :attr:`Scenario.states`.
 STATE_FIELDS = ("x", "y", "z", "length", "width", "height", "heading", "vx", "vy")
 X, Y, Z, LENGTH, WIDTH, HEIGHT, HEADING, VX, VY = range(9)
+#: Named column groups of ``Scenario.states``.
+POSITION_XY = slice(X, Y + 1)
+BOX_SIZE = slice(LENGTH, HEIGHT + 1)
 
 
 @dataclass(frozen=True, eq=False)

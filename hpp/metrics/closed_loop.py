@@ -15,7 +15,7 @@ from typing import Sequence
 import torch
 from torchmetrics import Metric
 
-from hpp.metrics._common import ArrayLike, as_bool, as_tensor, safe_div, step_index, to_float
+from hpp.metrics._common import ArrayLike, as_tensor, safe_div, step_index, to_float
 from hpp.metrics.planning import dynamics
 
 CLOSED_LOOP_SECONDS = (3.0, 5.0, 8.0)

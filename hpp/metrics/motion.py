@@ -34,7 +34,7 @@ Conventions:
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence
+from typing import Sequence
 
 import torch
 from torchmetrics import Metric

@@ -40,7 +40,7 @@ errors go through nuScenes ``calc_tp`` (interpolated over recall), and
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch

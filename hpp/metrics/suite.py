@@ -37,7 +37,7 @@ from typing import Optional
 import torch
 
 from hpp.config import DataConfig
-from hpp.data.batch import HPPBatch
+from hpp.data.batch import AGENT_SIZE, HPPBatch
 from hpp.metrics._common import step_index
 from hpp.metrics.motion import JointADE, JointFDE, MinADE, MinFDE
 from hpp.metrics.occupancy_flow import OccupancyFlowMetrics
@@ -205,7 +205,7 @@ def _collision_inputs(batch: HPPBatch, plan: torch.Tensor, fut: torch.Tensor, fu
     """:class:`CollisionRate`'s arguments for ``plan (B, t, 2)`` (float64) against the logged
     agents ``fut``/``fut_valid`` (the batch's futures)."""
     t = plan.shape[1]
-    size = batch.agent_history[:, :, -1, 6:8].to(torch.float64)
+    size = batch.agent_history[:, :, -1, AGENT_SIZE].to(torch.float64)
     ego_xyh = torch.cat([plan, heading_from_plan(plan).unsqueeze(-1)], -1)
     others_valid = fut_valid[:, 1:, :t] & batch.agent_valid[:, 1:, None].to(torch.bool)
     return ego_xyh, size[:, 0], fut[:, 1:, :t, :3], size[:, 1:], others_valid

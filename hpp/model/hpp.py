@@ -22,6 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hpp.data.batch import AGENT_POSE, AGENT_SIZE, AGENT_VELOCITY, AGENT_XY
 from hpp.model.bev_encoder import BEVBackbone, RasterBEVEncoder
 from hpp.model.config import NUM_AGENT_TYPES, ModelConfig
 from hpp.model.ego_planner import EgoPlanner
@@ -85,11 +86,11 @@ class HPP(nn.Module):
         ctx = {"q_agent": q_agent, "agent_valid": agent_valid, "q_map": q_map,
                "map_valid": inputs["map_valid"]}
         last = inputs["agent_history"][:, :, -1]
-        pose = last[..., 0:4]
+        pose = last[..., AGENT_POSE]
         # Constant-velocity extrapolation (B, N, T, 2): the base the trajectory and plan decoders
         # add their offsets to (see GMMDecoder).
         horizon = torch.arange(1, cfg.future_steps + 1, device=last.device, dtype=last.dtype) * cfg.dt
-        base = last[..., None, 0:2] + last[..., None, 4:6] * horizon[:, None]
+        base = last[..., None, AGENT_XY] + last[..., None, AGENT_VELOCITY] * horizon[:, None]
         gt = self.gtformer
         intention = gt.intention_points(inputs["agent_type"], pose)
         q = gt.init_queries(q_agent, intention)
@@ -101,7 +102,7 @@ class HPP(nn.Module):
         if not cfg.occ_include_ego:
             joint_valid = torch.cat((torch.zeros_like(joint_valid[:, :1]), joint_valid[:, 1:]), dim=1)
         occ = self.occformer(q_b, q_agent, agent_valid, joint_valid, q,
-                             traj.index_select(3, self.occ_index), score, last[..., 6:8])
+                             traj.index_select(3, self.occ_index), score, last[..., AGENT_SIZE])
         ctx["h_occ"] = self.occ_fusion(self.h_occ_probability(occ), self.occformer.grid_pe,
                                        occ["q_occ"])
         for k in range(1, cfg.num_levels):

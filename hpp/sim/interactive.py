@@ -45,7 +45,7 @@ import numpy as np
 
 from hpp.config import DataConfig, get_data_config
 from hpp.data.features import ego_to_world
-from hpp.data.scenario import MapFeature, MapKind, ObjectType, Scenario, TrafficLights
+from hpp.data.scenario import BOX_SIZE, HEADING, POSITION_XY, MapFeature, MapKind, ObjectType, Scenario, TrafficLights
 from hpp.sim.follower import PurePursuitTracker, resample_plan
 
 ENV_IDS = {"highway": "highway-v0", "merge": "merge-v0", "roundabout": "roundabout-v0",
@@ -337,9 +337,9 @@ class HighwayEnvAdapter:
         fut = np.stack([fx, fy], -1)
         dirs = np.diff(np.concatenate([ego[None, :2], fut]), axis=0)
         fh = np.arctan2(dirs[:, 1], dirs[:, 0])
-        states[0, H:, 0:2] = fut
-        states[0, H:, 3:6] = (self._dims[0][0], self._dims[0][1], 1.5)
-        states[0, H:, 6] = fh
+        states[0, H:, POSITION_XY] = fut
+        states[0, H:, BOX_SIZE] = (self._dims[0][0], self._dims[0][1], 1.5)
+        states[0, H:, HEADING] = fh
         states[0, H:, 7] = v_ref * np.cos(fh)
         states[0, H:, 8] = v_ref * np.sin(fh)
         valid[0, H:] = True

@@ -48,7 +48,7 @@ import numpy as np
 
 from hpp.config import DataConfig, get_data_config
 from hpp.data.features import ego_to_world, native_stride, select_agents
-from hpp.data.scenario import HEADING, LENGTH, VX, VY, WIDTH, Z, Scenario
+from hpp.data.scenario import BOX_SIZE, HEADING, LENGTH, POSITION_XY, VX, VY, WIDTH, Z, Scenario
 from hpp.sim.collision import boxes_overlap
 from hpp.sim.follower import BicycleFollower, ExactFollower, resample_plan
 from hpp.sim.planners import Planner
@@ -206,9 +206,9 @@ def simulate_log_replay(scenario: Scenario, planner: Planner, cfg: LogReplayConf
         state = rollout[j].copy()
         j += 1
         k = t + 1
-        states[ego, k, 0:2] = state[:2]
+        states[ego, k, POSITION_XY] = state[:2]
         states[ego, k, Z] = scenario.states[ego, k, Z] if scenario.valid[ego, k] else states[ego, t, Z]
-        states[ego, k, 3:6] = s0[3:6]
+        states[ego, k, BOX_SIZE] = s0[BOX_SIZE]
         states[ego, k, HEADING] = state[2]
         states[ego, k, VX] = state[3] * math.cos(state[2])
         states[ego, k, VY] = state[3] * math.sin(state[2])

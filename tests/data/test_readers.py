@@ -1,7 +1,6 @@
 """Readers on the real shared data, and every bad-input case the issue names."""
 from __future__ import annotations
 
-import io
 import json
 import pickle
 import shutil
@@ -190,7 +189,7 @@ def test_inspect_directory_continues_past_bad_files(womd_pickles, tmp_path, caps
 
 
 def test_descriptor_matches_proto(tmp_path):
-    grpc_tools = pytest.importorskip("grpc_tools")
+    pytest.importorskip("grpc_tools")
     proto_dir = REPO / "hpp" / "data" / "proto"
     out = tmp_path / "fresh.desc"
     subprocess.run([sys.executable, "-m", "grpc_tools.protoc", f"-I{proto_dir}", f"--descriptor_set_out={out}",

@@ -11,7 +11,7 @@ from hpp.sim.log_replay import LogReplayConfig, simulate_log_replay
 from hpp.sim.planners import ConstantVelocityPlanner, LogPlanner
 from hpp.sim.report import SUMMARY_KEYS, summarize
 
-from tests.helpers.sim import braking_profile, make_scenario, track
+from tests.helpers.sim import make_scenario, track
 
 
 class Counting:
