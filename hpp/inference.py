@@ -106,21 +106,24 @@ def joint_occupancy_probability(output: Any) -> torch.Tensor:
     return output.occ_joint_logits.float().sigmoid()
 
 
-def prediction_from_output(output: Any) -> Prediction:
+def prediction_from_output(output: Any, agent_occupancy: bool = False) -> Prediction:
     """The :class:`Prediction` view of an ``HPPOutput`` (last level, probabilities; sigmas as
-    the imitation loss clamps them, log sigma in [-2, 2])."""
+    the imitation loss clamps them, log sigma in [-2, 2]). ``agent_occupancy``: also the
+    per-agent occupancy O^A (the refinement's input; the largest tensor, so only on request)."""
+    per_agent = None
+    if agent_occupancy and output.occ_agent_logits is not None:
+        per_agent = output.occ_agent_logits.float().sigmoid()
     return Prediction(output.trajectories[-1].float(), output.scores[-1].float().softmax(-1),
                       output.plan[..., :2].float(), joint_occupancy_probability(output),
                       sigmas=output.log_sigma[-1].float().clamp(-2.0, 2.0).exp(),
-                      agent_occupancy=None if output.occ_agent_logits is None
-                      else output.occ_agent_logits.float().sigmoid())
+                      agent_occupancy=per_agent)
 
 
 @torch.no_grad()
 def predict(model: torch.nn.Module, batch: HPPBatch, data_cfg: Any, refine_cfg: Any | None = None) -> Prediction:
     """Run HPP on a batch; refine the plan when ``refine_cfg`` is given."""
     output = model(batch)
-    prediction = prediction_from_output(output)
+    prediction = prediction_from_output(output, agent_occupancy=refine_cfg is not None)
     if refine_cfg is not None:
         from hpp.refine import refine_batch
         result = refine_batch(output.plan.float(), prediction, batch, data_cfg, refine_cfg)

@@ -148,7 +148,7 @@ def _compare_guidance(args: argparse.Namespace, model, preset, dataset, loader) 
     for batch in tqdm(loader, desc="eval (guidance)", unit="batch", file=sys.stderr):
         with torch.no_grad():
             output = model(batch)
-        pred = prediction_from_output(output)
+        pred = prediction_from_output(output, agent_occupancy=True)
         scenarios += list(batch.scenario_id)
         suites["raw"].update(batch, pred.trajectories, pred.scores, pred.plan, pred.occupancy, None, None)
         record("raw", batch, pred.plan)
@@ -156,7 +156,8 @@ def _compare_guidance(args: argparse.Namespace, model, preset, dataset, loader) 
             result = refine_batch(output.plan.float(), pred, batch, data_cfg, cfg)
             fallbacks[g] += result.num_fallback
             plan = result.plan[..., :2]
-            suites[g].update(batch, pred.trajectories, pred.scores, plan, pred.occupancy, None, None)
+            # Only the plan differs between the rows: the prediction metrics are the raw row's.
+            suites[g].update(batch, None, None, plan)
             record(g, batch, plan)
     # Paired differences with 95 % intervals over scenarios: each guidance against the raw
     # plan and against refinement without guidance.

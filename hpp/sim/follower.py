@@ -19,7 +19,20 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from hpp.data.geometry import ego_to_world
 from hpp.refine import bicycle
+
+
+def plan_in_world(plan: np.ndarray, pose: np.ndarray, plan_dt: float, sim_dt: float,
+                  min_steps: int) -> np.ndarray:
+    """An ego-frame plan ``(T, 2|3)`` [x, y(, heading)] made at ``pose`` (world [x, y, heading])
+    as ``(n, 3)`` world [x, y, heading] at the simulator's steps (:func:`resample_plan`); a
+    2-column plan keeps the pose's heading. ``n`` = the plan's horizon in simulator steps, at
+    least ``min_steps`` (the steps until the next replanning)."""
+    heading = plan[:, 2:3] + pose[2] if plan.shape[1] > 2 else np.full((len(plan), 1), pose[2])
+    world = np.concatenate([ego_to_world(plan[:, :2], pose), heading], -1)
+    n = max(min_steps, int(math.floor(len(plan) * plan_dt / sim_dt + 1e-9)))
+    return resample_plan(world, plan_dt, sim_dt, n, start=pose)
 
 
 def resample_plan(plan: np.ndarray, plan_dt: float, sim_dt: float, num_steps: int | None = None,

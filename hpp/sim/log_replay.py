@@ -47,10 +47,10 @@ from typing import Any
 import numpy as np
 
 from hpp.config import DataConfig, get_data_config
-from hpp.data.features import ego_to_world, native_stride, select_agents
+from hpp.data.features import native_stride, select_agents
 from hpp.data.scenario import BOX_SIZE, HEADING, LENGTH, POSITION_XY, VX, VY, WIDTH, Z, Scenario
 from hpp.sim.collision import boxes_overlap
-from hpp.sim.follower import BicycleFollower, ExactFollower, resample_plan
+from hpp.sim.follower import BicycleFollower, ExactFollower, plan_in_world
 from hpp.sim.planners import Planner
 
 
@@ -192,11 +192,7 @@ def simulate_log_replay(scenario: Scenario, planner: Planner, cfg: LogReplayConf
             plan = np.asarray(planner.plan(sim, t, ego), np.float64)
             plan_seconds += time.perf_counter() - tic
             calls += 1
-            pose = state[:3]
-            plan_world = np.concatenate([ego_to_world(plan[:, :2], pose), (plan[:, 2:3] + pose[2])
-                                         if plan.shape[1] > 2 else np.full((len(plan), 1), pose[2])], -1)
-            n = max(every, int(math.floor(len(plan) * planner.dt / dt + 1e-9)))
-            plan_world = resample_plan(plan_world, planner.dt, dt, n, start=pose)
+            plan_world = plan_in_world(plan, state[:3], planner.dt, dt, every)
             rollout, j = follower.follow(plan_world, state, dt), 0
             rows, _ = select_agents(sim, t, ego, data_cfg.num_agents)
             predicted[:] = False

@@ -61,9 +61,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from hpp.config import DataConfig, get_data_config
-from hpp.data.features import ego_to_world
 from hpp.data.scenario import HEADING, HEIGHT, LENGTH, VX, VY, WIDTH, Scenario
-from hpp.sim.follower import BicycleFollower, ExactFollower, PurePursuitTracker, resample_plan
+from hpp.sim.follower import BicycleFollower, ExactFollower, PurePursuitTracker, plan_in_world
 from hpp.sim.log_replay import LogReplayConfig, episode_start, reference_path
 from hpp.sim.metadrive_setup import ensure_offline_assets, write_dataset_index
 from hpp.sim.planners import Planner
@@ -407,11 +406,7 @@ class MetaDriveSimulator:
                         plan = np.asarray(planner.plan(obs, k, ego), np.float64)
                         plan_seconds += time.perf_counter() - tic
                         calls += 1
-                        pose = state[:3]
-                        pw = np.concatenate([ego_to_world(plan[:, :2], pose), (plan[:, 2:3] + pose[2])
-                                             if plan.shape[1] > 2 else np.full((len(plan), 1), pose[2])], -1)
-                        n = max(every, int(math.floor(len(plan) * planner.dt / dt + 1e-9)))
-                        plan_world = resample_plan(pw, planner.dt, dt, n, start=pose)
+                        plan_world = plan_in_world(plan, state[:3], planner.dt, dt, every)
                         rollout, j = (plan_world if physics else follower.follow(plan_world, state, dt)), 0
                         plan_start = state.copy()
                     cmd = rollout[min(j, len(rollout) - 1)].copy()

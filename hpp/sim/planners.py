@@ -100,7 +100,8 @@ def refine_with_hpp_outputs(data_cfg: Any, refine_cfg: Any = None) -> Callable[[
     cfg = refine_cfg if refine_cfg is not None else RefineConfig()
 
     def refine(batch, output):
-        return refine_batch(output.plan, prediction_from_output(output), batch, data_cfg, cfg).plan
+        return refine_batch(output.plan, prediction_from_output(output, agent_occupancy=True), batch,
+                            data_cfg, cfg).plan
     return refine
 
 
