@@ -122,6 +122,12 @@ DATA_PRESETS: dict[str, DataConfig] = {
     "carla": DataConfig(
         name="carla", num_map_polylines=50, future_steps=20, plan_steps=20,
         occupancy_frames=(5, 10, 15, 20), route_points=60),
+    # WOMD planning task geometry (womd_planning: N_A 11, 5 s plans and motion at 10 Hz,
+    # occupancy at 2 Hz, the 64 m x 64 m grid centred on the ego, the same map and route) at
+    # half the grid resolution (1 px/m, 64x64 cells instead of 2 px/m, 128x128), which with the
+    # narrow network of hpp.model.config makes a model that trains on a 2-core CPU.
+    "womd_small": DataConfig(
+        name="womd_small", grid_height=64, grid_width=64, pixels_per_meter=1.0, ego_row=32, ego_col=32),
     # Small preset for tests and CPU training.
     "tiny": DataConfig(
         name="tiny", num_agents=6, num_map_polylines=32, points_per_polyline=10,

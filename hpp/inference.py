@@ -7,7 +7,7 @@ configs, no optimiser state).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +48,12 @@ class Prediction:
     @property
     def final_plan(self) -> torch.Tensor:
         return self.refined_plan if self.refined_plan is not None else self.plan
+
+    def to(self, device: str | torch.device) -> "Prediction":
+        """The same prediction with every tensor on ``device``."""
+        moved = {f.name: getattr(self, f.name).to(device) for f in fields(self)
+                 if isinstance(getattr(self, f.name), torch.Tensor)}
+        return replace(self, **moved)
 
 
 def export_checkpoint(ckpt_path: str | Path, out_path: str | Path) -> Path:
@@ -121,12 +127,14 @@ def prediction_from_output(output: Any, agent_occupancy: bool = False) -> Predic
 
 @torch.no_grad()
 def predict(model: torch.nn.Module, batch: HPPBatch, data_cfg: Any, refine_cfg: Any | None = None) -> Prediction:
-    """Run HPP on a batch; refine the plan when ``refine_cfg`` is given."""
-    output = model(batch)
-    prediction = prediction_from_output(output, agent_occupancy=refine_cfg is not None)
+    """Run HPP on a batch; refine the plan when ``refine_cfg`` is given. The network runs on the
+    model's device; the prediction (and the refinement) are on the batch's."""
+    batch_device = batch.agent_history.device
+    output = model(batch.to(next(model.parameters()).device))
+    prediction = prediction_from_output(output, agent_occupancy=refine_cfg is not None).to(batch_device)
     if refine_cfg is not None:
         from hpp.refine import refine_batch
-        result = refine_batch(output.plan.float(), prediction, batch, data_cfg, refine_cfg)
+        result = refine_batch(output.plan.float().to(batch_device), prediction, batch, data_cfg, refine_cfg)
         prediction.refined_plan = result.plan[..., :2]
         prediction.num_refine_fallbacks = result.num_fallback
     return prediction

@@ -4,5 +4,10 @@ from __future__ import annotations
 from pathlib import Path
 
 ASSETS = Path(__file__).resolve().parent / "assets"
-#: The trained model shipped with the package; every ``--checkpoint`` option defaults to it.
-DEFAULT_CHECKPOINT = ASSETS / "hpp_tiny.pt"
+#: The small model the tests run (preset ``tiny``: 3 s plans, N_A 6; docs/model_card_tiny.md).
+TINY_CHECKPOINT = ASSETS / "hpp_tiny.pt"
+#: The WOMD planner at the paper's task geometry (preset ``womd_small``: 5 s plans at 10 Hz,
+#: N_A 11, the 64 m grid; docs/model_card_womd_small.md).
+WOMD_CHECKPOINT = ASSETS / "hpp_womd_small.pt"
+#: What every ``--checkpoint`` option (eval, simulate, render, demo) defaults to.
+DEFAULT_CHECKPOINT = WOMD_CHECKPOINT

@@ -56,6 +56,13 @@ class TrainConfig:
         anchor_samples: training samples whose endpoints fit the intention anchors (k-means)
             at the start of a fresh run.
         every_agent_ego: "every agent an ego" augmentation for the training split.
+        train_sample_stride: stride (subsampled steps) between the current steps of the
+            training samples, replacing the preset's ``sample_stride`` for the training split
+            only (1 = every valid current time; the val split keeps the preset's).
+        mirror: left/right mirror augmentation of the training split
+            (:func:`hpp.data.augment.mirror_scenario`; doubles the training set).
+        early_stop_patience: stop when the validation loss has not improved for this many
+            validations (``None``: train every epoch); ``best.ckpt`` is the lowest one either way.
         ablation: paper ablation row of the network (see :mod:`hpp.model.config`), or None.
         model_overrides: ModelConfig fields to replace (e.g. ``{"dropout": 0.0}``).
         loss: loss weights (``collision_weight`` is 0 where the network's Table 11 switch
@@ -78,6 +85,9 @@ class TrainConfig:
     train_batches_per_epoch: int | None = None
     anchor_samples: int = 1000
     every_agent_ego: bool = True
+    train_sample_stride: int | None = None
+    mirror: bool = False
+    early_stop_patience: int | None = None
     ablation: str | None = None
     model_overrides: dict[str, Any] = field(default_factory=dict)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -196,13 +206,15 @@ class HPPDataModuleResumable(pl.LightningDataModule if pl is not None else objec
     Args:
         preset: preset name.
         paths: scenario files/directories, or one directory of shards from `hpp prepare`.
-        batch_size, num_workers, seed, every_agent_ego: see :class:`TrainConfig`.
+        batch_size, num_workers, seed, every_agent_ego, train_sample_stride, mirror: see
+            :class:`TrainConfig` (the last two apply to raw scenario files only).
         max_train_samples, max_val_samples: optional caps (smoke runs, tests).
     """
 
     def __init__(self, preset: str, paths: Sequence[str], batch_size: int, num_workers: int = 0, seed: int = 0,
                  every_agent_ego: bool = True, max_train_samples: int | None = None,
-                 max_val_samples: int | None = None):
+                 max_val_samples: int | None = None, train_sample_stride: int | None = None,
+                 mirror: bool = False):
         _require_lightning()
         super().__init__()
         self.preset_name = preset
@@ -211,6 +223,8 @@ class HPPDataModuleResumable(pl.LightningDataModule if pl is not None else objec
         self.num_workers = num_workers
         self.seed = seed
         self.every_agent_ego = every_agent_ego
+        self.train_sample_stride = train_sample_stride
+        self.mirror = mirror
         self.max_train_samples = max_train_samples
         self.max_val_samples = max_val_samples
         self.train_set = self.val_set = None
@@ -228,10 +242,16 @@ class HPPDataModuleResumable(pl.LightningDataModule if pl is not None else objec
         from hpp.presets import get_preset
         data_cfg = get_preset(self.preset_name).data
         if len(self.paths) == 1 and Path(self.paths[0], "index.json").exists():
+            if self.mirror or self.train_sample_stride is not None:
+                raise ValueError(f"{self.paths[0]} holds prepared shards: mirror and train_sample_stride apply "
+                                 "to raw scenario files only (train on the scenario files instead)")
             self.train_set = ShardDataset(self.paths[0], split="train")
             self.val_set = ShardDataset(self.paths[0], split="val")
         else:
-            self.train_set = ScenarioDataset(self.paths, data_cfg, split="train", every_agent_ego=self.every_agent_ego)
+            train_cfg = (data_cfg if self.train_sample_stride is None
+                         else data_cfg.with_(sample_stride=self.train_sample_stride))
+            self.train_set = ScenarioDataset(self.paths, train_cfg, split="train", every_agent_ego=self.every_agent_ego,
+                                             mirror=self.mirror)
             self.val_set = ScenarioDataset(self.paths, data_cfg, split="val", every_agent_ego=False)
         if self.max_train_samples is not None:
             self.train_set = Subset(self.train_set, range(min(self.max_train_samples, len(self.train_set))))
@@ -323,7 +343,7 @@ def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices
           enable_progress_bar: bool = True) -> Path:
     """Train and return the path of the best checkpoint (``out_dir/checkpoints/best.ckpt``)."""
     _require_lightning()
-    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+    from lightning.pytorch.callbacks import EarlyStopping, LearningRateMonitor, ModelCheckpoint
     from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
     out_dir = Path(out_dir)
@@ -359,7 +379,8 @@ def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices
     pl.seed_everything(cfg.seed, workers=True)
     module = HPPLightningModule(cfg)
     datamodule = HPPDataModuleResumable(cfg.preset, data, cfg.batch_size, cfg.num_workers, cfg.seed,
-                                        cfg.every_agent_ego, max_train_samples, max_val_samples)
+                                        cfg.every_agent_ego, max_train_samples, max_val_samples,
+                                        train_sample_stride=cfg.train_sample_stride, mirror=cfg.mirror)
     if resume:
         loader_states = saved_fit_loop.get("state_dict", {}).get("combined_loader", [])
         datamodule.resume_loader_state = loader_states[0] if loader_states else None
@@ -382,7 +403,9 @@ def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices
         # (the resumed part continues from the last checkpoint, hpp.viz.training.read_metrics).
         logger=[CSVLogger(out_dir, name="logs", version="", flush_logs_every_n_steps=1),
                 TensorBoardLogger(out_dir, name="tb", version="")],
-        callbacks=[step_ckpt, best_ckpt, LearningRateMonitor("step")],
+        callbacks=[step_ckpt, best_ckpt, LearningRateMonitor("step")]
+        + ([EarlyStopping("val/loss", patience=cfg.early_stop_patience, mode="min")]
+           if cfg.early_stop_patience is not None else []),
         limit_val_batches=limit_val_batches, val_check_interval=val_check_interval, log_every_n_steps=1,
         limit_train_batches=cfg.train_batches_per_epoch or 1.0, plugins=[_atomic_checkpoint_io()])
     trainer.fit(module, datamodule=datamodule, ckpt_path=str(last) if resume else None)

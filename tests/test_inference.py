@@ -2,18 +2,21 @@
 before a later network switch existed loads with that switch off."""
 from __future__ import annotations
 
+import pytest
 import torch
 
 from hpp.inference import LATER_SWITCHES, load_checkpoint
-from hpp.paths import DEFAULT_CHECKPOINT
+from hpp.paths import DEFAULT_CHECKPOINT, TINY_CHECKPOINT
 from hpp.presets import build_model, get_preset
 
 
-def test_shipped_checkpoint_loads_with_every_weight():
-    model, preset = load_checkpoint()
-    state = torch.load(DEFAULT_CHECKPOINT, map_location="cpu", weights_only=False)["state_dict"]
+@pytest.mark.parametrize("path, name", [(TINY_CHECKPOINT, "tiny"), (DEFAULT_CHECKPOINT, "womd_small")])
+def test_shipped_checkpoints_load_with_every_weight(path, name):
+    model, preset = load_checkpoint(path)
+    state = torch.load(path, map_location="cpu", weights_only=False)["state_dict"]
     assert set(model.state_dict()) == set(state)
-    assert not model.training and preset.name == "tiny"
+    assert not model.training and preset.name == name
+    assert path.stat().st_size < 25e6
 
 
 def test_checkpoint_without_a_later_switch_loads_with_it_off(tmp_path):
@@ -48,7 +51,7 @@ def test_shipped_checkpoint_beats_constant_velocity_on_real_val_samples(shared_d
     from hpp.inference import constant_velocity, predict
     from hpp.metrics.suite import EvalSuite
 
-    model, preset = load_checkpoint()
+    model, preset = load_checkpoint(TINY_CHECKPOINT)
     dataset = ScenarioDataset(shared_data / "womd", preset.data, split="val")
     loader = DataLoader(Subset(dataset, range(48)), batch_size=16, collate_fn=collate)
     ours, cv_suite = EvalSuite(preset.data), EvalSuite(preset.data)

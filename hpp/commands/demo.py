@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
         model, preset = load_checkpoint(checkpoint)
     else:
         print(f"      (no checkpoint at {checkpoint}: the model steps are skipped)")
-        preset = get_preset("tiny")
+        preset = get_preset("womd_small")
     data_cfg = preset.data
 
     print(f"[2/6] features ({preset.name} preset) at step {scenario.current_index}, ego = sdc")

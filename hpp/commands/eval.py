@@ -18,7 +18,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--checkpoint", default=None, help="checkpoint (default: the shipped one)")
     parser.add_argument("--data", nargs="+", required=True, metavar="PATH")
     parser.add_argument("--out", required=True, metavar="metrics.json")
-    parser.add_argument("--preset", default=None, help="preset (default: the checkpoint's; tiny for baselines)")
+    parser.add_argument("--preset", default=None, help="preset (default: the checkpoint's; womd_small for baselines)")
     parser.add_argument("--split", default=None, choices=["train", "val"], help="only this split")
     parser.add_argument("--refine", action=argparse.BooleanOptionalAction, default=False,
                         help="refine the plan with hybrid-prediction guidance")
@@ -32,6 +32,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--max-samples", type=int, default=None)
     parser.add_argument("--num-workers", type=int, default=0)
+    parser.add_argument("--device", default="cpu", help="where the network runs (cpu, cuda, ...); the metrics "
+                        "and the refinement run on the CPU")
     parser.set_defaults(func=run)
 
 
@@ -52,11 +54,12 @@ def run(args: argparse.Namespace) -> int:
         except (FileNotFoundError, ValueError) as error:
             print(f"hpp eval: {error}", file=sys.stderr)
             return 2
+        model = model.to(args.device)
         if args.preset and args.preset != preset.name:
             print(f"hpp eval: checkpoint is preset {preset.name!r}, not {args.preset!r}", file=sys.stderr)
             return 2
     else:
-        preset = get_preset(args.preset or "tiny")
+        preset = get_preset(args.preset or "womd_small")
     data_cfg = preset.data
     dataset = ScenarioDataset(args.data, data_cfg, split=args.split)
     if args.max_samples is not None:
@@ -133,9 +136,10 @@ def _compare_guidance(args: argparse.Namespace, model, preset, dataset, loader) 
     suites = {name: EvalSuite(data_cfg) for name in names}
     fallbacks = dict.fromkeys(names[1:], 0)
     configs = {g: preset.refine.for_guidance(g) for g in names[1:]}
-    per_sample = {name: {"collision": [], "l2_1s": [], "l2_3s": []} for name in names}
     scenarios: list[str] = []
-    steps = {"l2_1s": round(1.0 / data_cfg.dt) - 1, "l2_3s": round(3.0 / data_cfg.dt) - 1}
+    # L2 at 1 and 3 s, and at 5 s where the plan reaches it (Table 6).
+    steps = {f"l2_{s}s": round(s / data_cfg.dt) - 1 for s in (1, 3, 5) if round(s / data_cfg.dt) <= data_cfg.plan_steps}
+    per_sample = {name: {"collision": [], **{key: [] for key in steps}} for name in names}
 
     def record(name: str, batch, plan) -> None:
         outcome = planning_per_sample(batch, plan)
@@ -147,13 +151,14 @@ def _compare_guidance(args: argparse.Namespace, model, preset, dataset, loader) 
 
     for batch in tqdm(loader, desc="eval (guidance)", unit="batch", file=sys.stderr):
         with torch.no_grad():
-            output = model(batch)
-        pred = prediction_from_output(output, agent_occupancy=True)
+            output = model(batch.to(args.device))
+        pred = prediction_from_output(output, agent_occupancy=True).to("cpu")
+        network_plan = output.plan.float().cpu()
         scenarios += list(batch.scenario_id)
         suites["raw"].update(batch, pred.trajectories, pred.scores, pred.plan, pred.occupancy, None, None)
         record("raw", batch, pred.plan)
         for g, cfg in configs.items():
-            result = refine_batch(output.plan.float(), pred, batch, data_cfg, cfg)
+            result = refine_batch(network_plan, pred, batch, data_cfg, cfg)
             fallbacks[g] += result.num_fallback
             plan = result.plan[..., :2]
             # Only the plan differs between the rows: the prediction metrics are the raw row's.
@@ -180,10 +185,10 @@ def _compare_guidance(args: argparse.Namespace, model, preset, dataset, loader) 
     print(f"\nPaired differences, mean [95 % interval, scenario bootstrap over "
           f"{len(set(scenarios))} scenarios]: collision in percentage points, L2 in m")
     for name, diff in paired.items():
-        c, a, b = diff["collision"], diff["l2_1s"], diff["l2_3s"]
-        print(f"{name:>22}: collision {100 * c['mean']:+.2f} [{100 * c['low']:+.2f}, {100 * c['high']:+.2f}]"
-              f"  L2@1s {a['mean']:+.3f} [{a['low']:+.3f}, {a['high']:+.3f}]"
-              f"  L2@3s {b['mean']:+.3f} [{b['low']:+.3f}, {b['high']:+.3f}]")
+        c = diff["collision"]
+        l2 = "".join(f"  L2@{key[3:]} {d['mean']:+.3f} [{d['low']:+.3f}, {d['high']:+.3f}]"
+                     for key, d in diff.items() if key.startswith("l2_"))
+        print(f"{name:>22}: collision {100 * c['mean']:+.2f} [{100 * c['low']:+.2f}, {100 * c['high']:+.2f}]{l2}")
     print(f"{suites['raw'].num_samples} samples, {len(dataset.skipped)} skipped inputs; "
           f"refinement fallbacks {fallbacks}; wrote {args.out}")
     return 0

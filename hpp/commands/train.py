@@ -19,6 +19,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--num-workers", type=int, default=0)
     parser.add_argument("--no-every-agent-ego", action="store_true", help="train on the recorded ego only")
+    parser.add_argument("--train-sample-stride", type=int, default=None,
+                        help="steps between training current times (1 = every valid one; default: the preset's)")
+    parser.add_argument("--mirror", action="store_true",
+                        help="left/right mirror augmentation of the training split (doubles it)")
+    parser.add_argument("--early-stop-patience", type=int, default=None,
+                        help="stop after this many validations without a lower val loss")
     parser.add_argument("--devices", default="1", help="devices per node (int or 'auto')")
     parser.add_argument("--num-nodes", type=int, default=1)
     parser.add_argument("--strategy", default="auto", help="e.g. ddp, ddp_spawn, auto")
@@ -61,7 +67,9 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = TrainConfig(preset=args.preset, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                       warmup_epochs=args.warmup_epochs, seed=args.seed, num_workers=args.num_workers,
-                      every_agent_ego=not args.no_every_agent_ego, checkpoint_every_n_steps=args.checkpoint_every,
+                      every_agent_ego=not args.no_every_agent_ego, train_sample_stride=args.train_sample_stride,
+                      mirror=args.mirror, early_stop_patience=args.early_stop_patience,
+                      checkpoint_every_n_steps=args.checkpoint_every,
                       train_batches_per_epoch=args.train_batches_per_epoch, anchor_samples=args.anchor_samples,
                       ablation=args.ablation, model_overrides=_field_values(args.model_override),
                       loss=LossConfig(**_field_values(args.loss_override)))

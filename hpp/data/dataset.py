@@ -25,6 +25,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from hpp.config import DataConfig, get_data_config
+from hpp.data.augment import mirror_scenario
 from hpp.data.batch import HPPSample, collate
 from hpp.data.features import build_sample
 from hpp.data.readers import iter_scenario_files, read_scenarios
@@ -64,10 +65,14 @@ class ScenarioDataset(Dataset):
     every scenario once; unreadable files are logged and listed in :attr:`skipped`) and then
     shipped to the workers. Each worker keeps the last scenario it read (and, for multi-record
     files, an open reader positioned after it, so ascending access inside a file streams).
+
+    ``mirror`` (training augmentation, :func:`hpp.data.augment.mirror_scenario`): the dataset
+    holds every sample twice, items ``len(index)`` and beyond being the left/right mirror image
+    of the first half (deterministic, so a resumed run sees the same items).
     """
 
     def __init__(self, paths: Iterable[str | os.PathLike] | str | os.PathLike, cfg: DataConfig | str,
-                 split: str | None = None, every_agent_ego: bool = False):
+                 split: str | None = None, every_agent_ego: bool = False, mirror: bool = False):
         _check_split(split)
         if isinstance(paths, (str, os.PathLike)):
             paths = [paths]
@@ -75,6 +80,7 @@ class ScenarioDataset(Dataset):
         self.cfg = _as_config(cfg)
         self.split = split
         self.every_agent_ego = every_agent_ego
+        self.mirror = mirror
         self._index: list[tuple[int, int, int, int]] | None = None
         self.skipped: list[dict[str, Any]] = []
         self._reset_cache()
@@ -83,10 +89,11 @@ class ScenarioDataset(Dataset):
         self._cached_key: tuple[int, int] | None = None
         self._cached: Scenario | None = None
         self._reader: tuple[int, int, Iterator[Scenario]] | None = None  # (file, next record, iterator)
+        self._mirrored: tuple[tuple[int, int], Scenario] | None = None
 
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
-        state.update(_cached_key=None, _cached=None, _reader=None)
+        state.update(_cached_key=None, _cached=None, _reader=None, _mirrored=None)
         return state
 
     @property
@@ -113,7 +120,7 @@ class ScenarioDataset(Dataset):
         return index
 
     def __len__(self) -> int:
-        return len(self.index)
+        return len(self.index) * (2 if self.mirror else 1)
 
     def scenario(self, file_id: int, record: int) -> Scenario:
         if self._cached_key == (file_id, record):
@@ -127,9 +134,20 @@ class ScenarioDataset(Dataset):
         self._cached_key, self._cached = (file_id, record), scenario
         return scenario
 
+    def mirrored_scenario(self, file_id: int, record: int) -> Scenario:
+        """:func:`~hpp.data.augment.mirror_scenario` of :meth:`scenario`, kept like it."""
+        if self._mirrored is None or self._mirrored[0] != (file_id, record):
+            self._mirrored = ((file_id, record), mirror_scenario(self.scenario(file_id, record)))
+        return self._mirrored[1]
+
     def __getitem__(self, item: int) -> HPPSample:
+        item = int(item) + (len(self) if item < 0 else 0)
+        if not 0 <= item < len(self):
+            raise IndexError(f"item out of range for a dataset of {len(self)} samples")
+        mirrored, item = divmod(item, len(self.index))
         file_id, record, current_index, ego_row = self.index[item]
-        return build_sample(self.scenario(file_id, record), current_index, ego_row, self.cfg)
+        scenario = self.mirrored_scenario(file_id, record) if mirrored else self.scenario(file_id, record)
+        return build_sample(scenario, current_index, ego_row, self.cfg)
 
 
 class ShardDataset(Dataset):

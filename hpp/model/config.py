@@ -294,6 +294,9 @@ MODEL_PRESETS: dict[str, dict[str, Any]] = {
     "womd_occflow": {},
     "nuscenes": {},
     "carla": {},
+    # Table 12 geometry, narrow network (see docs/model_card_womd_small.md for every difference).
+    "womd_small": {"d_model": 64, "num_heads": 4, "ffn_dim": 128, "encoder_layers": 1, "bev_blocks": 1,
+                   "occ_dims": (64, 32, 16), "window": 4, "mode2occ_points": 2},
     "tiny": {"d_model": 64, "num_heads": 4, "ffn_dim": 128, "encoder_layers": 1, "bev_blocks": 1,
              "occ_dims": (64, 32, 16), "window": 4, "mode2occ_points": 2, "pe_range_m": 100.0},
 }

@@ -95,7 +95,8 @@ def _real_batches(shared_data, n_samples=48):
     from hpp.data.batch import collate
     from hpp.data.dataset import ScenarioDataset
     from hpp.inference import constant_velocity, load_checkpoint, predict
-    model, preset = load_checkpoint()
+    from hpp.paths import TINY_CHECKPOINT
+    model, preset = load_checkpoint(TINY_CHECKPOINT)
     dataset = ScenarioDataset(shared_data / "womd", preset.data, split="val")
     loader = DataLoader(Subset(dataset, range(n_samples)), batch_size=16, collate_fn=collate)
     out = []

@@ -210,3 +210,20 @@ def test_a_run_saved_before_the_mask_prior_resumes_with_its_own_network_and_loss
     assert saved["model_overrides"] == {"occ_mask_prior": False}
     assert saved["loss"]["mask_supervision"] == "blended"
     assert not any("mask_prior" in key for key in final["state_dict"])
+
+
+def test_training_sample_stride_and_mirror_shape_the_training_split_only(womd_pickles, tmp_path):
+    from hpp.train import HPPDataModuleResumable
+
+    files = [str(p) for p in womd_pickles[:6]]
+    plain = HPPDataModuleResumable("tiny", files, batch_size=2, every_agent_ego=False)
+    dense = HPPDataModuleResumable("tiny", files, batch_size=2, every_agent_ego=False, train_sample_stride=1,
+                                   mirror=True)
+    plain.setup(), dense.setup()
+    assert len(plain.train_set) > 0
+    # Every current time (stride 1 instead of the preset's 5), each sample also mirrored.
+    assert len(dense.train_set) == 2 * len(dense.train_set.index) > 8 * len(plain.train_set)
+    assert len(dense.val_set) == len(plain.val_set)      # validation keeps the preset's samples
+    (tmp_path / "index.json").write_text("{}")
+    with pytest.raises(ValueError, match="prepared shards"):
+        HPPDataModuleResumable("tiny", [str(tmp_path)], batch_size=2, mirror=True).setup()

@@ -51,6 +51,7 @@ def main(argv=None) -> int:
     parser.add_argument("--split", default="val")
     parser.add_argument("--out", required=True, help="markdown file (a .json is written beside it)")
     parser.add_argument("--batch-size", type=int, default=16)
+    parser.add_argument("--checkpoint", default=None, help="HPP checkpoint (default: the shipped default)")
     args = parser.parse_args(argv)
 
     from torch.utils.data import DataLoader
@@ -60,7 +61,7 @@ def main(argv=None) -> int:
     from hpp.inference import constant_velocity, load_checkpoint, predict
     from hpp.metrics.suite import EvalSuite, motion_targets
 
-    model, preset = load_checkpoint()
+    model, preset = load_checkpoint(args.checkpoint)
     cfg = preset.data
     dataset = ScenarioDataset(args.data, cfg, split=args.split)
     loader = DataLoader(dataset, batch_size=args.batch_size, collate_fn=collate)
