@@ -22,13 +22,14 @@ from hpp.layers import MLP, PointNetEncoder, sine_embed_2d
 from hpp.model.config import ModelConfig
 from hpp.model.fusion import MarginalFusion, to_grid_coords
 from hpp.model.gtformer import GTLayer, shrink_last_layer
+from hpp.model.outputs import LevelOutput, SceneContext
 
 _ROUTE_SCALE = (0.1, 0.1, 1.0, 10.0, 0.02, 1.0 / 30.0)
 
 
 class EgoPlanner(nn.Module):
-    """``forward(inputs, ctx, query, traj, scores) -> plan (B, T_p, 3)`` with GTFormer's last
-    level ``query (B, N, M, D)``, ``traj (B, N, M, T, 2)``, ``scores (B, N, M)``."""
+    """``forward(inputs, ctx, policy, base) -> plan (B, T_p, 3)`` with GTFormer's last level
+    ``policy`` (:class:`~hpp.model.outputs.LevelOutput`: its ``query``, ``traj`` and ``scores``)."""
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -79,9 +80,11 @@ class EgoPlanner(nn.Module):
         extended = torch.cat((ego_status, heading[:, None]), dim=-1)        # column -1 = heading
         return extended[:, self.status_columns]
 
-    def forward(self, inputs, ctx, query, traj, scores, base) -> torch.Tensor:
+    def forward(self, inputs: dict[str, torch.Tensor], ctx: SceneContext, policy: LevelOutput,
+                base: torch.Tensor) -> torch.Tensor:
         """``base (B, T_p, 2)``: the ego's constant-velocity extrapolation; the decoder outputs
         offsets from it (and the heading directly), like the GTFormer decoders."""
+        query, traj, scores = policy.query, policy.traj, policy.scores
         b, n, m, d = query.shape
         h_e = self.context(inputs)
         q_e = self.query(torch.cat((query[:, 0], h_e[:, None].expand(b, m, d)), dim=-1)).amax(dim=1)
@@ -89,10 +92,10 @@ class EgoPlanner(nn.Module):
         gt_tokens = gt_mask = ref = None
         if self.cfg.planner_motion:
             traj_sel = traj.index_select(3, self.occ_index)
-            gt_tokens = self.gt_fusion(query, traj_sel, scores, ctx["q_agent"])
+            gt_tokens = self.gt_fusion(query, traj_sel, scores, ctx.q_agent)
             not_ego = torch.ones(n, dtype=torch.bool, device=query.device)
             not_ego[0] = False
-            gt_mask = (ctx["agent_valid"] & not_ego)[:, None, :]
+            gt_mask = (ctx.agent_valid & not_ego)[:, None, :]
         if self.cfg.planner_occ:
             best = scores[:, 0].argmax(dim=-1)                                        # (B,)
             ego_traj = traj[:, 0].detach()[torch.arange(b, device=traj.device), best]   # (B, T, 2)

@@ -31,6 +31,7 @@ from hpp.layers import (FFN, MLP, AttentionBlock, DeformableCrossAttention, Mult
                         sine_embed_2d)
 from hpp.model.config import NUM_AGENT_TYPES, ModelConfig
 from hpp.model.fusion import MarginalFusion, to_grid_coords
+from hpp.model.outputs import LevelOutput, SceneContext
 
 #: Typical speed (m/s) per agent type used for the default anchor fan:
 #: UNSET, VEHICLE, PEDESTRIAN, CYCLIST, OTHER.
@@ -64,9 +65,9 @@ def gt_key_mask(agent_valid: torch.Tensor, num_modes: int) -> torch.Tensor:
 class GTLayer(nn.Module):
     """One reasoning layer (Fig. 4a); the Ego Planner reuses it without Mode2Mode.
 
-    ``forward(q (B, Nq, Mq, D), ctx, gt_tokens (B, N, D) | None, gt_mask (B, Nq*Mq, N) | None,
-    ref (B, Nq, Mq, R, 2) | None)``; ``ctx`` holds ``q_agent``, ``agent_valid``, ``q_map``,
-    ``map_valid`` and ``h_occ (B, D, h, w)``.
+    ``forward(q (B, Nq, Mq, D), ctx: SceneContext, gt_tokens (B, N, D) | None,
+    gt_mask (B, Nq*Mq, N) | None, ref (B, Nq, Mq, R, 2) | None)``; a layer with Mode2Occ needs
+    ``ctx.h_occ``.
     """
 
     def __init__(self, cfg: ModelConfig, mode2mode: bool, gt: bool, occ: bool):
@@ -86,19 +87,19 @@ class GTLayer(nn.Module):
         self.norm = nn.LayerNorm(d)
         self.ffn = FFN(d, cfg.ffn_dim, p)
 
-    def forward(self, q: torch.Tensor, ctx: dict[str, torch.Tensor], gt_tokens=None, gt_mask=None,
+    def forward(self, q: torch.Tensor, ctx: SceneContext, gt_tokens=None, gt_mask=None,
                 ref=None) -> torch.Tensor:
         b, n, m, d = q.shape
         if self.has_mode2mode:
             x = self.mode2mode(q.reshape(b * n, m, d), q.reshape(b * n, m, d)).reshape(b, n * m, d)
         else:
             x = q.reshape(b, n * m, d)
-        f_a = self.agent_attn(x, ctx["q_agent"], mask=ctx["agent_valid"][:, None, :])
+        f_a = self.agent_attn(x, ctx.q_agent, mask=ctx.agent_valid[:, None, :])
         if self.has_gt:
             f_a = f_a + self.gt_attn(x, gt_tokens, mask=gt_mask)
-        parts = [f_a, self.map_attn(x, ctx["q_map"], mask=ctx["map_valid"][:, None, :])]
+        parts = [f_a, self.map_attn(x, ctx.q_map, mask=ctx.map_valid[:, None, :])]
         if self.has_occ:
-            parts.append(self.occ_attn(x, ctx["h_occ"], ref.reshape(b, n * m, ref.shape[-2], 2)))
+            parts.append(self.occ_attn(x, ctx.h_occ, ref.reshape(b, n * m, ref.shape[-2], 2)))
         x = self.norm(x + self.drop(self.fuse(torch.cat(parts, dim=-1))))
         return self.ffn(x).view(b, n, m, d)
 
@@ -218,18 +219,18 @@ class GTFormer(nn.Module):
         grid coordinates and detached: ``(B, N, M, T_occ, 2)``."""
         return to_grid_coords(traj.detach().index_select(3, self.occ_index), self.cfg)
 
-    def level(self, k: int, q: torch.Tensor, ctx: dict[str, torch.Tensor], base: torch.Tensor,
-              prev: dict[str, torch.Tensor] | None = None):
-        """Run reasoning level ``k`` on queries ``q (B, N, M, D)``; ``prev`` holds level k-1's
-        ``query``, ``traj`` and ``scores``. Returns ``(query, traj, log_sigma, scores)``."""
+    def level(self, k: int, q: torch.Tensor, ctx: SceneContext, base: torch.Tensor,
+              prev: LevelOutput | None = None) -> LevelOutput:
+        """Run reasoning level ``k`` on queries ``q (B, N, M, D)`` (level k-1's queries, or the
+        initial ones at k = 0); ``prev``: level k-1's output (``None`` at k = 0)."""
         layer = self.layers[k]
         gt_tokens = gt_mask = ref = None
         if layer.has_gt:
-            traj_sel = prev["traj"].index_select(3, self.occ_index)
-            gt_tokens = self.gt_fusion[k - 1](prev["query"], traj_sel, prev["scores"], ctx["q_agent"])
-            gt_mask = gt_key_mask(ctx["agent_valid"], q.shape[2])
+            traj_sel = prev.traj.index_select(3, self.occ_index)
+            gt_tokens = self.gt_fusion[k - 1](prev.query, traj_sel, prev.scores, ctx.q_agent)
+            gt_mask = gt_key_mask(ctx.agent_valid, q.shape[2])
         if layer.has_occ:
-            ref = self.occ_refs(prev["traj"])
+            ref = self.occ_refs(prev.traj)
         q = layer(q, ctx, gt_tokens, gt_mask, ref)
         traj, log_sigma, scores = self.decoders[k](q, base)
-        return q, traj, log_sigma, scores
+        return LevelOutput(query=q, traj=traj, log_sigma=log_sigma, scores=scores)

@@ -16,6 +16,7 @@ marginal predictions, so level 0 has to come first):
 """
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import torch
@@ -28,7 +29,7 @@ from hpp.model.config import NUM_AGENT_TYPES, ModelConfig
 from hpp.model.ego_planner import EgoPlanner
 from hpp.model.gtformer import GTFormer, OccupancyFusion
 from hpp.model.ms_occformer import MSOccFormer
-from hpp.model.outputs import HPPOutput
+from hpp.model.outputs import HPPOutput, OccFormerOutput, SceneContext
 from hpp.model.scene_encoder import SceneEncoder
 
 #: ``HPPBatch`` fields the network reads (in this order for :class:`HPPExportable`).
@@ -60,12 +61,12 @@ class HPP(nn.Module):
     def set_anchors_from_endpoints(self, endpoints, types, seed: int = 0) -> None:
         self.gtformer.set_anchors_from_endpoints(endpoints, types, seed)
 
-    def h_occ_probability(self, occ: dict[str, torch.Tensor]) -> torch.Tensor:
+    def h_occ_probability(self, occ: OccFormerOutput) -> torch.Tensor:
         """``(B, T_occ, h, w)`` occupancy probabilities H_occ is built from (see
         ``ModelConfig.h_occ_source``)."""
         if self.cfg.h_occ_source == "decode":
-            return torch.sigmoid(occ["joint_logits_decode"])
-        joint = torch.sigmoid(occ["joint_logits"])                             # (B, T, H, W)
+            return torch.sigmoid(occ.joint_logits_decode)
+        joint = torch.sigmoid(occ.joint_logits)                                # (B, T, H, W)
         hw = self.cfg.decode_hw
         if tuple(joint.shape[-2:]) == tuple(hw):
             return joint
@@ -79,12 +80,14 @@ class HPP(nn.Module):
         return self.run(inputs)
 
     def run(self, inputs: dict[str, torch.Tensor]) -> HPPOutput:
+        """The network on ``inputs`` (:data:`MODEL_INPUTS` by name, as the batch's fields; the
+        plug-in BEV backbone may read more)."""
         cfg = self.cfg
         agent_valid = inputs["agent_valid"]
         q_agent, q_map = self.scene_encoder(inputs)
         q_b = self.bev_encoder(inputs)
-        ctx = {"q_agent": q_agent, "agent_valid": agent_valid, "q_map": q_map,
-               "map_valid": inputs["map_valid"]}
+        ctx = SceneContext(q_agent=q_agent, agent_valid=agent_valid, q_map=q_map,
+                           map_valid=inputs["map_valid"])
         last = inputs["agent_history"][:, :, -1]
         pose = last[..., AGENT_POSE]
         # Constant-velocity extrapolation (B, N, T, 2): the base the trajectory and plan decoders
@@ -93,30 +96,26 @@ class HPP(nn.Module):
         base = last[..., None, AGENT_XY] + last[..., None, AGENT_VELOCITY] * horizon[:, None]
         gt = self.gtformer
         intention = gt.intention_points(inputs["agent_type"], pose)
-        q = gt.init_queries(q_agent, intention)
-        trajs, sigmas, scores = [], [], []
-        q, traj, log_sigma, score = gt.level(0, q, ctx, base)
-        trajs.append(traj); sigmas.append(log_sigma); scores.append(score)
+        levels = [gt.level(0, gt.init_queries(q_agent, intention), ctx, base)]
 
         joint_valid = agent_valid & self.occ_type_table[inputs["agent_type"]]
         if not cfg.occ_include_ego:
             joint_valid = torch.cat((torch.zeros_like(joint_valid[:, :1]), joint_valid[:, 1:]), dim=1)
-        occ = self.occformer(q_b, q_agent, agent_valid, joint_valid, q,
-                             traj.index_select(3, self.occ_index), score, last[..., AGENT_SIZE])
-        ctx["h_occ"] = self.occ_fusion(self.h_occ_probability(occ), self.occformer.grid_pe,
-                                       occ["q_occ"])
+        first = levels[0]
+        occ = self.occformer(q_b, q_agent, agent_valid, joint_valid, first.query,
+                             first.traj.index_select(3, self.occ_index), first.scores, last[..., AGENT_SIZE])
+        ctx = replace(ctx, h_occ=self.occ_fusion(self.h_occ_probability(occ), self.occformer.grid_pe, occ.q_occ))
         for k in range(1, cfg.num_levels):
-            prev = {"query": q, "traj": traj, "scores": score}
-            q, traj, log_sigma, score = gt.level(k, q, ctx, base, prev)
-            trajs.append(traj); sigmas.append(log_sigma); scores.append(score)
-        plan = self.planner(inputs, ctx, q, traj, score, base[:, 0, :cfg.plan_steps])
-        return HPPOutput(trajectories=torch.stack(trajs), log_sigma=torch.stack(sigmas),
-                         scores=torch.stack(scores), occ_agent_logits=occ["agent_logits"],
-                         occ_joint_logits=occ["joint_logits"],
-                         attention_mask_logits=occ["mask_logits"], plan=plan,
-                         occ_agent_logits_decode=occ["agent_logits_decode"],
-                         occ_joint_logits_decode=occ["joint_logits_decode"],
-                         mask_head_logits=occ["mask_head_logits"])
+            levels.append(gt.level(k, levels[-1].query, ctx, base, levels[-1]))
+        plan = self.planner(inputs, ctx, levels[-1], base[:, 0, :cfg.plan_steps])
+        return HPPOutput(trajectories=torch.stack([lv.traj for lv in levels]),
+                         log_sigma=torch.stack([lv.log_sigma for lv in levels]),
+                         scores=torch.stack([lv.scores for lv in levels]), occ_agent_logits=occ.agent_logits,
+                         occ_joint_logits=occ.joint_logits,
+                         attention_mask_logits=occ.mask_logits, plan=plan,
+                         occ_agent_logits_decode=occ.agent_logits_decode,
+                         occ_joint_logits_decode=occ.joint_logits_decode,
+                         mask_head_logits=occ.mask_head_logits)
 
 
 class HPPExportable(nn.Module):

@@ -46,6 +46,7 @@ from torch import nn
 from hpp.layers import MLP, SWMCABlock, TransformerDecoderLayer, sine_embed_2d
 from hpp.model.config import ModelConfig
 from hpp.model.fusion import MarginalFusion, grid_cell_positions
+from hpp.model.outputs import OccFormerOutput
 
 #: Logit used where no agent counts in the joint occupancy.
 EMPTY_LOGIT = -1.0e4
@@ -73,16 +74,14 @@ def _heads(dim: int, max_heads: int) -> int:
 
 
 class MSOccFormer(nn.Module):
-    """``forward(q_b, q_agent, agent_valid, joint_valid, q_modes, traj_occ, scores, agent_size) -> dict``.
+    """``forward(q_b, q_agent, agent_valid, joint_valid, q_modes, traj_occ, scores, agent_size)
+    -> OccFormerOutput``.
 
     Inputs: ``q_b (B, h, w, D)``; ``q_agent (B, N, D)``; ``agent_valid (B, N)``;
     ``joint_valid (B, N)`` agents that count in the joint occupancy; ``q_modes (B, N, M, D)``,
     ``traj_occ (B, N, M, T_occ, 2)`` and ``scores (B, N, M)`` of GTFormer level 0;
     ``agent_size (B, N, 2)`` [length, width] (for the trajectory prior).
-    Returns ``q_occ (B, h, w, D)``, ``agent_logits_decode (B, T_occ, h, w, N)`` (or None),
-    ``joint_logits_decode (B, T_occ, h, w)``, ``agent_logits``/``joint_logits`` at ``H x W``,
-    ``mask_logits`` (the blended masks M^l) and ``mask_head_logits`` (each scale's own head
-    M^^l), both lists per scale, coarsest first, ``(B, T_occ, h_l, w_l, N)``.
+    Returns an :class:`~hpp.model.outputs.OccFormerOutput` (its fields are documented there).
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -175,7 +174,8 @@ class MSOccFormer(nn.Module):
         m = (prob.detach() > self.thr) & valid
         return m | (~m.any(dim=-1, keepdim=True) & valid)
 
-    def forward(self, q_b, q_agent, agent_valid, joint_valid, q_modes, traj_occ, scores, agent_size=None):
+    def forward(self, q_b, q_agent, agent_valid, joint_valid, q_modes, traj_occ, scores,
+                agent_size=None) -> OccFormerOutput:
         cfg = self.cfg
         b = q_b.shape[0]
         L = cfg.occ_scales
@@ -246,7 +246,6 @@ class MSOccFormer(nn.Module):
             mask_logits = [torch.stack(m, dim=1) for m in mask_terms]              # (B, T, h_l, w_l, N)
             mask_logits[1:] = [torch.logit(p, eps=1e-6) for p in mask_logits[1:]]
             head_logits = [mask_logits[0]] + [torch.stack(m, dim=1) for m in head_terms[1:]]
-        out = {"q_occ": q_occ, "mask_logits": mask_logits, "mask_head_logits": head_logits}
         full = (cfg.grid_height, cfg.grid_width)
         finest = torch.stack(finest, dim=1)                                        # (B, T, h, w, C)
         if cfg.occ_agent_conditioned:
@@ -265,14 +264,16 @@ class MSOccFormer(nn.Module):
                 up = torch.addcmul(up, log_prior(mixture), self.prior_weight)
             empty = torch.full((), EMPTY_LOGIT, dtype=logits.dtype, device=logits.device)
             count = joint_valid[:, None, :, None, None]
-            out["agent_logits_decode"] = logits.permute(0, 1, 3, 4, 2)
-            out["agent_logits"] = up.permute(0, 1, 3, 4, 2)
-            out["joint_logits_decode"] = torch.where(count, logits, empty).amax(dim=2)
-            out["joint_logits"] = torch.where(count, up, empty).amax(dim=2)
+            agent_logits_decode = logits.permute(0, 1, 3, 4, 2)
+            agent_logits = up.permute(0, 1, 3, 4, 2)
+            joint_logits_decode = torch.where(count, logits, empty).amax(dim=2)
+            joint_logits = torch.where(count, up, empty).amax(dim=2)
         else:
             logits = self.joint_head(finest)[..., 0]                               # (B, T, h, w)
-            out["agent_logits_decode"] = None
-            out["agent_logits"] = None
-            out["joint_logits_decode"] = logits
-            out["joint_logits"] = F.interpolate(logits, size=full, mode="bilinear", align_corners=False)
-        return out
+            agent_logits_decode = agent_logits = None
+            joint_logits_decode = logits
+            joint_logits = F.interpolate(logits, size=full, mode="bilinear", align_corners=False)
+        return OccFormerOutput(q_occ=q_occ, joint_logits_decode=joint_logits_decode,
+                               joint_logits=joint_logits, agent_logits_decode=agent_logits_decode,
+                               agent_logits=agent_logits, mask_logits=mask_logits,
+                               mask_head_logits=head_logits)
