@@ -353,6 +353,196 @@ def _scatter(num_frames: int, cells: int, frame: np.ndarray, lin: np.ndarray, in
     return out.reshape(shape)
 
 
+@dataclass(frozen=True)
+class _StepTable:
+    """The native steps every output needs, as the columns of one ``(N, S)`` table (each step
+    once), and the tracks' states there.
+
+    current: the column of the current step; history: ``(T_hist,)`` the columns of the input
+    raster's offsets; occupancy: ``(T_occ,)`` the occupancy frames'; origin: ``(T_occ,)`` the
+    flow origins' (frame - ``flow_interval``). states: ``(N, S, 9)`` (steps outside the log
+    clipped to it); valid: ``(N, S)`` bool, False outside the log.
+    """
+    current: int
+    history: np.ndarray
+    occupancy: np.ndarray
+    origin: np.ndarray
+    states: np.ndarray
+    valid: np.ndarray
+
+
+def _step_table(scenario: Scenario, current_index: int, cfg: DataConfig) -> _StepTable:
+    stride = cfg.native_stride(scenario.dt)
+    num_frames, num_log_steps = cfg.num_occupancy_frames, scenario.num_steps
+    hist_steps = current_index + np.asarray(cfg.raster_history, dtype=np.int64) * stride
+    occ_steps = current_index + np.asarray(cfg.occupancy_frames, dtype=np.int64) * stride
+    origin_steps = occ_steps - cfg.flow_interval * stride
+    steps, inverse = np.unique(np.concatenate([[current_index], hist_steps, occ_steps, origin_steps]),
+                               return_inverse=True)
+    in_log = (steps >= 0) & (steps < num_log_steps)
+    clipped = np.clip(steps, 0, num_log_steps - 1)
+    n_hist = len(hist_steps)
+    return _StepTable(current=inverse[0], history=inverse[1:1 + n_hist],
+                      occupancy=inverse[1 + n_hist:1 + n_hist + num_frames],
+                      origin=inverse[1 + n_hist + num_frames:],
+                      states=scenario.states[:, clipped], valid=scenario.valid[:, clipped] & in_log[None])
+
+
+@dataclass(frozen=True)
+class _BoxPoses:
+    """Every track's box at every column of the :class:`_StepTable`, in continuous ego-frame
+    pixel units.
+
+    center: ``(N, S, 2)`` (x * ppm, y * ppm); rel_heading: ``(N, S)`` heading relative to the
+    ego's; half_len / half_wid: ``(N, S)`` half the box's length / width in cells; shown:
+    ``(N, S)`` bool, valid and near enough to touch the grid.
+    """
+    center: np.ndarray
+    rel_heading: np.ndarray
+    half_len: np.ndarray
+    half_wid: np.ndarray
+    shown: np.ndarray
+
+
+def _box_poses(table: _StepTable, ego_pose: np.ndarray, cfg: DataConfig) -> _BoxPoses:
+    ppm = float(cfg.pixels_per_meter)
+    states = table.states
+    center = world_to_ego(states[..., [X, Y]], ego_pose) * ppm   # (N, S, 2)
+    half_len = 0.5 * states[..., LENGTH] * ppm
+    half_wid = 0.5 * states[..., WIDTH] * ppm
+    # A box can touch the grid only if its centre is within half its diagonal (+1 cell) of it.
+    reach = np.hypot(half_len, half_wid) + 1.0
+    row_c = cfg.ego_row - center[..., 0]
+    col_c = cfg.ego_col - center[..., 1]
+    near = ((row_c > -0.5 - reach) & (row_c < cfg.grid_height - 0.5 + reach)
+            & (col_c > -0.5 - reach) & (col_c < cfg.grid_width - 0.5 + reach))
+    return _BoxPoses(center=center, rel_heading=states[..., HEADING] - ego_pose[2], half_len=half_len,
+                     half_wid=half_wid, shown=table.valid & near)
+
+
+@dataclass(frozen=True)
+class _Draws:
+    """Which (track, frame) boxes each output draws, ``(N, frames)`` bool each, and the agent
+    slot of every track (``(N,)``, -1 for tracks in no slot).
+
+    history: the input raster's past occupancy (everyone but the ego); occupancy: the joint
+    ground truth (occupancy types; the ego only with ``occupancy_include_ego``); instance: the
+    agent slots' occupancy; flow: the flow's boxes (joint ground truth also valid at the
+    origin); origin: the flow-origin occupancy.
+    """
+    history: np.ndarray
+    occupancy: np.ndarray
+    instance: np.ndarray
+    flow: np.ndarray
+    origin: np.ndarray
+    slot_of_track: np.ndarray
+
+
+def _draws(scenario: Scenario, agent_rows: np.ndarray, table: _StepTable, shown: np.ndarray,
+           cfg: DataConfig) -> _Draws:
+    num_tracks = scenario.num_tracks
+    is_ego = np.zeros(num_tracks, dtype=bool)
+    is_ego[int(agent_rows[0])] = True
+    gt_track = np.isin(scenario.object_types, np.asarray(cfg.occupancy_types))
+    if not cfg.occupancy_include_ego:
+        gt_track &= ~is_ego
+    slot_of_track = np.full(num_tracks, -1, dtype=np.int64)
+    slot_of_track[agent_rows[agent_rows >= 0]] = np.nonzero(agent_rows >= 0)[0]
+    occupancy = shown[:, table.occupancy] & gt_track[:, None]
+    return _Draws(history=shown[:, table.history] & ~is_ego[:, None],
+                  occupancy=occupancy,
+                  instance=shown[:, table.occupancy] & (slot_of_track >= 0)[:, None],
+                  flow=occupancy & table.valid[:, table.origin],
+                  origin=shown[:, table.origin] & gt_track[:, None],
+                  slot_of_track=slot_of_track)
+
+
+@dataclass(frozen=True)
+class _BoxCells:
+    """The sample points of every box some output needs (M boxes, sampled once), in cells.
+
+    box_id: ``(N, S)`` int64 the box's index, -1 where none is needed; rows / cols: ``(M, P)``
+    int32 cell of each point (unbounded); inside: ``(M, P)`` bool, the cell is in the grid;
+    lin: ``(M, P)`` flat cell index ``row * W + col``.
+    """
+    box_id: np.ndarray
+    rows: np.ndarray
+    cols: np.ndarray
+    inside: np.ndarray
+    lin: np.ndarray
+
+    def select(self, mask: np.ndarray, frame_columns: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(box ids, frame index, track)`` of the boxes ``mask (N, frames)`` selects, the frames
+        being the table columns ``frame_columns``."""
+        track_idx, k = np.nonzero(mask)
+        return self.box_id[track_idx, frame_columns[k]], k, track_idx
+
+
+def _box_cells(table: _StepTable, poses: _BoxPoses, draws: _Draws, cfg: DataConfig) -> _BoxCells:
+    """Sample every box some output draws, once (float32, as Waymo's renderer)."""
+    need = np.zeros_like(table.valid)
+    for mask, cols in ((draws.history, table.history), (draws.occupancy | draws.instance, table.occupancy),
+                       (draws.origin | draws.flow, table.origin)):
+        track_idx, k = np.nonzero(mask)
+        need[track_idx, cols[k]] = True
+    box_id = np.full(need.shape, -1, dtype=np.int64)
+    box_id[need] = np.arange(int(need.sum()))
+
+    u_len, u_wid = _unit_box_grid(cfg.box_points_length, cfg.box_points_width)
+    u_len, u_wid = u_len.astype(np.float32), u_wid.astype(np.float32)
+    c = poses.center[need].astype(np.float32)
+    cos = np.cos(poses.rel_heading[need]).astype(np.float32)[:, None]
+    sin = np.sin(poses.rel_heading[need]).astype(np.float32)[:, None]
+    along = (2.0 * poses.half_len[need]).astype(np.float32)[:, None] * u_len[None]
+    across = (2.0 * poses.half_wid[need]).astype(np.float32)[:, None] * u_wid[None]
+    rows = (cfg.ego_row - np.rint(c[:, 0:1] + cos * along - sin * across)).astype(np.int32)
+    cols = (cfg.ego_col - np.rint(c[:, 1:2] + sin * along + cos * across)).astype(np.int32)
+    inside = (rows.view(np.uint32) < cfg.grid_height) & (cols.view(np.uint32) < cfg.grid_width)
+    return _BoxCells(box_id=box_id, rows=rows, cols=cols, inside=inside, lin=rows * cfg.grid_width + cols)
+
+
+def _occupancy(cells: _BoxCells, mask: np.ndarray, frame_columns: np.ndarray, num_cells: int,
+               extra_slots: int | None = None, slot_of_track: np.ndarray | None = None) -> np.ndarray:
+    """``(frames, cells[, extra_slots])`` bool occupancy of the boxes ``mask`` selects (per agent
+    slot with ``extra_slots``)."""
+    ids, k, track_idx = cells.select(mask, frame_columns)
+    extra = None if extra_slots is None else (extra_slots, slot_of_track[track_idx])
+    return _scatter(len(frame_columns), num_cells, k, cells.lin[ids], cells.inside[ids], extra)
+
+
+def _joint_occupancy(cells: _BoxCells, table: _StepTable, draws: _Draws,
+                     num_cells: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(observed, occluded)``, each ``(T_occ, cells)`` bool: the joint ground truth split by
+    validity at the current step."""
+    ids, k, track_idx = cells.select(draws.occupancy, table.occupancy)
+    obs = table.valid[track_idx, table.current]
+    occl = ~obs
+    frames = len(table.occupancy)
+    return (_scatter(frames, num_cells, k[obs], cells.lin[ids[obs]], cells.inside[ids[obs]]),
+            _scatter(frames, num_cells, k[occl], cells.lin[ids[occl]], cells.inside[ids[occl]]))
+
+
+def _backward_flow(cells: _BoxCells, table: _StepTable, draws: _Draws, num_cells: int) -> np.ndarray:
+    """``(T_occ * cells, 2)`` float32 backward flow (d_col, d_row), averaged over the points in
+    each cell."""
+    num_frames = len(table.occupancy)
+    track_idx, k = np.nonzero(draws.flow)
+    ids_t = cells.box_id[track_idx, table.occupancy[k]]
+    ids_o = cells.box_id[track_idx, table.origin[k]]
+    flow = np.zeros((num_frames * num_cells, 2), dtype=np.float32)
+    if len(k):
+        point_inside = cells.inside[ids_t]
+        flat = (k[:, None] * num_cells + cells.lin[ids_t])[point_inside]
+        d_col = (cells.cols[ids_o] - cells.cols[ids_t])[point_inside]
+        d_row = (cells.rows[ids_o] - cells.rows[ids_t])[point_inside]
+        count = np.bincount(flat, minlength=num_frames * num_cells)
+        hit = count > 0
+        denom = count[hit]
+        flow[hit, 0] = np.bincount(flat, weights=d_col, minlength=num_frames * num_cells)[hit] / denom
+        flow[hit, 1] = np.bincount(flat, weights=d_row, minlength=num_frames * num_cells)[hit] / denom
+    return flow
+
+
 def rasterize_sample(scenario: Scenario, current_index: int, ego_pose: np.ndarray,
                      agent_rows: np.ndarray, cfg: DataConfig) -> dict[str, np.ndarray]:
     """Every BEV raster of one sample (the raster fields of :class:`hpp.data.batch.HPPSample`).
@@ -380,119 +570,21 @@ def rasterize_sample(scenario: Scenario, current_index: int, ego_pose: np.ndarra
     """
     ego_pose, agent_rows = _check_inputs(scenario, current_index, ego_pose, agent_rows, cfg)
     height, width, cells = cfg.grid_height, cfg.grid_width, cfg.grid_height * cfg.grid_width
-    ppm = float(cfg.pixels_per_meter)
-    stride = cfg.native_stride(scenario.dt)
-    ego_track = int(agent_rows[0])
-    num_tracks, num_log_steps = scenario.num_tracks, scenario.num_steps
     num_frames = cfg.num_occupancy_frames
+    table = _step_table(scenario, current_index, cfg)
+    poses = _box_poses(table, ego_pose, cfg)
+    draws = _draws(scenario, agent_rows, table, poses.shown, cfg)
+    boxes = _box_cells(table, poses, draws, cfg)
 
-    # --- the native steps every output needs, as columns of one (N, S) table -----------------
-    hist_steps = current_index + np.asarray(cfg.raster_history, dtype=np.int64) * stride
-    occ_steps = current_index + np.asarray(cfg.occupancy_frames, dtype=np.int64) * stride
-    origin_steps = occ_steps - cfg.flow_interval * stride
-    steps, inverse = np.unique(np.concatenate([[current_index], hist_steps, occ_steps, origin_steps]),
-                               return_inverse=True)
-    cur_col = inverse[0]
-    hist_col = inverse[1:1 + len(hist_steps)]
-    occ_col = inverse[1 + len(hist_steps):1 + len(hist_steps) + num_frames]
-    origin_col = inverse[1 + len(hist_steps) + num_frames:]
-    in_log = (steps >= 0) & (steps < num_log_steps)
-    clipped = np.clip(steps, 0, num_log_steps - 1)
-    states = scenario.states[:, clipped]                     # (N, S, 9)
-    valid = scenario.valid[:, clipped] & in_log[None]        # (N, S)
-
-    # Box centres in continuous ego-frame pixel units (x*ppm, y*ppm) and relative headings.
-    center = world_to_ego(states[..., [X, Y]], ego_pose) * ppm   # (N, S, 2)
-    rel_heading = states[..., HEADING] - ego_pose[2]
-    half_len = 0.5 * states[..., LENGTH] * ppm
-    half_wid = 0.5 * states[..., WIDTH] * ppm
-    # A box can touch the grid only if its centre is within half its diagonal (+1 cell) of it.
-    reach = np.hypot(half_len, half_wid) + 1.0
-    row_c = cfg.ego_row - center[..., 0]
-    col_c = cfg.ego_col - center[..., 1]
-    near = ((row_c > -0.5 - reach) & (row_c < height - 0.5 + reach)
-            & (col_c > -0.5 - reach) & (col_c < width - 0.5 + reach))
-    shown = valid & near
-
-    # --- which (track, step) boxes each output draws -----------------------------------------
-    is_ego = np.zeros(num_tracks, dtype=bool)
-    is_ego[ego_track] = True
-    gt_track = np.isin(scenario.object_types, np.asarray(cfg.occupancy_types))
-    if not cfg.occupancy_include_ego:
-        gt_track &= ~is_ego
-    slot_of_track = np.full(num_tracks, -1, dtype=np.int64)
-    slot_of_track[agent_rows[agent_rows >= 0]] = np.nonzero(agent_rows >= 0)[0]
-
-    hist_draw = shown[:, hist_col] & ~is_ego[:, None]                     # (N, T_hist)
-    occ_draw = shown[:, occ_col] & gt_track[:, None]                      # (N, T_occ)
-    inst_draw = shown[:, occ_col] & (slot_of_track >= 0)[:, None]         # (N, T_occ)
-    flow_draw = occ_draw & valid[:, origin_col]                           # (N, T_occ)
-    origin_draw = shown[:, origin_col] & gt_track[:, None]                # (N, T_occ)
-
-    need = np.zeros_like(valid)
-    for mask, cols in ((hist_draw, hist_col), (occ_draw | inst_draw, occ_col),
-                       (origin_draw | flow_draw, origin_col)):
-        track_idx, k = np.nonzero(mask)
-        need[track_idx, cols[k]] = True
-    box_id = np.full(need.shape, -1, dtype=np.int64)
-    box_id[need] = np.arange(int(need.sum()))
-
-    # --- sample every needed box once: (M, P) cell rows / cols --------------------------------
-    u_len, u_wid = _unit_box_grid(cfg.box_points_length, cfg.box_points_width)
-    u_len, u_wid = u_len.astype(np.float32), u_wid.astype(np.float32)
-    c = center[need].astype(np.float32)
-    cos = np.cos(rel_heading[need]).astype(np.float32)[:, None]
-    sin = np.sin(rel_heading[need]).astype(np.float32)[:, None]
-    along = (2.0 * half_len[need]).astype(np.float32)[:, None] * u_len[None]
-    across = (2.0 * half_wid[need]).astype(np.float32)[:, None] * u_wid[None]
-    rows = (cfg.ego_row - np.rint(c[:, 0:1] + cos * along - sin * across)).astype(np.int32)
-    cols = (cfg.ego_col - np.rint(c[:, 1:2] + sin * along + cos * across)).astype(np.int32)
-    inside = (rows.view(np.uint32) < height) & (cols.view(np.uint32) < width)
-    lin = rows * width + cols                                              # (M, P) flat cell
-
-    def boxes(mask: np.ndarray, cols_of_frame: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(box ids, frame index, track) of the boxes ``mask`` (N, frames) selects."""
-        track_idx, k = np.nonzero(mask)
-        return box_id[track_idx, cols_of_frame[k]], k, track_idx
-
-    # Input raster: past occupancy.
-    ids, k, _ = boxes(hist_draw, hist_col)
-    past = _scatter(len(hist_col), cells, k, lin[ids], inside[ids])
-
-    # Joint ground truth, split by validity at the current step.
-    ids, k, track_idx = boxes(occ_draw, occ_col)
-    observed_now = valid[track_idx, cur_col]
-    obs, occl = observed_now, ~observed_now
-    occ_observed = _scatter(num_frames, cells, k[obs], lin[ids[obs]], inside[ids[obs]])
-    occ_occluded = _scatter(num_frames, cells, k[occl], lin[ids[occl]], inside[ids[occl]])
-
-    # Instance occupancy of the agent slots.
-    ids, k, track_idx = boxes(inst_draw, occ_col)
-    occ_agents = _scatter(num_frames, cells, k, lin[ids], inside[ids],
-                          extra=(cfg.num_agents, slot_of_track[track_idx]))
-
-    # Flow-origin occupancy (observed + occluded at the origin step).
-    ids, k, _ = boxes(origin_draw, origin_col)
-    flow_origin = _scatter(num_frames, cells, k, lin[ids], inside[ids])
-
-    # Backward flow, averaged per cell.
-    track_idx, k = np.nonzero(flow_draw)
-    ids_t, ids_o = box_id[track_idx, occ_col[k]], box_id[track_idx, origin_col[k]]
-    flow = np.zeros((num_frames * cells, 2), dtype=np.float32)
-    if len(k):
-        point_inside = inside[ids_t]
-        flat = (k[:, None] * cells + lin[ids_t])[point_inside]
-        d_col = (cols[ids_o] - cols[ids_t])[point_inside]
-        d_row = (rows[ids_o] - rows[ids_t])[point_inside]
-        count = np.bincount(flat, minlength=num_frames * cells)
-        hit = count > 0
-        denom = count[hit]
-        flow[hit, 0] = np.bincount(flat, weights=d_col, minlength=num_frames * cells)[hit] / denom
-        flow[hit, 1] = np.bincount(flat, weights=d_row, minlength=num_frames * cells)[hit] / denom
+    past = _occupancy(boxes, draws.history, table.history, cells)
+    occ_observed, occ_occluded = _joint_occupancy(boxes, table, draws, cells)
+    occ_agents = _occupancy(boxes, draws.instance, table.occupancy, cells, cfg.num_agents, draws.slot_of_track)
+    flow_origin = _occupancy(boxes, draws.origin, table.origin, cells)  # observed + occluded at the origin
+    flow = _backward_flow(boxes, table, draws, cells)
 
     bev = np.empty((bev_channels(cfg), height, width), dtype=np.float32)
-    bev[:len(hist_col)] = past.reshape(-1, height, width)
-    bev[len(hist_col):] = rasterize_roadgraph(scenario, ego_pose, cfg)
+    bev[:len(table.history)] = past.reshape(-1, height, width)
+    bev[len(table.history):] = rasterize_roadgraph(scenario, ego_pose, cfg)
     return {
         "bev_raster": bev,
         "occ_agents": occ_agents.reshape(num_frames, height, width, cfg.num_agents),
