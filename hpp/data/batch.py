@@ -10,11 +10,15 @@ values zero.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from hpp.config import DataConfig
 
 #: Columns of ``agent_history`` (per step).
 AGENT_FEATURES = ("x", "y", "cos_heading", "sin_heading", "vx", "vy", "length", "width", "height",
@@ -52,6 +56,81 @@ ROUTE_FEATURES = ("x", "y", "heading", "curvature", "s")
 EGO_STATUS_FEATURES = ("vx", "vy", "speed", "acceleration", "yaw_rate")
 #: Values of ``agent_type`` (WOMD ObjectType).
 NUM_AGENT_TYPES = 5
+
+#: Every tensor field of :class:`HPPBatch`: its shape, in named sizes (B, N_A agent slots, T_h
+#: history / T_f future steps, N_M polylines of P points, R route points, C_bev raster channels,
+#: T_occ occupancy frames, H x W grid) or fixed column counts, and its kind of dtype ("float",
+#: "bool" or "int"). :meth:`HPPBatch.validate` checks a batch against it; a size takes its value
+#: from the first field (in this order) that has it.
+FIELD_SPECS: dict[str, tuple[tuple[str | int, ...], str]] = {
+    "agent_history": (("B", "N_A", "T_h", len(AGENT_FEATURES)), "float"),
+    "agent_history_valid": (("B", "N_A", "T_h"), "bool"),
+    "agent_valid": (("B", "N_A"), "bool"),
+    "agent_type": (("B", "N_A"), "int"),
+    "agent_predict": (("B", "N_A"), "bool"),
+    "agent_track_index": (("B", "N_A"), "int"),
+    "agent_future": (("B", "N_A", "T_f", len(FUTURE_FEATURES)), "float"),
+    "agent_future_valid": (("B", "N_A", "T_f"), "bool"),
+    "map_points": (("B", "N_M", "P", len(MAP_POINT_FEATURES)), "float"),
+    "map_point_valid": (("B", "N_M", "P"), "bool"),
+    "map_valid": (("B", "N_M"), "bool"),
+    "map_type": (("B", "N_M"), "int"),
+    "map_traffic_light": (("B", "N_M"), "int"),
+    "map_speed_limit": (("B", "N_M"), "float"),
+    "route": (("B", "R", len(ROUTE_FEATURES)), "float"),
+    "route_valid": (("B", "R"), "bool"),
+    "route_speed_limit": (("B", "R"), "float"),
+    "route_stop_s": (("B",), "float"),
+    "route_stop_valid": (("B",), "bool"),
+    "goal": (("B", 2), "float"),
+    "ego_status": (("B", len(EGO_STATUS_FEATURES)), "float"),
+    "ego_traffic_light": (("B",), "int"),
+    "bev_raster": (("B", "C_bev", "H", "W"), "float"),
+    "occ_agents": (("B", "T_occ", "H", "W", "N_A"), "bool"),
+    "occ_observed": (("B", "T_occ", "H", "W"), "bool"),
+    "occ_occluded": (("B", "T_occ", "H", "W"), "bool"),
+    "flow": (("B", "T_occ", "H", "W", 2), "float"),
+    "flow_origin_occupancy": (("B", "T_occ", "H", "W"), "bool"),
+    "ego_pose": (("B", 3), "float"),
+    "current_index": (("B",), "int"),
+}
+#: Float fields :meth:`HPPBatch.validate` checks for NaN / inf: those copied or interpolated from
+#: the log and the map, where a bad value in a file would pass through. The rasters
+#: (``bev_raster``, ``flow``: 0/1 cells and differences of integer cells, from a checked finite
+#: ego pose) cannot hold one and are most of the bytes, so they are left out.
+FINITE_FIELDS = ("agent_history", "agent_future", "map_points", "map_speed_limit", "route",
+                 "route_speed_limit", "route_stop_s", "goal", "ego_status", "ego_pose")
+
+
+def _dtype_kind(dtype: torch.dtype) -> str:
+    """The :data:`FIELD_SPECS` kind of ``dtype``."""
+    if dtype == torch.bool:
+        return "bool"
+    if dtype.is_floating_point:
+        return "float"
+    return "complex" if dtype.is_complex else "int"
+
+
+def _sum_is_finite(value: torch.Tensor) -> bool:
+    """Whether the sum of ``value`` is finite: one pass without a temporary, False whenever an
+    element is NaN or inf (and on overflow, which an exact test then clears). numpy's sum on
+    CPU: half the per-call cost of torch's on these small tensors."""
+    if value.device.type == "cpu" and not value.requires_grad:
+        return math.isfinite(value.numpy().sum())
+    return bool(torch.isfinite(value.sum()))
+
+
+def _named(dims: tuple[str | int, ...]) -> str:
+    return ", ".join(str(d) for d in dims)
+
+
+def preset_sizes(cfg: "DataConfig") -> dict[str, int]:
+    """The named sizes of :data:`FIELD_SPECS` a data preset fixes (all but B)."""
+    from hpp.data.raster import bev_channels
+    return {"N_A": cfg.num_agents, "T_h": cfg.history_steps, "T_f": cfg.future_steps,
+            "N_M": cfg.num_map_polylines, "P": cfg.points_per_polyline, "R": cfg.route_points,
+            "C_bev": bev_channels(cfg), "T_occ": cfg.num_occupancy_frames, "H": cfg.grid_height,
+            "W": cfg.grid_width}
 
 
 @dataclass
@@ -140,6 +219,50 @@ class HPPBatch:
     def batch_size(self) -> int:
         return int(self.agent_history.shape[0])
 
+    def validate(self, cfg: "DataConfig | None" = None, finite: bool = True) -> "HPPBatch":
+        """Check every field against :data:`FIELD_SPECS` and return the batch.
+
+        Shapes: every tensor's against the others' (each named size takes the first field's
+        value that has it), and against the preset ``cfg``'s sizes when given; dtypes: bool
+        masks are bool, integer fields integer, float fields floating point; ``scenario_id``
+        holds B strings. ``finite``: no NaN or inf in the :data:`FINITE_FIELDS` (the network
+        and the losses would turn one into silently wrong numbers; padding is zero).
+
+        Raises:
+            ValueError: naming the field, with the expected and the actual shape or dtype.
+        """
+        sizes: dict[str, int] = {} if cfg is None else preset_sizes(cfg)
+        origin: dict[str, str] = dict.fromkeys(sizes, f"preset {getattr(cfg, 'name', '?')!r}")
+        for name, (dims, kind) in FIELD_SPECS.items():
+            value = getattr(self, name)
+            if not isinstance(value, torch.Tensor):
+                raise ValueError(f"HPPBatch.{name}: expected a tensor, got {type(value).__name__}")
+            shape = tuple(value.shape)
+            if len(shape) != len(dims):
+                raise ValueError(f"HPPBatch.{name}: expected shape ({_named(dims)}), got {shape}")
+            for dim, size in zip(dims, shape):
+                if isinstance(dim, str) and dim not in sizes:
+                    sizes[dim], origin[dim] = size, name
+            expected = tuple(sizes[d] if isinstance(d, str) else d for d in dims)
+            if expected != shape:
+                sources = sorted({origin[d] for d in dims if isinstance(d, str)} - {name})
+                raise ValueError(f"HPPBatch.{name}: expected shape ({_named(dims)}) = {expected} (sizes from "
+                                 f"{', '.join(sources) or name}), got {shape}")
+            if _dtype_kind(value.dtype) != kind:
+                raise ValueError(f"HPPBatch.{name}: expected a {kind} dtype, got {value.dtype}")
+        if len(self.scenario_id) != sizes["B"] or not all(isinstance(i, str) for i in self.scenario_id):
+            raise ValueError(f"HPPBatch.scenario_id: expected a list of B = {sizes['B']} str, got "
+                             f"{len(self.scenario_id)} items")
+        if finite:
+            with np.errstate(over="ignore", invalid="ignore"):  # numpy's sums; see _sum_is_finite
+                for name in FINITE_FIELDS:
+                    value = getattr(self, name)
+                    if not _sum_is_finite(value) and not torch.isfinite(value).all():
+                        bad = tuple((~torch.isfinite(value)).nonzero()[0].tolist())
+                        raise ValueError(f"HPPBatch.{name}: expected finite values, got {value[bad].item()} "
+                                         f"at index {bad}")
+        return self
+
     def tensor_fields(self) -> dict[str, torch.Tensor]:
         return {f.name: getattr(self, f.name) for f in fields(self)
                 if isinstance(getattr(self, f.name), torch.Tensor)}
@@ -200,11 +323,12 @@ class HPPSample:
 
 
 def collate(samples: Sequence[HPPSample]) -> HPPBatch:
-    """Stack samples into a batch (use as ``DataLoader(collate_fn=collate)``)."""
+    """Stack samples into a batch (use as ``DataLoader(collate_fn=collate)``), checked by
+    :meth:`HPPBatch.validate` (shapes, dtypes, finite floats)."""
     if not samples:
         raise ValueError("collate() needs at least one sample")
     stacked: dict[str, Any] = {}
     for name in samples[0].array_fields():
         stacked[name] = torch.from_numpy(np.stack([getattr(s, name) for s in samples]))
     stacked["scenario_id"] = [s.scenario_id for s in samples]
-    return HPPBatch(**stacked)
+    return HPPBatch(**stacked).validate()

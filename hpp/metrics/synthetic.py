@@ -41,7 +41,7 @@ def empty_batch(cfg: DataConfig, batch_size: int = 1, num_map_polylines: int = 1
         flow_origin_occupancy=torch.zeros(b, k, h, w, dtype=bl),
         ego_pose=torch.zeros(b, 3, dtype=torch.float64), current_index=torch.zeros(b, dtype=i64),
         scenario_id=[f"synthetic-{i}" for i in range(b)],
-    )
+    ).validate()
 
 
 def set_agent(batch: HPPBatch, b: int, slot: int, x: float, y: float, vx: float, vy: float,

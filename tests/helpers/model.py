@@ -112,7 +112,7 @@ def random_batch(data_cfg: DataConfig, batch_size: int, seed: int) -> HPPBatch:
         bev_raster=t(bev), occ_agents=t(occ_agents), occ_observed=t(occ_observed),
         occ_occluded=t(occ_occluded), flow=t(flow), flow_origin_occupancy=t(occ_observed.copy()),
         ego_pose=t(np.zeros((B, 3))), current_index=t(np.full(B, 10, dtype=np.int64)),
-        scenario_id=[f"random-{seed}-{i}" for i in range(B)])
+        scenario_id=[f"random-{seed}-{i}" for i in range(B)]).validate(data_cfg)
 
 
 #: A 5-track scenario (padding for every preset) and varied real scenes for the other samples.
