@@ -16,15 +16,14 @@ the blended masks ``M^l = λ Up(M^{l-1}) + (1-λ) M^^l`` the attention uses
 * The blended target has a floor that penalises correct masks. With λ = 0.5, a right coarse
   mask (1 on the coarse cell that holds the agent) makes ``M^l >= 0.5`` on all of that cell's
   finer cells, occupied or not: for an agent in one of four finer cells the blended Dice is at
-  least 1 - 2/(1 + 1 + 3·0.5) = 0.43 even with perfect heads. On one real batch the finer
-  scales' blended Dice stalls at 0.43-0.57 while the heads' falls to 0.17-0.26.
+  least 1 - 2/(1 + 1 + 3·0.5) = 0.43 even with perfect heads (and on real batches the finer
+  scales' blended Dice does stall there).
 * Through the blend a head's gradient is scaled by σ'(its logit): without the mask prior
   (``ModelConfig.occ_mask_prior``) the background pushes the finer heads to σ < 1e-4 on every
   cell within a few steps and the gradient on the occupied cells falls to ~1e-7.
 * The attention still uses the blended masks, as the paper's eq.; only the supervision moved.
-  Before the mask prior existed, 300 real training steps gave the same validation metrics
-  either way (tiny, batch 8, heads vs blended: occupancy AUC 38.6 vs 38.9 %, minADE 0.750 vs
-  0.748 m).
+
+The measurements behind this: ``docs/results/design_measurements.md``.
 """
 from __future__ import annotations
 

@@ -24,9 +24,7 @@ structure):
   With ``occ_mask_prior`` (our addition, like the O^A prior below) every head's logits get
   ``w_l log(eps + maxpool_l(mixture)) + b_l``, the agents' marginal modes splatted onto the
   grid and max-pooled to the scale: the masks start where the agents are going instead of
-  having to learn that from q . k (on one real batch a fresh model's blended-mask loss is 8.6
-  with the prior and 15.2 without; the previous checkpoint, trained 2,400 steps without it,
-  still had 9-10 on its training batches).
+  having to learn that from q . k (measured: ``docs/results/design_measurements.md``).
   Masks enter attention as ``M > mask_threshold`` (0.3), restricted to valid agents; a cell
   with no agent above the threshold attends to all valid agents (the official code's rule). The
   masks are computed from the queries *before* each stage (Mask2Former order). Returned: the

@@ -2,9 +2,10 @@
 
 Why: at batch 1 the torch solver (:func:`hpp.refine.solver.levenberg_marquardt_normal` over
 :meth:`hpp.refine.problems.MotionProblem.normal_equations`) runs ~700 small tensor ops per
-iteration, and eager PyTorch spends a few microseconds on each whatever its size: ~2 ms per
-iteration for ~1 MFLOP of work. Here the same computation is compiled (numba, ``cache=True``:
-the machine code is stored beside this file after the first call) and runs per sample.
+iteration for ~1 MFLOP of work, and eager PyTorch pays its fixed per-op cost on each whatever
+its size, so the iteration is bound by that overhead. Here the same computation is compiled
+(numba, ``cache=True``: the machine code is stored beside this file after the first call) and
+runs per sample.
 
 What it computes is the torch implementation's, formula for formula, so that the two
 backends are interchangeable (``tests/refine/test_compiled.py`` checks cost, gradient and
@@ -29,7 +30,9 @@ the solver ever needs: gradients come from the implicit step in torch (:mod:`hpp
 
 ``numba`` is a dependency of the package, but nothing needs it to work: :func:`available` says
 whether it imports, and without it ``RefineConfig(solver_backend="auto")`` runs the torch solver.
-Its speed against the torch solver is measured by ``benchmarks/bench_refine.py``.
+Its speed against the torch solver is measured by ``benchmarks/bench_refine.py`` (results:
+``docs/results/bench_refine.json``; the per-iteration cost that motivated it:
+``docs/results/design_measurements.md``).
 """
 from __future__ import annotations
 
