@@ -53,10 +53,8 @@ def circle_centres(xyh: torch.Tensor, length: torch.Tensor, width: torch.Tensor)
     ``(..., 5)`` (2 circles below 4 m, 3 up to 8 m, else 5)."""
     off = ((length - width) / 2).unsqueeze(-1) * torch.tensor([0.0, -1.0, 1.0, -0.5, 0.5],
                                                               dtype=xyh.dtype, device=xyh.device)
-    l = length.unsqueeze(-1)
-    mask = torch.stack([l[..., 0] >= 4.0, torch.ones_like(l[..., 0], dtype=torch.bool),
-                        torch.ones_like(l[..., 0], dtype=torch.bool), l[..., 0] >= 8.0,
-                        l[..., 0] >= 8.0], -1)
+    mask = torch.stack([length >= 4.0, torch.ones_like(length, dtype=torch.bool),
+                        torch.ones_like(length, dtype=torch.bool), length >= 8.0, length >= 8.0], -1)
     c, s = torch.cos(xyh[..., 2]), torch.sin(xyh[..., 2])
     off = off.unsqueeze(-2)  # (..., 1, 5)
     cx = xyh[..., 0:1] + off * c.unsqueeze(-1)

@@ -199,7 +199,8 @@ def test_resample_polylines():
     assert pts.shape == (6, 10, 2)
     spacing = np.hypot(*np.diff(pts[:3], axis=1).transpose(2, 0, 1))
     np.testing.assert_allclose(spacing, 50 / 3 / 9, atol=1e-9)          # even, pieces <= 20 m
-    np.testing.assert_allclose(pts[0, 0], [0, 0]); np.testing.assert_allclose(pts[2, -1], [50, 0])
+    np.testing.assert_allclose(pts[0, 0], [0, 0])
+    np.testing.assert_allclose(pts[2, -1], [50, 0])
     np.testing.assert_allclose(pts[3, :, 0], np.linspace(0, 3, 10))     # short piece: all P points
     assert valid[:4].all() and valid[5].all()
     assert valid[4, 0] and not valid[4, 1:].any() and (pts[4] == [7, 7]).all()

@@ -140,9 +140,9 @@ def test_format_table():
     assert "Collision rate (%)" in text and "L2 @5 s" in text and "JFDE (last valid)" in text
     assert "mAP" in text and "OR (%)" in text and "PEDESTRIAN" in text
     assert "AUC-obs." in text and "Constant velocity" in text
-    line = [l for l in text.splitlines() if l.startswith("HPP")][0]
+    line = [row for row in text.splitlines() if row.startswith("HPP")][0]
     assert "100.00" in line and "50.000" in line
-    occ_line = [l for l in text.splitlines() if l.startswith("Constant velocity")][-1]
+    occ_line = [row for row in text.splitlines() if row.startswith("Constant velocity")][-1]
     assert "100.0" in occ_line
     assert "-" in text  # missing values
 
