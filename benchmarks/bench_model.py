@@ -33,10 +33,9 @@ from torch.utils.flop_counter import FlopCounterMode
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tests.helpers.model import random_batch  # noqa: E402
-
 from hpp.config import get_data_config  # noqa: E402
 from hpp.model import HPP, MODEL_INPUTS, get_model_config  # noqa: E402
+from tests.helpers.model import random_batch  # noqa: E402
 
 PRESETS = ("womd_planning", "carla", "nuscenes", "womd_occflow", "tiny")
 

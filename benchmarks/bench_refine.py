@@ -25,9 +25,14 @@ import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from hpp.refine import (GridGeometry, RefineConfig, RefineContext,  # noqa: E402
-                        levenberg_marquardt_normal, refine_plan)
-from hpp.refine import compiled  # noqa: E402
+from hpp.refine import (  # noqa: E402
+    GridGeometry,
+    RefineConfig,
+    RefineContext,
+    compiled,
+    levenberg_marquardt_normal,
+    refine_plan,
+)
 from hpp.refine.problems import build_problem  # noqa: E402
 from hpp.refine.refine import use_compiled_solver  # noqa: E402
 
@@ -243,6 +248,7 @@ def avoidance_png(path: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     from tests.helpers.refine import min_distance_to_agent, refine_scene, straight_scene
 
     scene = straight_scene()

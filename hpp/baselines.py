@@ -7,7 +7,6 @@ agents, modes and frames.
 """
 from __future__ import annotations
 
-
 import torch
 
 from hpp.config import DataConfig

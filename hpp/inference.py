@@ -135,8 +135,12 @@ def predict(model: torch.nn.Module, batch: HPPBatch, data_cfg: Any, refine_cfg: 
 @torch.no_grad()
 def constant_velocity(batch: HPPBatch, data_cfg: Any) -> Prediction:
     """The constant-velocity baseline in the same form as :func:`predict`."""
-    from hpp.baselines import (constant_velocity_flow, constant_velocity_occupancy, constant_velocity_plan,
-                               constant_velocity_predictions)
+    from hpp.baselines import (
+        constant_velocity_flow,
+        constant_velocity_occupancy,
+        constant_velocity_plan,
+        constant_velocity_predictions,
+    )
     trajectories, scores = constant_velocity_predictions(batch, data_cfg.future_steps, data_cfg.dt)
     plan = constant_velocity_plan(batch, data_cfg.plan_steps, data_cfg.dt)
     occupancy = constant_velocity_occupancy(batch, data_cfg)

@@ -5,8 +5,13 @@ import numpy as np
 import pytest
 import torch
 
-from hpp.baselines import (constant_velocity_flow, constant_velocity_occupancy, constant_velocity_plan,
-                           constant_velocity_predictions, mode_speed_factors)
+from hpp.baselines import (
+    constant_velocity_flow,
+    constant_velocity_occupancy,
+    constant_velocity_plan,
+    constant_velocity_predictions,
+    mode_speed_factors,
+)
 from hpp.config import get_data_config
 from hpp.metrics import flow_warp
 from hpp.metrics.synthetic import empty_batch, set_agent

@@ -33,6 +33,7 @@ from pathlib import Path
 
 #: Where ``hpp simulate --planner hpp`` looks for a checkpoint when none is given: the shipped one.
 from hpp.paths import DEFAULT_CHECKPOINT  # noqa: E402
+
 PLANNERS = ("hpp", "constant-velocity", "log")
 SIMS = ("log-replay", "metadrive", "highway")
 
@@ -79,8 +80,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _planner(args: argparse.Namespace):
     from hpp.config import get_data_config
-    from hpp.sim.planners import ConstantVelocityPlanner, HPPPlanner, LogPlanner, load_hpp_model, \
-        refine_with_hpp_outputs
+    from hpp.sim.planners import (
+        ConstantVelocityPlanner,
+        HPPPlanner,
+        LogPlanner,
+        load_hpp_model,
+        refine_with_hpp_outputs,
+    )
 
     if args.planner != "hpp":
         if args.refine:
@@ -246,8 +252,13 @@ def _run_metadrive(args, planner, data_cfg):
     from hpp.errors import DataError
     from hpp.sim.follower import BicycleFollower, ExactFollower
     from hpp.sim.log_replay import LogReplayConfig, episode_start
-    from hpp.sim.metadrive_sim import METADRIVE_DT, MetaDriveConfig, MetaDriveScenarioError, \
-        MetaDriveSimulator, metadrive_gif
+    from hpp.sim.metadrive_sim import (
+        METADRIVE_DT,
+        MetaDriveConfig,
+        MetaDriveScenarioError,
+        MetaDriveSimulator,
+        metadrive_gif,
+    )
     from hpp.sim.report import summarize
 
     try:

@@ -39,14 +39,36 @@ import numpy as np
 from hpp.config import DataConfig
 from hpp.data import raster as _raster
 from hpp.data.batch import AGENT_FEATURES, MAP_TYPES, HPPSample
+
 # Re-exported: the ego-frame, time and signal helpers this module's callers have always used.
-from hpp.data.geometry import (ego_pose_of, ego_to_world, future_steps_of, heading_ego_to_world,  # noqa: F401
-                               heading_world_to_ego, history_steps_of, native_stride, rotate_ego_to_world,
-                               rotate_world_to_ego, world_to_ego, wrap_angle)
+from hpp.data.geometry import (  # noqa: F401
+    ego_pose_of,
+    ego_to_world,
+    future_steps_of,
+    heading_ego_to_world,
+    heading_world_to_ego,
+    history_steps_of,
+    native_stride,
+    rotate_ego_to_world,
+    rotate_world_to_ego,
+    world_to_ego,
+    wrap_angle,
+)
 from hpp.data.lights import LIGHT_GROUP, LIGHT_STOP, light_columns, light_groups_at  # noqa: F401
 from hpp.data.route import build_route
-from hpp.data.scenario import (HEADING, HEIGHT, LENGTH, MPH_TO_MPS, VX, VY, WIDTH, MapKind, ObjectType, Scenario,  # noqa: F401
-                               scenario_cache)
+from hpp.data.scenario import (  # noqa: F401
+    HEADING,
+    HEIGHT,
+    LENGTH,
+    MPH_TO_MPS,
+    VX,
+    VY,
+    WIDTH,
+    MapKind,
+    ObjectType,
+    Scenario,
+    scenario_cache,
+)
 from hpp.errors import ScenarioContentError
 
 # Ego-frame geometry and time indexing live in hpp.data.geometry (re-exported here).

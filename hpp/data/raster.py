@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hpp.config import DataConfig
-from hpp.data.scenario import HEADING, LENGTH, WIDTH, X, Y, MapKind, Scenario
+from hpp.data.scenario import HEADING, LENGTH, WIDTH, MapKind, Scenario, X, Y
 
 #: Names of the roadgraph channels, in order, after the past-occupancy channels.
 ROADGRAPH_CHANNELS = ("lane_centers", "road_lines", "road_edges", "crosswalks")

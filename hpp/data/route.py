@@ -45,8 +45,7 @@ from typing import Any
 import numpy as np
 
 from hpp.config import DataConfig
-from hpp.data.geometry import (ego_pose_of, future_steps_of, native_stride, rotate_world_to_ego, world_to_ego,
-                               wrap_angle)
+from hpp.data.geometry import ego_pose_of, future_steps_of, native_stride, rotate_world_to_ego, world_to_ego, wrap_angle
 from hpp.data.lights import LIGHT_STOP, light_columns, light_groups_at
 from hpp.data.scenario import HEADING, MPH_TO_MPS, VX, VY, MapKind, Scenario, scenario_cache
 

@@ -41,10 +41,22 @@ from hpp.data.batch import AGENT_SIZE, HPPBatch
 from hpp.metrics._common import step_index
 from hpp.metrics.motion import JointADE, JointFDE, MinADE, MinFDE
 from hpp.metrics.occupancy_flow import OccupancyFlowMetrics
-from hpp.metrics.planning import (MISS_THRESHOLD_M, CollisionRate, MissRate, PlanL2At, circle_collision_steps,
-                                  heading_from_plan)
-from hpp.metrics.womd import (BREAKDOWN_TYPES, WOMD_METRICS, WaymoMotionChallengeMetrics,
-                              WaymoMotionConfig, flat_key, womd_inputs_from_batch)
+from hpp.metrics.planning import (
+    MISS_THRESHOLD_M,
+    CollisionRate,
+    MissRate,
+    PlanL2At,
+    circle_collision_steps,
+    heading_from_plan,
+)
+from hpp.metrics.womd import (
+    BREAKDOWN_TYPES,
+    WOMD_METRICS,
+    WaymoMotionChallengeMetrics,
+    WaymoMotionConfig,
+    flat_key,
+    womd_inputs_from_batch,
+)
 
 PLAN_SECONDS = (1.0, 3.0, 5.0)
 

@@ -43,8 +43,13 @@ import numpy as np
 import torch
 from torchmetrics import Metric
 
-from hpp.metrics.motion import (TRAJECTORY_TYPES, average_precision, boxes_overlap,
-                                classify_trajectory, heading_from_positions)
+from hpp.metrics.motion import (
+    TRAJECTORY_TYPES,
+    average_precision,
+    boxes_overlap,
+    classify_trajectory,
+    heading_from_positions,
+)
 
 #: Output breakdowns: WOMD ObjectType value per name (``ALL`` pools every prediction).
 BREAKDOWN_TYPES = {"ALL": None, "VEHICLE": 1, "PEDESTRIAN": 2, "CYCLIST": 3}

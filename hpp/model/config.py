@@ -35,6 +35,7 @@ from typing import Any
 
 from hpp.config import DataConfig, get_data_config
 from hpp.data.batch import NUM_AGENT_TYPES  # noqa: F401  (re-exported: hpp.model uses it from here)
+
 #: Roadgraph channels appended to the raster history in ``bev_raster``
 #: (lane centres, road lines, road edges, crosswalks).
 NUM_ROADGRAPH_CHANNELS = 4

@@ -27,8 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from hpp.layers import (FFN, MLP, AttentionBlock, DeformableCrossAttention, MultiHeadAttention,
-                        sine_embed_2d)
+from hpp.layers import FFN, MLP, AttentionBlock, DeformableCrossAttention, MultiHeadAttention, sine_embed_2d
 from hpp.model.config import NUM_AGENT_TYPES, ModelConfig
 from hpp.model.fusion import MarginalFusion, to_grid_coords
 from hpp.model.outputs import LevelOutput, SceneContext

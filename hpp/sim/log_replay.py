@@ -48,7 +48,7 @@ import numpy as np
 
 from hpp.config import DataConfig, get_data_config
 from hpp.data.features import native_stride, select_agents
-from hpp.data.scenario import BOX_SIZE, HEADING, LENGTH, POSITION_XY, VX, VY, WIDTH, Z, Scenario
+from hpp.data.scenario import BOX_SIZE, HEADING, LENGTH, POSITION_XY, VX, VY, WIDTH, Scenario, Z
 from hpp.sim.collision import boxes_overlap
 from hpp.sim.follower import BicycleFollower, ExactFollower, plan_in_world
 from hpp.sim.planners import Planner

@@ -124,6 +124,7 @@ class HPPPlanner:
 
     def plan(self, scenario: Scenario, current_index: int, ego_row: int) -> np.ndarray:
         import torch
+
         from hpp.data.batch import collate
         from hpp.data.features import build_sample
 

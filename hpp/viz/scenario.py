@@ -13,7 +13,7 @@ import numpy as np
 from hpp.config import DataConfig
 from hpp.data.features import select_agents
 from hpp.data.raster import BEV_CHANNEL_NAMES, rasterize_sample, world_to_ego
-from hpp.data.scenario import HEADING, LENGTH, WIDTH, X, Y, MapKind, ObjectType, Scenario
+from hpp.data.scenario import HEADING, LENGTH, WIDTH, MapKind, ObjectType, Scenario, X, Y
 from hpp.sim.collision import box_corners
 from hpp.viz import save_figure
 

@@ -8,9 +8,20 @@ import pytest
 
 from hpp.config import DATA_PRESETS
 from hpp.data.batch import AGENT_FEATURES, MAP_TYPES, HPPBatch, collate
-from hpp.data.features import (build_sample, build_sample_with_info, ego_to_world, heading_ego_to_world,
-                               heading_world_to_ego, history_steps_of, map_type_index, native_stride,
-                               resample_polylines, rotate_ego_to_world, rotate_world_to_ego, world_to_ego)
+from hpp.data.features import (
+    build_sample,
+    build_sample_with_info,
+    ego_to_world,
+    heading_ego_to_world,
+    heading_world_to_ego,
+    history_steps_of,
+    map_type_index,
+    native_stride,
+    resample_polylines,
+    rotate_ego_to_world,
+    rotate_world_to_ego,
+    world_to_ego,
+)
 from hpp.data.readers import read_scenarionet
 from hpp.data.sampling import sample_indices
 from hpp.data.scenario import MapKind

@@ -5,10 +5,19 @@ import numpy as np
 import pytest
 
 from hpp.config import DATA_PRESETS, get_data_config
-from hpp.data.raster import (BEV_CHANNEL_NAMES, ROADGRAPH_CHANNELS, bev_channels, box_points,
-                             ego_to_grid, grid_to_ego, in_grid, rasterize_sample, world_to_ego)
+from hpp.data.raster import (
+    BEV_CHANNEL_NAMES,
+    ROADGRAPH_CHANNELS,
+    bev_channels,
+    box_points,
+    ego_to_grid,
+    grid_to_ego,
+    in_grid,
+    rasterize_sample,
+    world_to_ego,
+)
 from hpp.data.readers import read_scenarionet
-from hpp.data.scenario import HEADING, X, Y, MapFeature, MapKind, ObjectType, Scenario, TrafficLights
+from hpp.data.scenario import HEADING, MapFeature, MapKind, ObjectType, Scenario, TrafficLights, X, Y
 
 # ---------------------------------------------------------------------------------------------
 # Helpers.

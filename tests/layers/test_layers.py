@@ -3,9 +3,18 @@ from __future__ import annotations
 
 import torch
 
-from hpp.layers import (DeformableCrossAttention, MultiHeadAttention, PointNetEncoder, SwinBlock,
-                        SWMCABlock, masked_max, sine_embed_2d, window_cell_mask, window_partition,
-                        window_reverse)
+from hpp.layers import (
+    DeformableCrossAttention,
+    MultiHeadAttention,
+    PointNetEncoder,
+    SwinBlock,
+    SWMCABlock,
+    masked_max,
+    sine_embed_2d,
+    window_cell_mask,
+    window_partition,
+    window_reverse,
+)
 
 
 def test_window_partition_roundtrip():

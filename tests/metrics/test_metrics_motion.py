@@ -7,9 +7,21 @@ import numpy as np
 import pytest
 import torch
 
-from hpp.metrics import (JointADE, MinADE, MinFDE, WaymoMotionMetrics, classify_trajectory, joint_ade,
-                         joint_fde, min_ade, min_fde, overlap_flags, top_mode_ade_fde,
-                         waymo_motion_metrics, waymo_speed_scale)
+from hpp.metrics import (
+    JointADE,
+    MinADE,
+    MinFDE,
+    WaymoMotionMetrics,
+    classify_trajectory,
+    joint_ade,
+    joint_fde,
+    min_ade,
+    min_fde,
+    overlap_flags,
+    top_mode_ade_fde,
+    waymo_motion_metrics,
+    waymo_speed_scale,
+)
 from hpp.metrics.motion import average_precision, boxes_overlap
 
 

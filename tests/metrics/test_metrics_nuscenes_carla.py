@@ -8,9 +8,20 @@ import pytest
 import torch
 
 from hpp.config import get_data_config
-from hpp.metrics import (VPQ, DrivingScore, NuScenesPlanningMetric, RouteRecord, ViP3DMotion,
-                         box_collision_steps, crop_slices, driving_score, infraction_score,
-                         nuscenes_planning, occupancy_iou, vpq)
+from hpp.metrics import (
+    VPQ,
+    DrivingScore,
+    NuScenesPlanningMetric,
+    RouteRecord,
+    ViP3DMotion,
+    box_collision_steps,
+    crop_slices,
+    driving_score,
+    infraction_score,
+    nuscenes_planning,
+    occupancy_iou,
+    vpq,
+)
 
 CFG = get_data_config("nuscenes")
 GRID = dict(grid_height=CFG.grid_height, grid_width=CFG.grid_width, pixels_per_meter=CFG.pixels_per_meter,

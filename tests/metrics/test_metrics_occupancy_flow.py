@@ -6,8 +6,15 @@ import pytest
 import torch
 from scipy.ndimage import map_coordinates
 
-from hpp.metrics import (OccupancyAUC, OccupancyFlowMetrics, flow_epe, flow_warp, occupancy_auc,
-                         occupancy_flow_metrics, soft_iou)
+from hpp.metrics import (
+    OccupancyAUC,
+    OccupancyFlowMetrics,
+    flow_epe,
+    flow_warp,
+    occupancy_auc,
+    occupancy_flow_metrics,
+    soft_iou,
+)
 
 
 def keras_pr_auc_reference(pred: np.ndarray, true: np.ndarray, num_thresholds: int = 100) -> float:

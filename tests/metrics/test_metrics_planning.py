@@ -8,9 +8,20 @@ import pytest
 import torch
 
 from hpp.config import get_data_config
-from hpp.metrics import (ClosedLoopMetrics, CollisionRate, Dynamics, PlanL2At, circle_collision,
-                         closed_loop_statistics, dynamics, occupancy_collision, off_route, plan_l2_at,
-                         plan_miss, red_light_violation)
+from hpp.metrics import (
+    ClosedLoopMetrics,
+    CollisionRate,
+    Dynamics,
+    PlanL2At,
+    circle_collision,
+    closed_loop_statistics,
+    dynamics,
+    occupancy_collision,
+    off_route,
+    plan_l2_at,
+    plan_miss,
+    red_light_violation,
+)
 from hpp.metrics.planning import circle_centres, compare_to_gt, heading_from_plan
 
 

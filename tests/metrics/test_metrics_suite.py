@@ -6,8 +6,12 @@ import math
 import pytest
 import torch
 
-from hpp.baselines import (constant_velocity_flow, constant_velocity_occupancy, constant_velocity_plan,
-                           constant_velocity_predictions)
+from hpp.baselines import (
+    constant_velocity_flow,
+    constant_velocity_occupancy,
+    constant_velocity_plan,
+    constant_velocity_predictions,
+)
 from hpp.config import get_data_config
 from hpp.metrics.suite import EvalSuite, format_table, motion_targets
 from hpp.metrics.synthetic import empty_batch, set_agent

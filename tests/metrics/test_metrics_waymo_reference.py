@@ -13,10 +13,22 @@ import pytest
 import torch
 
 from hpp.metrics import OccupancyFlowMetrics
-from hpp.metrics.reference import (OCC_FIELD_KEYS, ReferenceUnavailable, motion_case, occupancy_case,
-                                   official_motion_table, run_reference)
-from hpp.metrics.womd import (BREAKDOWN_TYPES, WaymoMotionConfig, WaymoMotionInputs, flat_key,
-                              womd_inputs_from_batch, womd_motion_metrics)
+from hpp.metrics.reference import (
+    OCC_FIELD_KEYS,
+    ReferenceUnavailable,
+    motion_case,
+    occupancy_case,
+    official_motion_table,
+    run_reference,
+)
+from hpp.metrics.womd import (
+    BREAKDOWN_TYPES,
+    WaymoMotionConfig,
+    WaymoMotionInputs,
+    flat_key,
+    womd_inputs_from_batch,
+    womd_motion_metrics,
+)
 
 CHALLENGE = WaymoMotionConfig()  # 2 Hz predictions, 8 s, steps 5 / 9 / 15
 CHALLENGE_10HZ = WaymoMotionConfig(prediction_steps_per_second=10,

@@ -10,8 +10,13 @@ import pytest
 import torch
 
 from hpp.config import get_data_config
-from hpp.metrics.womd import (WaymoMotionChallengeMetrics, WaymoMotionConfig, WaymoMotionInputs, flat_key,
-                              womd_motion_metrics)
+from hpp.metrics.womd import (
+    WaymoMotionChallengeMetrics,
+    WaymoMotionConfig,
+    WaymoMotionInputs,
+    flat_key,
+    womd_motion_metrics,
+)
 
 CONFIG = WaymoMotionConfig(prediction_steps_per_second=10, track_future_samples=30,
                            step_configurations=((14, 1.0, 2.0), (29, 1.0, 2.0)))

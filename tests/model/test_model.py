@@ -10,8 +10,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 from hpp.config import get_data_config
 from hpp.losses.hpp_loss import HPPLoss, LossConfig
-from hpp.model import (ABLATIONS, HPP, MODEL_INPUTS, NETWORK_SWITCHES, HPPExportable, HPPOutput,
-                       get_model_config)
+from hpp.model import ABLATIONS, HPP, MODEL_INPUTS, NETWORK_SWITCHES, HPPExportable, HPPOutput, get_model_config
 from hpp.model.config import NUM_AGENT_TYPES, bev_in_channels
 from tests.helpers.model import shared_state
 

@@ -9,7 +9,6 @@ from hpp.config import get_data_config
 from hpp.model import HPP
 from hpp.model.config import get_model_config
 from hpp.presets import get_preset
-
 from tests.helpers.model import shared_state
 
 

@@ -6,12 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from hpp.refine import RefineConfig, levenberg_marquardt_normal
-from hpp.refine import compiled
+from hpp.refine import RefineConfig, compiled, levenberg_marquardt_normal
 from hpp.refine.context import GridGeometry
 from hpp.refine.problems import build_problem
-
-from tests.helpers.refine import refine_scene, scene_context, min_distance_to_agent, straight_scene
+from tests.helpers.refine import min_distance_to_agent, refine_scene, scene_context, straight_scene
 
 pytestmark = pytest.mark.skipif(not compiled.available(), reason="numba is not installed")
 

@@ -8,9 +8,7 @@ import pytest
 import torch
 
 from hpp.refine import GridGeometry, RefineConfig, RefineContext
-from hpp.refine.fields import (build_field_sources, current_occupancy, ego_footprint,
-                               frame_interpolation)
-
+from hpp.refine.fields import build_field_sources, current_occupancy, ego_footprint, frame_interpolation
 from tests.helpers.refine import min_distance_to_agent, refine_scene, straight_scene
 
 

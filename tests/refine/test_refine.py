@@ -4,10 +4,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from hpp.refine import (GridGeometry, RefineConfig, RefineContext, RefineCounter, refine_batch,
-                        refine_plan)
-
-from tests.helpers.refine import refine_scene, min_distance_to_agent, straight_scene
+from hpp.refine import GridGeometry, RefineConfig, RefineContext, RefineCounter, refine_batch, refine_plan
+from tests.helpers.refine import min_distance_to_agent, refine_scene, straight_scene
 
 #: The clearance the fields ask for: at 2 sigma the field has fallen to alpha * e^-2 (13 %).
 CLEARANCE_M = 2.0
@@ -142,7 +140,6 @@ def test_refine_batch_reads_an_hpp_batch():
     from types import SimpleNamespace
 
     from hpp.config import get_data_config
-
     from hpp.data.batch import AGENT_FEATURES
 
     scene = straight_scene()

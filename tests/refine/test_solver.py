@@ -7,9 +7,7 @@ import pytest
 import torch
 from scipy.optimize import least_squares
 
-from hpp.refine import GridGeometry, RefineConfig, levenberg_marquardt
-from hpp.refine import problems
-
+from hpp.refine import GridGeometry, RefineConfig, levenberg_marquardt, problems
 from tests.helpers.refine import refine_scene, scene_context, straight_scene
 
 

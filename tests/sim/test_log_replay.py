@@ -10,7 +10,6 @@ from hpp.sim.follower import BicycleFollower
 from hpp.sim.log_replay import LogReplayConfig, simulate_log_replay
 from hpp.sim.planners import ConstantVelocityPlanner, LogPlanner
 from hpp.sim.report import SUMMARY_KEYS, summarize
-
 from tests.helpers.sim import make_scenario, track
 
 

@@ -6,8 +6,8 @@ import pytest
 
 from hpp.cli import main
 from hpp.config import get_data_config
-from hpp.data.readers import read_scenarionet
 from hpp.data.features import select_agents
+from hpp.data.readers import read_scenarionet
 from hpp.viz.scenario import render_scenario
 
 

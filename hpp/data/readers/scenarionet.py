@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from hpp.data.readers.common import (finalize_scenario, map_feature_from_type, parse_lane_state)
+from hpp.data.readers.common import finalize_scenario, map_feature_from_type, parse_lane_state
 from hpp.data.scenario import ObjectType, Scenario, TrafficLights
 from hpp.errors import DataError, UnsafePickleError
 

@@ -19,10 +19,16 @@ import numpy as np
 import torch
 
 from hpp.metrics.occupancy_flow import OccupancyFlowMetrics
-from hpp.metrics.reference import (OCC_FIELD_KEYS, motion_case, occupancy_case, official_motion_table,
-                                   run_reference)
-from hpp.metrics.womd import (BREAKDOWN_TYPES, WOMD_METRICS, WaymoMotionConfig, WaymoMotionInputs, flat_key,
-                              womd_inputs_from_batch, womd_motion_metrics)
+from hpp.metrics.reference import OCC_FIELD_KEYS, motion_case, occupancy_case, official_motion_table, run_reference
+from hpp.metrics.womd import (
+    BREAKDOWN_TYPES,
+    WOMD_METRICS,
+    WaymoMotionConfig,
+    WaymoMotionInputs,
+    flat_key,
+    womd_inputs_from_batch,
+    womd_motion_metrics,
+)
 
 
 def _rel(a: float, b: float) -> float:
