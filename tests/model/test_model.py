@@ -53,6 +53,37 @@ def test_tiny_shapes_and_ranges(make_batch):
     assert out.trajectories.abs().max() < 1e3
 
 
+def test_modules_hand_each_other_typed_values(make_batch):
+    """MS-OccFormer returns an OccFormerOutput, every GTFormer level a LevelOutput, and the
+    reasoning layers get a frozen SceneContext (H_occ only after MS-OccFormer); the network's
+    output is assembled from them."""
+    from hpp.model.outputs import LevelOutput, OccFormerOutput, SceneContext
+    model, dc = build()
+    batch = make_batch(dc, 2, 0)
+    seen = {"levels": [], "contexts": []}
+    level = model.gtformer.level
+
+    def spy(k, q, ctx, base, prev=None):
+        seen["contexts"].append(ctx)
+        out = level(k, q, ctx, base, prev)
+        seen["levels"].append(out)
+        return out
+    model.gtformer.level = spy
+    model.occformer.register_forward_hook(lambda module, args, out: seen.setdefault("occ", out))
+    with torch.no_grad():
+        out = model.eval()(batch)
+    assert isinstance(seen["occ"], OccFormerOutput)
+    assert all(isinstance(lv, LevelOutput) for lv in seen["levels"]) and len(seen["levels"]) == model.cfg.num_levels
+    ctx0, *later = seen["contexts"]
+    assert later  # the tiny preset has levels after MS-OccFormer
+    assert isinstance(ctx0, SceneContext) and ctx0.h_occ is None
+    assert all(c.h_occ is not None and c.h_occ.shape == (2, model.cfg.d_model, *model.cfg.decode_hw) for c in later)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        ctx0.h_occ = later[0].h_occ
+    assert torch.equal(out.trajectories, torch.stack([lv.traj for lv in seen["levels"]]))
+    assert out.occ_joint_logits is seen["occ"].joint_logits
+
+
 @pytest.mark.parametrize("name", ["womd_planning", "womd_occflow", "nuscenes", "carla"])
 def test_big_preset_shapes(make_batch, name):
     model, dc = build(name)
