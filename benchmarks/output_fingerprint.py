@@ -1,9 +1,9 @@
 """The before/after check of refactors: one sha256 over a checkpoint's features and outputs.
 
-Runs the checkpoint (default: the shipped one) on every ``--every``-th sample of the val split
-and hashes the input features (agent history, map, route, goal, ego status, BEV raster,
-observed occupancy) and the outputs (trajectories, scores, plan, occupancy, refined plan) as
-raw bytes. A refactor that claims bit-identical behaviour prints the same hash before and after::
+Runs the checkpoint (default: the shipped ``hpp/assets/hpp_tiny.pt``) on every
+``--every``-th sample of the val split and hashes the input features (agent history, map,
+route, goal, ego status, BEV raster, observed occupancy) and the outputs (trajectories, scores,
+plan, occupancy, refined plan) as raw bytes. A refactor that claims bit-identical behaviour prints the same hash before and after::
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/output_fingerprint.py
 
@@ -30,7 +30,11 @@ from torch.utils.data import DataLoader, Subset  # noqa: E402
 from hpp.data.batch import collate  # noqa: E402
 from hpp.data.dataset import ScenarioDataset  # noqa: E402
 from hpp.inference import load_checkpoint, predict  # noqa: E402
-from hpp.paths import DEFAULT_CHECKPOINT  # noqa: E402
+from hpp.paths import ASSETS  # noqa: E402
+
+#: The checkpoint hashed by default: the tiny one, pinned by name (not ``DEFAULT_CHECKPOINT``,
+#: which may move to another model) so that hashes stay comparable across commits.
+CHECKPOINT = ASSETS / "hpp_tiny.pt"
 
 #: Batch fields hashed (the network's main inputs and the occupancy ground truth).
 FEATURES = ("agent_history", "map_points", "route", "goal", "ego_status", "bev_raster", "occ_observed")
@@ -55,7 +59,7 @@ def fingerprint(checkpoint: str, data: str, every: int, batch_size: int = 8) -> 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT))
+    parser.add_argument("--checkpoint", default=str(CHECKPOINT), help=f"default {CHECKPOINT}")
     parser.add_argument("--data", default=os.environ.get("HPP_DATA", str(REPO.parent / "shared" / "data")),
                         help="data root holding womd/ (default: $HPP_DATA, else ../shared/data of the repository)")
     parser.add_argument("--every", type=int, default=7, help="hash every N-th val sample")
