@@ -8,9 +8,20 @@ import pytest
 
 from hpp.config import DATA_PRESETS
 from hpp.data.batch import AGENT_FEATURES, MAP_TYPES, HPPBatch, collate
-from hpp.data.features import (build_sample, build_sample_with_info, ego_to_world, heading_ego_to_world,
-                               heading_world_to_ego, history_steps_of, map_type_index, native_stride,
-                               resample_polylines, rotate_ego_to_world, rotate_world_to_ego, world_to_ego)
+from hpp.data.features import (
+    build_sample,
+    build_sample_with_info,
+    ego_to_world,
+    heading_ego_to_world,
+    heading_world_to_ego,
+    history_steps_of,
+    map_type_index,
+    native_stride,
+    resample_polylines,
+    rotate_ego_to_world,
+    rotate_world_to_ego,
+    world_to_ego,
+)
 from hpp.data.readers import read_scenarionet
 from hpp.data.sampling import sample_indices
 from hpp.data.scenario import MapKind
@@ -199,7 +210,8 @@ def test_resample_polylines():
     assert pts.shape == (6, 10, 2)
     spacing = np.hypot(*np.diff(pts[:3], axis=1).transpose(2, 0, 1))
     np.testing.assert_allclose(spacing, 50 / 3 / 9, atol=1e-9)          # even, pieces <= 20 m
-    np.testing.assert_allclose(pts[0, 0], [0, 0]); np.testing.assert_allclose(pts[2, -1], [50, 0])
+    np.testing.assert_allclose(pts[0, 0], [0, 0])
+    np.testing.assert_allclose(pts[2, -1], [50, 0])
     np.testing.assert_allclose(pts[3, :, 0], np.linspace(0, 3, 10))     # short piece: all P points
     assert valid[:4].all() and valid[5].all()
     assert valid[4, 0] and not valid[4, 1:].any() and (pts[4] == [7, 7]).all()
