@@ -15,7 +15,7 @@ import dataclasses
 
 import numpy as np
 
-from hpp.data.scenario import HEADING, VY, Y, MapFeature, Scenario, TrafficLights
+from hpp.data.scenario import HEADING, VY, MapFeature, Scenario, TrafficLights, Y
 
 
 def _mirror_points(points: np.ndarray) -> np.ndarray:
