@@ -122,13 +122,12 @@ def _compare_guidance(args: argparse.Namespace, model, preset, dataset, loader) 
     """One network pass per batch; the raw plan and each guidance's refined plan scored on the
     same samples (Table 11 at inference), with paired differences and 95 % intervals from a
     scenario-level bootstrap."""
-    import numpy as np
     import torch
     from tqdm import tqdm
 
     from hpp.inference import prediction_from_output
-    from hpp.metrics.bootstrap import scenario_bootstrap
-    from hpp.metrics.suite import EvalSuite, format_planning_rows, planning_per_sample
+    from hpp.metrics.per_sample import paired_difference, planning_outcomes
+    from hpp.metrics.suite import EvalSuite, format_planning_rows
     from hpp.refine import refine_batch
 
     data_cfg = preset.data
@@ -137,17 +136,12 @@ def _compare_guidance(args: argparse.Namespace, model, preset, dataset, loader) 
     fallbacks = dict.fromkeys(names[1:], 0)
     configs = {g: preset.refine.for_guidance(g) for g in names[1:]}
     scenarios: list[str] = []
-    # L2 at 1 and 3 s, and at 5 s where the plan reaches it (Table 6).
-    steps = {f"l2_{s}s": round(s / data_cfg.dt) - 1 for s in (1, 3, 5) if round(s / data_cfg.dt) <= data_cfg.plan_steps}
-    per_sample = {name: {"collision": [], **{key: [] for key in steps}} for name in names}
+    # Collision and L2 at 1 and 3 s, and at 5 s where the plan reaches it (Table 6).
+    per_sample: dict[str, dict[str, list[float]]] = {name: {} for name in names}
 
     def record(name: str, batch, plan) -> None:
-        outcome = planning_per_sample(batch, plan)
-        per_sample[name]["collision"] += outcome["collision"].double().tolist()
-        for key, step in steps.items():
-            l2 = outcome["l2"][:, step] if step < outcome["l2"].shape[1] else \
-                torch.full((batch.batch_size,), float("nan"), dtype=torch.float64)
-            per_sample[name][key] += l2.tolist()
+        for key, values in planning_outcomes(batch, plan, data_cfg.dt).items():
+            per_sample[name].setdefault(key, []).extend(values.tolist())
 
     for batch in tqdm(loader, desc="eval (guidance)", unit="batch", file=sys.stderr):
         with torch.no_grad():
@@ -171,9 +165,8 @@ def _compare_guidance(args: argparse.Namespace, model, preset, dataset, loader) 
         for g in names[1:]:
             if g == base:
                 continue
-            paired[f"{g} - {base}"] = {
-                key: scenario_bootstrap(np.array(per_sample[g][key]) - np.array(per_sample[base][key]),
-                                        scenarios) for key in per_sample[g]}
+            paired[f"{g} - {base}"] = {key: paired_difference(per_sample[g][key], per_sample[base][key], scenarios)
+                                       for key in per_sample[g]}
     results = {"config": _run_config(args, model, preset, dataset),
                "guidance": {name: suite.compute() for name, suite in suites.items()},
                "paired_differences_95ci": paired, "refine_fallbacks": fallbacks,

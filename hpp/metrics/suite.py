@@ -214,14 +214,17 @@ def _collision_inputs(batch: HPPBatch, plan: torch.Tensor, fut: torch.Tensor, fu
 def planning_per_sample(batch: HPPBatch, plan: torch.Tensor) -> dict[str, torch.Tensor]:
     """Per-sample planning outcomes of ``plan (B, T_p, 2)``, as :class:`EvalSuite` counts them
     (for paired comparisons and intervals over scenarios): ``collision (B,)`` bool (circle
-    model, logged agents) and ``l2 (B, t)`` per step, NaN where the logged ego is invalid."""
+    model, logged agents), ``collision_steps (B, t)`` bool per step and ``l2 (B, t)`` per step,
+    NaN where the logged ego is invalid (:mod:`hpp.metrics.per_sample` derives the
+    per-horizon outcomes from them)."""
     fut = batch.agent_future.to(torch.float64)
     fut_valid = batch.agent_future_valid.to(torch.bool)
     t = min(plan.shape[1], fut.shape[2])
     plan = plan[:, :t].to(torch.float64)
-    hit = circle_collision_steps(*_collision_inputs(batch, plan, fut, fut_valid)).any(-1)
+    steps = circle_collision_steps(*_collision_inputs(batch, plan, fut, fut_valid))
     l2 = (plan - fut[:, 0, :t, :2]).norm(dim=-1)
-    return {"collision": hit, "l2": torch.where(fut_valid[:, 0, :t], l2, torch.full_like(l2, math.nan))}
+    return {"collision": steps.any(-1), "collision_steps": steps,
+            "l2": torch.where(fut_valid[:, 0, :t], l2, torch.full_like(l2, math.nan))}
 
 
 def format_planning_rows(methods: list[tuple[str, dict]], title: str) -> str:
