@@ -142,7 +142,7 @@ def _run_log_replay(args, planner, data_cfg):
     from hpp.errors import DataError
     from hpp.sim.follower import BicycleFollower, ExactFollower
     from hpp.sim.gif import log_replay_gif
-    from hpp.sim.log_replay import LogReplayConfig, episode_start, simulate_log_replay
+    from hpp.sim.log_replay import LogReplayConfig, replay_skip_reason, simulate_log_replay
     from hpp.sim.report import summarize
 
     try:
@@ -162,14 +162,7 @@ def _run_log_replay(args, planner, data_cfg):
         for scenario in scenarios:
             if args.max_scenarios is not None and len(records) >= args.max_scenarios:
                 break
-            start = episode_start(scenario, cfg, data_cfg)
-            reason = None
-            if start >= scenario.num_steps - 1:
-                reason = "no logged step after the first history window"
-            elif not scenario.valid[scenario.sdc_index, start]:
-                reason = "SDC invalid at the start"
-            elif not scenario.valid[scenario.sdc_index, start + 1:].any():
-                reason = "no logged SDC future after the first history window (test split?)"
+            reason = replay_skip_reason(scenario, cfg, data_cfg)
             if reason:
                 skipped.append({"scenario_id": str(scenario.scenario_id), "source": str(scenario.source),
                                 "reason": reason})

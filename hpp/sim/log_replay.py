@@ -98,6 +98,20 @@ def episode_start(scenario: Scenario, cfg: LogReplayConfig, data_cfg: DataConfig
     return max(int(scenario.current_index), (data_cfg.history_steps - 1) * native_stride(scenario, data_cfg))
 
 
+def replay_skip_reason(scenario: Scenario, cfg: LogReplayConfig, data_cfg: DataConfig) -> str | None:
+    """Why the scenario cannot be driven by :func:`simulate_log_replay` (``None``: it can): no
+    logged step after the start, the SDC invalid at the start, or no logged SDC future after
+    it (a test-split file)."""
+    start = episode_start(scenario, cfg, data_cfg)
+    if start >= scenario.num_steps - 1:
+        return "no logged step after the first history window"
+    if not scenario.valid[scenario.sdc_index, start]:
+        return "SDC invalid at the start"
+    if not scenario.valid[scenario.sdc_index, start + 1:].any():
+        return "no logged SDC future after the first history window (test split?)"
+    return None
+
+
 def reference_path(scenario: Scenario, ego_row: int, start: int, extension_m: float) -> np.ndarray:
     """The expert's logged path from ``start`` (valid steps, world ``(P, 2)``), extended straight
     by ``extension_m`` beyond its last point."""
