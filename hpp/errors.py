@@ -42,3 +42,8 @@ class UnsafePickleError(DataError):
 
 class ScenarioContentError(DataError):
     """The file parsed but the scenario is unusable (missing sdc, NaN states, empty map, ...)."""
+
+
+class StudyError(HPPError):
+    """An ablation study (:mod:`hpp.study`) that cannot be run as written, or outputs on disk
+    that do not match it."""

@@ -1,0 +1,358 @@
+"""Study files: the variants, guidance rows, claims and settings of an ablation study.
+
+:func:`load_study` reads a YAML (PyYAML: Lightning, which training needs, depends on it) or
+JSON file into a :class:`StudyConfig` and checks every name in it (:func:`validate_study`), so
+that a typo fails before hours of training, not after. ``benchmarks/study_default.yaml`` is the
+shipped study.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+from hpp.errors import StudyError
+from hpp.study.metrics import metric_spec
+
+#: The paper tables a study writes (one ``study_<key>.md`` each).
+TABLE_KEYS = ("table6", "table7", "table9", "table10", "table11")
+#: ``TrainConfig`` fields a study may set for all its runs. The others are the study's own
+#: (preset, seed, ablation, model_overrides, loss) or fixed by the protocol (epochs: the step
+#: budget ends every run; early_stop_patience: none, the same budget for everyone).
+SHARED_TRAIN_FIELDS = ("batch_size", "lr", "weight_decay", "grad_clip", "warmup_epochs", "min_lr_ratio",
+                       "num_workers", "checkpoint_every_n_steps", "train_batches_per_epoch", "anchor_samples",
+                       "every_agent_ego", "train_sample_stride", "mirror")
+REFERENCE_BASELINE = "Constant velocity"
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One trained row of the study.
+
+    Attributes:
+        name: row name (unique; tables and claims use it).
+        paper: the paper's row it stands for, e.g. ``"Table 9 ID 3"``.
+        ablation: a row of :data:`hpp.model.config.ABLATIONS` (``None``: full HPP); the
+            ``T11-*`` rows also switch L_col off in training (``collision_loss``).
+        model_overrides: :class:`~hpp.model.config.ModelConfig` fields to replace.
+        loss: :class:`~hpp.losses.hpp_loss.LossConfig` fields to replace (e.g.
+            ``collision_weight: 0``). A variant with ``occupancy_weight: 0`` never trains its
+            occupancy output, so its occupancy metrics are left out (``n/a``).
+        guidance: refinement guidance of its refined plan
+            (:meth:`hpp.refine.config.RefineConfig.for_guidance`: both, occupancy, modes,
+            most_likely, none).
+        seeds: training seeds (``None``: the study's ``seeds``); one run per seed.
+        tables: the tables it appears in besides ``table7`` (every trained row drives in closed
+            loop): ``table6``, ``table9``, ``table10``, ``table11``. The reference variant is
+            in all.
+        note: one line for the tables (what the variant is).
+    """
+    name: str
+    paper: str = ""
+    ablation: str | None = None
+    model_overrides: Mapping[str, Any] = field(default_factory=dict)
+    loss: Mapping[str, Any] = field(default_factory=dict)
+    guidance: str = "both"
+    seeds: tuple[int, ...] | None = None
+    tables: tuple[str, ...] = ()
+    note: str = ""
+
+    @property
+    def occupancy_trained(self) -> bool:
+        return float(self.loss.get("occupancy_weight", 1.0)) != 0.0
+
+
+@dataclass(frozen=True)
+class GuidanceRow:
+    """A Table 11 row at inference: another refinement guidance on a trained variant's model
+    (no retraining).
+
+    Attributes:
+        name: row name. guidance: as :attr:`Variant.guidance`. paper: the paper's row.
+        variant: whose model (default: the study's reference variant; its first seed).
+    """
+    name: str
+    guidance: str
+    paper: str = ""
+    variant: str | None = None
+
+
+@dataclass(frozen=True)
+class Claim:
+    """A claim of the paper that the study checks: ``row`` should be *worse* than
+    ``reference`` on ``metric`` (which direction is worse: :class:`hpp.study.metrics.MetricSpec`).
+
+    Attributes:
+        statement: plain words, e.g. "occupancy guidance lowers collisions".
+        paper: where the paper says so, e.g. "Table 11 rows 0 vs 4".
+        table: the study table it is printed under (one of :data:`TABLE_KEYS`).
+        row, reference: row names (a variant's name means its first seed).
+        metric: a metric key (:func:`metric_spec`), e.g. ``refined.collision``.
+    """
+    statement: str
+    paper: str
+    table: str
+    row: str
+    reference: str
+    metric: str
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """How every run is evaluated.
+
+    Attributes:
+        max_eval_samples: cap on the open-loop val samples (evenly spaced over the split);
+            ``None``: all of them.
+        batch_size: open-loop batch size.
+        closed_loop_scenarios: cap on the closed-loop val scenarios (the first ones in file
+            order that can be driven); ``None``: all; 0: no closed loop.
+        closed_loop_max_steps: cap on the simulated steps per scenario (``None``: to the end of
+            the log).
+        replan_hz: closed-loop replanning rate (paper: 2 Hz).
+        closed_loop_plans: which plans drive in closed loop: ``"refined"`` (each row's
+            guidance; the paper's "optim." rows) and/or ``"raw"`` (the network plan).
+        bootstrap_resamples: scenario resamples per interval.
+        confidence: interval coverage.
+    """
+    max_eval_samples: int | None = None
+    batch_size: int = 8
+    closed_loop_scenarios: int | None = None
+    closed_loop_max_steps: int | None = None
+    replan_hz: float = 2.0
+    closed_loop_plans: tuple[str, ...] = ("refined",)
+    bootstrap_resamples: int = 2000
+    confidence: float = 0.95
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """A whole study (see the module docstring and ``benchmarks/study_default.yaml``).
+
+    Attributes:
+        name: study name (printed in the tables).
+        preset: preset of every run (:func:`hpp.presets.get_preset`).
+        steps: optimiser steps of every run (the budget).
+        data: scenario files / directories; training uses their train split, evaluation the
+            val split (:func:`hpp.data.dataset.split_of`).
+        seeds: default training seeds of a variant.
+        reference: the full-HPP variant every difference is taken to (default: the first).
+        train: shared :class:`~hpp.train.TrainConfig` fields (:data:`SHARED_TRAIN_FIELDS`).
+        model_overrides: :class:`~hpp.model.config.ModelConfig` fields replaced in every run
+            (a variant's own ``model_overrides`` win), e.g. ``{dropout: 0.0}``.
+        max_train_samples, max_val_samples: caps on the training / validation samples (smoke
+            runs and tests; ``None``: all).
+        val_batches: validation batches per validation during training (the loss curve only:
+            the evaluated weights are the last ones).
+        eval: :class:`EvalSettings`.
+        variants, guidance_rows, claims: the rows and the paper's claims.
+        budget_note: free text about the total budget (printed with the plan).
+    """
+    name: str
+    preset: str
+    steps: int
+    data: tuple[str, ...]
+    variants: tuple[Variant, ...]
+    seeds: tuple[int, ...] = (0,)
+    reference: str | None = None
+    train: Mapping[str, Any] = field(default_factory=dict)
+    model_overrides: Mapping[str, Any] = field(default_factory=dict)
+    max_train_samples: int | None = None
+    max_val_samples: int | None = None
+    val_batches: int = 10
+    eval: EvalSettings = field(default_factory=EvalSettings)
+    guidance_rows: tuple[GuidanceRow, ...] = ()
+    claims: tuple[Claim, ...] = ()
+    budget_note: str = ""
+
+    @property
+    def reference_variant(self) -> Variant:
+        name = self.reference or self.variants[0].name
+        return next(v for v in self.variants if v.name == name)
+
+    def seeds_of(self, variant: Variant) -> tuple[int, ...]:
+        return tuple(variant.seeds) if variant.seeds is not None else tuple(self.seeds)
+
+    def runs(self) -> list["Run"]:
+        """Every (variant, seed) to train, in file order."""
+        out = []
+        for v in self.variants:
+            seeds = self.seeds_of(v)
+            for s in seeds:
+                label = v.name if len(seeds) == 1 else f"{v.name} (seed {s})"
+                out.append(Run(id=f"{_slug(v.name)}_s{s}", row=label, variant=v, seed=s))
+        return out
+
+    def total_steps(self) -> int:
+        return self.steps * len(self.runs())
+
+    def base_run(self, row: "GuidanceRow") -> "Run":
+        """The run a guidance row re-runs: the first seed of its variant (default: the
+        reference)."""
+        name = row.variant or self.reference_variant.name
+        return next(r for r in self.runs() if r.variant.name == name)
+
+    def guidances_of(self, run: "Run") -> list[str]:
+        """The refinement guidances evaluated on a run: its variant's, then those of the
+        guidance rows on it (each once, in file order)."""
+        out = [run.variant.guidance] + [g.guidance for g in self.guidance_rows if self.base_run(g).id == run.id]
+        return list(dict.fromkeys(out))
+
+
+@dataclass(frozen=True)
+class Run:
+    """One training run: ``id`` names its directory, ``row`` its table row."""
+    id: str
+    row: str
+    variant: Variant
+    seed: int
+
+
+def _slug(name: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-") or "variant"
+
+
+def _build(cls, values: Mapping[str, Any], where: str):
+    """``cls(**values)`` with a clear error for unknown or missing fields."""
+    if not isinstance(values, Mapping):
+        raise StudyError(f"{where}: expected a mapping, got {type(values).__name__}")
+    names = {f.name for f in fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise StudyError(f"{where}: unknown field(s) {unknown}; allowed: {sorted(names)}")
+    try:
+        return cls(**values)
+    except TypeError as error:
+        raise StudyError(f"{where}: {error}") from None
+
+
+def study_from_dict(values: Mapping[str, Any]) -> StudyConfig:
+    """A :class:`StudyConfig` from the parsed study file, checked (:func:`validate_study`)."""
+    if not isinstance(values, Mapping):
+        raise StudyError(f"a study file holds a mapping (name, preset, steps, data, variants, ...), "
+                         f"not a {type(values).__name__}")
+    values = dict(values)
+    for section in ("variants", "guidance_rows", "claims"):
+        items = values.get(section) or []
+        if not isinstance(items, list) or not all(isinstance(x, Mapping) for x in items):
+            raise StudyError(f"{section}: expected a list of mappings")
+    variants = tuple(_build(Variant, {**v, **({"seeds": tuple(v["seeds"])} if v.get("seeds") is not None else {}),
+                                      "tables": tuple(v.get("tables", ()))}, f"variants[{i}]")
+                     for i, v in enumerate(values.pop("variants", None) or []))
+    guidance = tuple(_build(GuidanceRow, g, f"guidance_rows[{i}]")
+                     for i, g in enumerate(values.pop("guidance_rows", None) or []))
+    claims = tuple(_build(Claim, c, f"claims[{i}]") for i, c in enumerate(values.pop("claims", None) or []))
+    settings = dict(values.pop("eval", None) or {})
+    if "closed_loop_plans" in settings:
+        settings["closed_loop_plans"] = tuple(settings["closed_loop_plans"])
+    values["eval"] = _build(EvalSettings, settings, "eval")
+    if isinstance(values.get("data"), str):
+        values["data"] = [values["data"]]
+    values["data"] = tuple(str(p) for p in values.get("data") or ())
+    if "seeds" in values:
+        values["seeds"] = tuple(values["seeds"])
+    study = _build(StudyConfig, {**values, "variants": variants, "guidance_rows": guidance, "claims": claims},
+                   "study")
+    validate_study(study)
+    return study
+
+
+def load_study(path: str | os.PathLike) -> StudyConfig:
+    """Read a study file: ``.yaml`` / ``.yml`` (PyYAML; Lightning, which training needs, depends
+    on it) or ``.json``."""
+    path = Path(path)
+    if not path.exists():
+        raise StudyError(f"study file not found: {path}")
+    text = path.read_text()
+    if path.suffix.lower() in (".yaml", ".yml"):
+        try:
+            import yaml
+        except ImportError:  # pragma: no cover
+            raise StudyError(f"{path}: reading YAML needs PyYAML (pip install pyyaml), or give the study as JSON") from None
+        try:
+            values = yaml.safe_load(text)
+        except yaml.YAMLError as error:
+            raise StudyError(f"{path}: not valid YAML: {error}") from None
+    else:
+        try:
+            values = json.loads(text)
+        except json.JSONDecodeError as error:
+            raise StudyError(f"{path}: not valid JSON: {error}") from None
+    return study_from_dict(values)
+
+
+def validate_study(study: StudyConfig) -> None:
+    """Every name, switch and metric of the study exists (so a typo fails before hours of
+    training, not after)."""
+    from hpp.config import DATA_PRESETS
+    from hpp.losses.hpp_loss import LossConfig
+    from hpp.model.config import ABLATIONS, ModelConfig
+    from hpp.refine.config import GUIDANCE
+
+    if study.preset not in DATA_PRESETS:
+        raise StudyError(f"unknown preset {study.preset!r}; choose one of {sorted(DATA_PRESETS)}")
+    if study.steps <= 0:
+        raise StudyError("steps must be positive")
+    if not study.data:
+        raise StudyError("the study names no data")
+    if not study.variants:
+        raise StudyError("the study has no variants")
+    names = [v.name for v in study.variants] + [g.name for g in study.guidance_rows] + [REFERENCE_BASELINE]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise StudyError(f"row names must be unique: {dupes}")
+    ids = [r.id for r in study.runs()]
+    if len(set(ids)) != len(ids):
+        raise StudyError(f"two variants map to the same run directory: {ids}")
+    unknown = sorted(set(study.train) - set(SHARED_TRAIN_FIELDS))
+    if unknown:
+        raise StudyError(f"train: field(s) {unknown} cannot be shared; allowed: {list(SHARED_TRAIN_FIELDS)}")
+    every = int(study.train.get("checkpoint_every_n_steps", 50))
+    if study.steps % every:
+        raise StudyError(f"steps ({study.steps}) must be a multiple of train.checkpoint_every_n_steps ({every}): "
+                         "the last step must write the checkpoint that is evaluated")
+    model_fields = {f.name for f in fields(ModelConfig)}
+    loss_fields = {f.name for f in fields(LossConfig)}
+    bad = sorted(set(study.model_overrides) - model_fields)
+    if bad:
+        raise StudyError(f"model_overrides: unknown ModelConfig field(s) {bad}")
+    for v in study.variants:
+        if v.ablation is not None and v.ablation not in ABLATIONS:
+            raise StudyError(f"variant {v.name!r}: unknown ablation {v.ablation!r}; choose one of {sorted(ABLATIONS)}")
+        bad = sorted(set(v.model_overrides) - model_fields)
+        if bad:
+            raise StudyError(f"variant {v.name!r}: unknown ModelConfig field(s) {bad}")
+        bad = sorted(set(v.loss) - loss_fields)
+        if bad:
+            raise StudyError(f"variant {v.name!r}: unknown LossConfig field(s) {bad}")
+        if v.guidance not in GUIDANCE:
+            raise StudyError(f"variant {v.name!r}: guidance must be one of {list(GUIDANCE)}, got {v.guidance!r}")
+        bad = sorted(set(v.tables) - set(TABLE_KEYS))
+        if bad:
+            raise StudyError(f"variant {v.name!r}: unknown table(s) {bad}; choose from {list(TABLE_KEYS)}")
+        if not study.seeds_of(v):
+            raise StudyError(f"variant {v.name!r} has no seed")
+    if study.reference is not None and study.reference not in {v.name for v in study.variants}:
+        raise StudyError(f"reference {study.reference!r} is not a variant")
+    variant_names = {v.name for v in study.variants}
+    for g in study.guidance_rows:
+        if g.guidance not in GUIDANCE:
+            raise StudyError(f"guidance row {g.name!r}: guidance must be one of {list(GUIDANCE)}")
+        if g.variant is not None and g.variant not in variant_names:
+            raise StudyError(f"guidance row {g.name!r}: variant {g.variant!r} is not in the study")
+    bad = sorted(set(study.eval.closed_loop_plans) - {"raw", "refined"})
+    if bad:
+        raise StudyError(f"eval.closed_loop_plans: {bad}; choose raw and/or refined")
+    rows = set(names) | {r.row for r in study.runs()}
+    for c in study.claims:
+        for name in (c.row, c.reference):
+            if name not in rows:
+                raise StudyError(f"claim {c.statement!r}: no row {name!r}")
+        if c.table not in TABLE_KEYS:
+            raise StudyError(f"claim {c.statement!r}: unknown table {c.table!r}")
+        metric_spec(c.metric)  # raises on an unknown metric
+
+
