@@ -95,9 +95,9 @@ def test_micro_study_writes_every_table_with_intervals(micro):
                    "HPP (seed 1) · refined (both)", "Vanilla IL · raw", "Vanilla IL · refined (none)",
                    "Constant velocity"},
         "table7": {"HPP (seed 0)", "HPP (seed 1)", "Vanilla IL", "Occ. only", "No guidance", "Constant velocity"},
-        "table9": {"HPP (seed 0)", "HPP (seed 1)", "Vanilla IL"},
-        "table10": {"HPP (seed 0)", "HPP (seed 1)"},
-        "table11": {"HPP (seed 0)", "HPP (seed 1)", "Occ. only", "No guidance"},
+        "table9": {"HPP (seed 0)", "HPP (seed 1)", "Vanilla IL", "Constant velocity"},
+        "table10": {"HPP (seed 0)", "HPP (seed 1)", "Constant velocity"},
+        "table11": {"HPP (seed 0)", "HPP (seed 1)", "Occ. only", "No guidance", "Constant velocity"},
     }
     for key, rows in expected.items():
         table = micro.tables[key]

@@ -41,7 +41,7 @@ def study_rows(study: StudyConfig) -> list[Row]:
         base = study.base_run(g)
         rows.append(Row(g.name, "guidance", g.paper, base.id, g.guidance, base.variant.occupancy_trained,
                         ("table7", "table11"), f"{g.guidance} guidance on {base.row}"))
-    rows.append(Row(REFERENCE_BASELINE, "baseline", "", "constant-velocity", None, True, ("table6", "table7"),
+    rows.append(Row(REFERENCE_BASELINE, "baseline", "", "constant-velocity", None, True, TABLE_KEYS,
                     "keeps the current velocity; its one plan counts as raw and refined"))
     return rows
 
@@ -191,7 +191,7 @@ def _row_label(row: Row, prefix: str, multi: bool) -> str:
 
 def _row_has(row: Row, prefix: str) -> bool:
     if row.kind == "baseline":
-        return prefix in ("raw", "cl")  # its one plan, shown once
+        return prefix != "cl_raw"  # its one plan (see build_table: shown once per table)
     if row.kind == "guidance":
         return prefix in ("refined", "cl")
     return True
@@ -223,12 +223,16 @@ def build_table(results: StudyResults, key: str) -> dict:
                 CLOSED_LOOP_PREFIXES[p] in study.eval.closed_loop_plans]
     multi = len(prefixes) > 1
     rows, missing = [], []
+    if key == "table7" and study.eval.closed_loop_scenarios == 0:
+        prefixes = []  # closed loop switched off: an empty table that says so
     for row in results.rows:
         if key not in row.tables:
             continue
         for prefix in prefixes:
             if not _row_has(row, prefix):
                 continue
+            if row.kind == "baseline" and prefix != prefixes[0]:
+                continue  # its one plan, shown once
             metrics, diffs, present = {}, {}, False
             for column in spec.columns:
                 mkey = _metric_key(prefix, column)
@@ -263,7 +267,8 @@ def build_table(results: StudyResults, key: str) -> dict:
                   and math.isfinite(spread["mean"]) and abs(diff["mean"]) <= abs(spread["mean"]))
         claims.append({**asdict(c), "row_resolved": a.name, "reference_resolved": b.name, "difference": diff,
                        "seed_spread": spread, "within_seed_spread": within, "verdict": verdict})
-    return {"key": key, "title": spec.title, "note": spec.note, "reference": ref.name, "columns": columns,
+    note = spec.note if prefixes or key != "table7" else "Closed loop switched off (eval.closed_loop_scenarios: 0)."
+    return {"key": key, "title": spec.title, "note": note, "reference": ref.name, "columns": columns,
             "labels": {c: metric_spec(_metric_key(prefixes[0] if prefixes else "raw", c)).label for c in columns},
             "rows": rows, "missing": missing, "claims": claims}
 
@@ -299,6 +304,9 @@ def format_table(table: dict, study: StudyConfig) -> str:
         count = f"{s} scen." if r["plan"].startswith("cl") else f"{n} / {s} scen."
         lines.append("| " + " | ".join([r["row"], r["paper"] or ""] + ([r["guidance"] or "—"] if guidance else [])
                                        + [_fmt_interval(r["metrics"][c], specs[c]) for c in cols] + [count]) + " |")
+    notes = {r["name"]: r["note"] for r in table["rows"] if r["note"]}
+    if notes:
+        lines += [""] + [f"- *{name}*: {note}" for name, note in notes.items()]
     diff_rows = [r for r in table["rows"] if r["name"] != table["reference"]]
     if diff_rows:
         lines += ["", f"Paired difference to `{table['reference']}` (row minus reference, same samples / scenarios), "

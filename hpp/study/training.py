@@ -58,7 +58,8 @@ def ensure_trained(study: StudyConfig, run: Run, data: Sequence[str], out: Path,
                              f"({_config_diff(saved.to_dict(), cfg.to_dict())}); delete it or use another --out")
     if read_marker(out, run) is not None:
         return "cached"
-    status = "trained"
+    # Trained to the budget but stopped before the export: nothing to train.
+    status = "cached"
     done = last.exists() and _global_step(last) >= study.steps
     if not done:
         resume = last.exists()
