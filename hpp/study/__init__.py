@@ -77,8 +77,17 @@ from typing import Any, Callable, Sequence
 
 from hpp.errors import StudyError
 from hpp.study.cache import cached, read_cached, write_json
-from hpp.study.config import (Claim, EvalSettings, GuidanceRow, Run, StudyConfig, Variant, load_study,
-                              study_from_dict, validate_study)
+from hpp.study.config import (
+    Claim,
+    EvalSettings,
+    GuidanceRow,
+    Run,
+    StudyConfig,
+    Variant,
+    load_study,
+    study_from_dict,
+    validate_study,
+)
 from hpp.study.evaluation import EvalData, closed_loop, cv_open_loop, cv_planner, hpp_planner, open_loop
 from hpp.study.tables import StudyResults, build_table, plot_study, resolve_row, study_rows, write_tables
 from hpp.study.training import ensure_trained, read_marker

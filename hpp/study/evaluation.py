@@ -10,7 +10,7 @@ import numpy as np
 
 from hpp.errors import StudyError
 from hpp.study.config import StudyConfig
-from hpp.study.metrics import COLLISION_SECONDS, L2_SECONDS, CLOSED_LOOP_RECORD_KEYS
+from hpp.study.metrics import CLOSED_LOOP_RECORD_KEYS, COLLISION_SECONDS, L2_SECONDS
 
 
 class EvalData:
