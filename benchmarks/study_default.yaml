@@ -25,7 +25,7 @@ data:
   - ../shared/data/womd/scenario
 train:
   batch_size: 8
-  lr: 3.0e-4                  # the small budget needs more than the paper's 1e-4 (issue 15's sweep)
+  lr: 1.0e-3                  # issue 15 sweep (womd_small, 200 steps): val loss 14.1 at 1e-3, 16.3 at 3e-4, 20.0 at 1e-4 (paper: 1e-4)
   num_workers: 1              # one loader process beside the one torch thread: the 2 cores
   train_sample_stride: 1      # every valid current time of the training scenarios
   anchor_samples: 500

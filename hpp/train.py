@@ -196,6 +196,34 @@ class HPPLightningModule(LightningModuleBase):
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, cosine)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
 
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # The random state (dropout masks) goes with the weights, so a resumed run draws the
+        # same masks as an uninterrupted one (Lightning saves no RNG state of its own).
+        import random
+
+        import numpy as np
+        # numpy's key array as a tensor: Lightning reads checkpoints with weights_only=True.
+        kind, keys, pos, has_gauss, cached = np.random.get_state()
+        checkpoint["rng_states"] = {"torch": torch.get_rng_state(), "python": random.getstate(),
+                                    "numpy": (kind, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss),
+                                              float(cached))}
+        if torch.cuda.is_available() and torch.cuda.is_initialized():
+            checkpoint["rng_states"]["cuda"] = torch.cuda.get_rng_state_all()
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        import random
+
+        import numpy as np
+        states = checkpoint.get("rng_states")
+        if states is None:  # saved before the random state was kept
+            return
+        torch.set_rng_state(states["torch"])
+        kind, keys, pos, has_gauss, cached = states["numpy"]
+        np.random.set_state((kind, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
+        random.setstate(states["python"])
+        if "cuda" in states and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(states["cuda"])
+
     def transfer_batch_to_device(self, batch: HPPBatch, device: torch.device, dataloader_idx: int) -> HPPBatch:
         return batch.to(device)
 

@@ -66,6 +66,10 @@ class ResumableDataLoader(DataLoader):
     """A :class:`DataLoader` over a :class:`ResumableSampler` with ``state_dict``."""
 
     def __init__(self, dataset: Dataset, sampler: ResumableSampler, batch_size: int, **kwargs: Any):
+        # Each iterator draws its workers' base seed from the loader's generator; without one of
+        # its own it would draw from the global torch RNG, so the dropout masks after a resume
+        # (whose iterators start at other points) would differ from an uninterrupted run's.
+        kwargs.setdefault("generator", torch.Generator().manual_seed(sampler.seed))
         super().__init__(dataset, batch_size=batch_size, sampler=sampler, **kwargs)
         self._batches_done = 0
         self._resume_batches = 0

@@ -27,9 +27,9 @@ HPP = [sys.executable, "-m", "hpp.cli"]
 
 
 def _small_args(data: Path, out: Path, *extra: str) -> list[str]:
+    # Dropout stays on (0.1): the kill/resume test also checks that the random state is resumed.
     return [*HPP, "train", "--preset", "tiny", "--data", str(data), "--out", str(out), "--batch-size", "2",
-            "--max-train-samples", "12", "--max-val-samples", "4", "--anchor-samples", "20",
-            "--model-override", "dropout=0.0", *extra]
+            "--max-train-samples", "12", "--max-val-samples", "4", "--anchor-samples", "20", *extra]
 
 
 def _env() -> dict[str, str]:
