@@ -25,7 +25,7 @@ data:
   - ../shared/data/womd/scenario
 train:
   batch_size: 8
-  lr: 1.0e-3                  # issue 15 sweep (womd_small, 200 steps): val loss 14.1 at 1e-3, 16.3 at 3e-4, 20.0 at 1e-4 (paper: 1e-4)
+  lr: 3.0e-4                  # the shipped womd_small recipe (docs/model_card_womd_small.md: 1e-3 won the 200-step sweep on val loss but its motion error did not improve in a longer run)
   num_workers: 1              # one loader process beside the one torch thread: the 2 cores
   train_sample_stride: 1      # every valid current time of the training scenarios
   anchor_samples: 500
