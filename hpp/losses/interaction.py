@@ -27,15 +27,29 @@ class InteractionLoss(nn.Module):
             current: ``(B, N, M, T, 2)`` level-k trajectories.
             previous: ``(B, N, M, T, 2)`` level-(k−1) trajectories.
             agent_mask: ``(B, N)`` bool valid agents.
+
+        The max of ``1(D < d_col) / (1 + D)`` over the others' modes is attained at the nearest
+        one, so the nearest mode of another agent is found first without autograd (squared
+        distances over every pair, ``(B, N, M, T, N M)``), and the distance with its gradient is
+        computed for that pair only: the same value and gradient as the penalty over every pair
+        (whose max passes the gradient to its argmax), without keeping the pairwise tensors for
+        the backward pass (they dominated a training step with N_A = 33 and T = 80).
         """
         batch, agents, modes, steps, _ = current.shape
         previous = previous.detach()
-        # (B, N_i, M_i, T, N_j, M_j): every mode of i against every mode of every j.
-        dist = (current[:, :, :, :, None, None, :]
-                - previous.permute(0, 3, 1, 2, 4)[:, None, None]).norm(dim=-1)
+        # (B, T, N_j M_j, 2): every mode of every agent j at each step.
+        others = previous.permute(0, 3, 1, 2, 4).reshape(batch, steps, agents * modes, 2)
         other = agent_mask[:, None, :] & ~torch.eye(agents, dtype=torch.bool, device=current.device)[None]
-        close = (dist < self.collision_distance) & other[:, :, None, None, :, None]
-        penalty = torch.where(close, 1.0 / (1.0 + dist), torch.zeros_like(dist))
-        worst = penalty.flatten(-2).amax(dim=-1)  # (B, N, M, T)
+        other_modes = other[:, :, :, None].expand(-1, -1, -1, modes).reshape(batch, agents, 1, 1, agents * modes)
+        with torch.no_grad():
+            # (B, N_i, M_i, T, N_j M_j): every mode of i against every mode of every j.
+            d2 = (current.detach()[:, :, :, :, None, :] - others[:, None, None]).pow(2).sum(-1)
+            nearest = d2.masked_fill_(~other_modes, float("inf")).argmin(dim=-1)           # (B, N, M, T)
+        b_index = torch.arange(batch, device=current.device)[:, None, None, None]
+        t_index = torch.arange(steps, device=current.device)[None, None, None, :]
+        partner = others[b_index, t_index, nearest]                                    # (B, N, M, T, 2)
+        dist = (current - partner).norm(dim=-1)
+        close = (dist < self.collision_distance) & other.any(-1)[:, :, None, None]
+        worst = torch.where(close, 1.0 / (1.0 + dist), torch.zeros_like(dist))         # (B, N, M, T)
         weight = agent_mask[:, :, None, None].expand_as(worst)
         return (worst * weight).sum() / weight.sum().clamp(min=1)
