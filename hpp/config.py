@@ -128,6 +128,16 @@ DATA_PRESETS: dict[str, DataConfig] = {
     # narrow network of hpp.model.config makes a model that trains on a 2-core CPU.
     "womd_small": DataConfig(
         name="womd_small", grid_height=64, grid_width=64, pixels_per_meter=1.0, ego_row=32, ego_col=32),
+    # The occupancy-flow benchmark's own geometry and horizon, unchanged (womd_occflow: the
+    # 256x256 grid at 3.2 px/m, SDC at row 192 / col 128, 8 frames at 1 Hz over 8 s, 33 agents,
+    # vehicles only, the SDC in the ground truth) for the narrow network of
+    # hpp.model.config's "womd_occflow_small", which trains on a 2-core CPU.
+    "womd_occflow_small": DataConfig(
+        name="womd_occflow_small", num_agents=33, future_steps=80, plan_steps=80,
+        occupancy_frames=(10, 20, 30, 40, 50, 60, 70, 80), flow_interval=10,
+        grid_height=256, grid_width=256, pixels_per_meter=3.2, ego_row=192, ego_col=128,
+        raster_history=(-10, -5, 0), occupancy_types=(int(ObjectType.VEHICLE),),
+        occupancy_include_ego=True),
     # Small preset for tests and CPU training.
     "tiny": DataConfig(
         name="tiny", num_agents=6, num_map_polylines=32, points_per_polyline=10,

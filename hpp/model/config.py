@@ -66,6 +66,8 @@ class ModelConfig:
         route_points: R.
         dt: seconds per step.
         in_channels: BEV raster channels (:func:`bev_in_channels`).
+        flow_interval: steps between an occupancy frame and the origin of its backward flow
+            (the data's ``flow_interval``; the flow head's trajectory prior reads it).
         occ_include_ego: whether the ego slot counts in the joint occupancy ``max_A``.
         occ_agent_types: agent types that count in the joint occupancy.
     Table 12 (all benchmarks):
@@ -132,12 +134,36 @@ class ModelConfig:
             scale, enters every attention-mask head's logits with a learned weight and offset
             per scale, so the masks M^l start around each agent's predicted positions (the paper
             learns them from q . k alone). Checkpoints made without it load with it off.
+        occ_full_resolution: where the per-agent occupancy lives. True (default, the shipped
+            checkpoints): O^A of eq. 3 is upsampled to the full ``H x W`` grid with the
+            trajectory prior added there, and O = max_A of that; a ``(B, T_occ, H, W, N_A)``
+            tensor. False (our variant for large grids, e.g. Waymo's 256 x 256 with 33
+            agents): O^A stays at the decode grid ``h x w`` (the trajectory and mask priors
+            are the mixture max-pooled to each grid, evaluated separably), and only joint maps
+            are built at ``H x W``: O = Up(max_A eq.-3 logits + b) + w log(eps + sum_A
+            mixture_A) (the max over agents and the prior's sum swapped, so no per-agent tensor
+            at full resolution exists; ``HPPOutput.occ_agent_logits`` is None).
         offset_scale_m: the trajectory and plan decoders output offsets (from the
             constant-velocity extrapolation) in units of this many metres; with Adam this sets
             how fast metre-sized offsets are learned.
         collision_loss: Table 11 L_col (read by hpp.losses; no effect on the network).
         guide_occupancy: Table 11 "Occ." guidance (read by hpp.refine).
         guide_motion: Table 11 "none" | "most_likely" | "full" (read by hpp.refine).
+    Occupancy-flow heads (Waymo occupancy-flow benchmark, paper Table 5; off in every paper
+    preset so their checkpoints load and run unchanged):
+        occ_occluded_head: occluded occupancy per frame (agents not valid now but present at
+            the frame), a linear head on the per-frame finest occupancy features Q^{L,t}_occ,
+            upsampled bilinearly to ``H x W``. Occluded agents have no agent slot (they are not
+            observed now), so it cannot come from eq. 3.
+        occ_flow_head: backward flow (d_col, d_row) in grid cells per frame (Waymo's
+            convention: where each occupied cell was ``flow_interval`` steps earlier), an MLP
+            on Q^{L,t}_occ upsampled bilinearly, plus (``occ_flow_prior``) the flow the
+            marginal modes imply.
+        occ_flow_prior: our addition: the flow head's output gets the displacement field of
+            the modes, ``sum_{a,m} w_{a,m}(c) d_{a,m,t} / (eps + sum_{a,m} w_{a,m}(c))`` with
+            ``w`` the trajectory prior's Gaussian bumps (``p_m N(c; y_{a,m,t}, s_a)``, agents
+            that count in O) and ``d`` the mode's backward displacement in cells; the learned
+            head is a residual on it (its last layer starts at zero).
     """
     name: str
     num_agents: int
@@ -155,6 +181,7 @@ class ModelConfig:
     route_points: int
     dt: float
     in_channels: int
+    flow_interval: int
     occ_include_ego: bool = False
     occ_agent_types: tuple[int, ...] = (1, 2, 3)
     d_model: int = 256
@@ -191,6 +218,10 @@ class ModelConfig:
     h_occ_source: str = "joint"
     occ_trajectory_prior: bool = True
     occ_mask_prior: bool = True
+    occ_full_resolution: bool = True
+    occ_occluded_head: bool = False
+    occ_flow_head: bool = False
+    occ_flow_prior: bool = True
     offset_scale_m: float = 5.0
     collision_loss: bool = True
     guide_occupancy: bool = True
@@ -212,6 +243,10 @@ class ModelConfig:
             raise ValueError("plan_steps must be <= future_steps")
         if max(self.occupancy_frames) > self.future_steps:
             raise ValueError("occupancy frames beyond the motion horizon")
+        if self.occ_flow_head and min(self.occupancy_frames) < self.flow_interval:
+            raise ValueError(f"occ_flow_head: the first occupancy frame {min(self.occupancy_frames)} "
+                             f"has its flow origin before the current step (flow_interval "
+                             f"{self.flow_interval})")
 
     @property
     def num_occ_frames(self) -> int:
@@ -238,9 +273,10 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "T9-1": {"occ_score_scaling": False},
     # Without motion fusion no trajectory reaches the occupancy: our priors splat the
     # trajectories, so they go too.
-    "T9-2": {"occ_motion_fusion": False, "occ_trajectory_prior": False, "occ_mask_prior": False},
+    "T9-2": {"occ_motion_fusion": False, "occ_trajectory_prior": False, "occ_mask_prior": False,
+             "occ_flow_prior": False},
     "T9-3": {"occ_motion_fusion": False, "occ_agent_conditioned": False,
-             "occ_trajectory_prior": False, "occ_mask_prior": False},
+             "occ_trajectory_prior": False, "occ_mask_prior": False, "occ_flow_prior": False},
     "T9-4": {"gt_score_scaling": False},
     "T9-5": {"gt_reasoning": False},
     "T9-6": {"gt_reasoning": False, "gt_mode2occ": False},
@@ -298,6 +334,20 @@ MODEL_PRESETS: dict[str, dict[str, Any]] = {
     # Table 12 geometry, narrow network (see docs/model_card_womd_small.md for every difference).
     "womd_small": {"d_model": 64, "num_heads": 4, "ffn_dim": 128, "encoder_layers": 1, "bev_blocks": 1,
                    "occ_dims": (64, 32, 16), "window": 4, "mode2occ_points": 2},
+    # Waymo occupancy-flow benchmark (Table 5) on its own grid and horizon (data preset
+    # womd_occflow_small = womd_occflow), trainable on a 2-core CPU. Differences from Table 12
+    # (WOMD column: D 256, h 8, L 3, K 3, L_p 3, M 6, dropout 0.1, N_A 33, 256x256, 8 s at 1 Hz):
+    # D 64 (not 256), h 4 (not 8), FFN 128 (not 4 D = 1024), 1 scene-encoder layer and 1 Swin
+    # block (our encoders' budget, not in the paper), occupancy scale widths 64/32/32, Swin /
+    # SW-MCA window 4, 2 Mode2Occ points, and the decode grid at 1/8 (bev_stride 8: 32x32
+    # cells of 2.5 m; the other presets decode at 1/4) with O^A kept at the decode grid
+    # (occ_full_resolution off: no (B, 8, 256, 256, 33) tensor); the occupancy-flow heads
+    # (observed / occluded occupancy and backward flow) are on. L, K, L_p, M, dropout, the
+    # grid, N_A and the horizon are Table 12's.
+    "womd_occflow_small": {"d_model": 64, "num_heads": 4, "ffn_dim": 128, "encoder_layers": 1,
+                           "bev_blocks": 1, "occ_dims": (64, 32, 32), "window": 4, "mode2occ_points": 2,
+                           "bev_stride": 8, "occ_full_resolution": False, "occ_flow_head": True,
+                           "occ_occluded_head": True},
     "tiny": {"d_model": 64, "num_heads": 4, "ffn_dim": 128, "encoder_layers": 1, "bev_blocks": 1,
              "occ_dims": (64, 32, 16), "window": 4, "mode2occ_points": 2, "pe_range_m": 100.0},
 }
@@ -317,7 +367,7 @@ def get_model_config(name: str, data_cfg: DataConfig | None = None, ablation: st
         occupancy_frames=tuple(data_cfg.occupancy_frames), grid_height=data_cfg.grid_height,
         grid_width=data_cfg.grid_width, pixels_per_meter=data_cfg.pixels_per_meter,
         ego_row=data_cfg.ego_row, ego_col=data_cfg.ego_col, route_points=data_cfg.route_points,
-        dt=data_cfg.dt, in_channels=bev_in_channels(data_cfg),
+        dt=data_cfg.dt, in_channels=bev_in_channels(data_cfg), flow_interval=data_cfg.flow_interval,
         occ_include_ego=data_cfg.occupancy_include_ego,
         occ_agent_types=tuple(int(t) for t in data_cfg.occupancy_types))
     values.update(MODEL_PRESETS[name])

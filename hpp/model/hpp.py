@@ -8,7 +8,8 @@ marginal predictions, so level 0 has to come first):
    ``Q_B`` (BEV backbone: raster Swin encoder, or a plugged-in camera backbone).
 2. GTFormer level 0 (independent policies: Mode2Mode, Mode2Agent, Mode2Map) -> ``Y^_0``.
 3. MS-OccFormer conditioned on level 0's queries / trajectories / scores (eq. 2) -> ``O^A, O``
-   and the attention masks.
+   and the attention masks (with the occupancy-flow heads also the occluded occupancy and the
+   backward flow; the flow prior reads level 0's positions at each frame's flow origin).
 4. ``H_occ = ResConv(max_T Conv(PE(I_B) . O^) + Q_occ)`` (decode grid) from the predicted
    joint occupancy O^ (``ModelConfig.h_occ_source``: the scored one, max-pooled to the grid).
 5. GTFormer levels 1..K-1: GT-reasoning on level k-1 and Mode2Occ into ``H_occ``.
@@ -56,6 +57,9 @@ class HPP(nn.Module):
         self.register_buffer("occ_type_table", table, persistent=False)
         self.register_buffer("occ_index", torch.tensor([f - 1 for f in cfg.occupancy_frames]),
                              persistent=False)
+        # Each frame's flow origin as an index into [current position, future steps...].
+        self.register_buffer("flow_origin_index", torch.tensor(
+            [max(0, f - cfg.flow_interval) for f in cfg.occupancy_frames]), persistent=False)
 
     # Anchors are part of GTFormer's state dict; this is a convenience.
     def set_anchors_from_endpoints(self, endpoints, types, seed: int = 0) -> None:
@@ -102,8 +106,13 @@ class HPP(nn.Module):
         if not cfg.occ_include_ego:
             joint_valid = torch.cat((torch.zeros_like(joint_valid[:, :1]), joint_valid[:, 1:]), dim=1)
         first = levels[0]
+        traj_origin = None
+        if cfg.occ_flow_head and cfg.occ_flow_prior:
+            now = last[..., None, None, AGENT_XY].expand(-1, -1, first.traj.shape[2], 1, -1)
+            traj_origin = torch.cat((now, first.traj), dim=3).index_select(3, self.flow_origin_index)
         occ = self.occformer(q_b, q_agent, agent_valid, joint_valid, first.query,
-                             first.traj.index_select(3, self.occ_index), first.scores, last[..., AGENT_SIZE])
+                             first.traj.index_select(3, self.occ_index), first.scores, last[..., AGENT_SIZE],
+                             traj_origin)
         ctx = replace(ctx, h_occ=self.occ_fusion(self.h_occ_probability(occ), self.occformer.grid_pe, occ.q_occ))
         for k in range(1, cfg.num_levels):
             levels.append(gt.level(k, levels[-1].query, ctx, base, levels[-1]))
@@ -115,7 +124,8 @@ class HPP(nn.Module):
                          attention_mask_logits=occ.mask_logits, plan=plan,
                          occ_agent_logits_decode=occ.agent_logits_decode,
                          occ_joint_logits_decode=occ.joint_logits_decode,
-                         mask_head_logits=occ.mask_head_logits)
+                         mask_head_logits=occ.mask_head_logits,
+                         occ_occluded_logits=occ.occluded_logits, occ_flow=occ.flow)
 
 
 class HPPExportable(nn.Module):

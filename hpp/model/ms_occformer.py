@@ -33,7 +33,28 @@ structure):
   loss supervises the heads by default, or the blended masks as the paper with
   ``LossConfig.mask_supervision="blended"`` (see :mod:`hpp.losses.hpp_loss` for why).
 * Logits are decoded at the decode grid and bilinearly upsampled to ``H x W``; the full-res
-  joint logits are the max over agents of the upsampled per-agent logits.
+  joint logits are the max over agents of the upsampled per-agent logits. With
+  ``occ_full_resolution`` off (our variant for large grids) O^A stays at the decode grid and
+  only joint maps reach ``H x W`` (see :class:`~hpp.model.config.ModelConfig`).
+
+Occupancy-flow heads (Waymo's benchmark, paper Table 5; both off by default). What the paper
+specifies: per-frame occupancy decoded from the per-frame joint features Q^{L,t}_occ, and that
+HPP is scored on observed / occluded occupancy and flow (Table 5). What is ours, since the paper
+gives no head for them:
+
+* ``occ_occluded_head``: a linear head on Q^{L,t}_occ -> occluded-occupancy logits at the
+  decode grid, upsampled bilinearly. Occluded agents (not valid now) have no agent slot, so eq. 3
+  cannot produce them; a per-cell head is what the paper's design leaves.
+* ``occ_flow_head``: an MLP on Q^{L,t}_occ -> backward flow (d_col, d_row) in cells of the full
+  grid, upsampled bilinearly (values are already in full-grid cells, so they are not rescaled),
+  plus with ``occ_flow_prior`` the displacement field of the marginal modes: at cell c,
+  ``sum_{a,m} w_{a,m}(c) d_{a,m,t} / (eps + sum w)``, ``w`` the trajectory prior's bumps of the
+  agents that count in O and ``d_{a,m,t}`` the mode's move from the flow origin (frame t minus
+  ``flow_interval`` steps; the current position for the first frame) to frame t, in cells
+  (``d_col = (y_t - y_o) ppm``, ``d_row = (x_t - x_o) ppm``: the grid's row grows backwards,
+  its column to the right). The learned head starts at zero, i.e. at the modes' flow. The
+  Gaussian factors separate as the prior's do, so the field is one ``(H x N M) @ (N M x W)``
+  product per frame, with no per-agent tensor at full resolution.
 """
 from __future__ import annotations
 
@@ -48,6 +69,11 @@ from hpp.model.outputs import OccFormerOutput
 
 #: Logit used where no agent counts in the joint occupancy.
 EMPTY_LOGIT = -1.0e4
+#: Initial bias of the occluded-occupancy head: logit(0.01), about the rate of occluded cells
+#: near agents, so the head does not start at p = 0.5 on every cell.
+OCCLUDED_BIAS_INIT = -4.6
+#: ``eps`` of the flow prior's normalisation ``sum w d / (eps + sum w)`` (the prior's floor).
+FLOW_PRIOR_EPS = 1e-4
 
 
 def _resize(x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
@@ -78,7 +104,9 @@ class MSOccFormer(nn.Module):
     Inputs: ``q_b (B, h, w, D)``; ``q_agent (B, N, D)``; ``agent_valid (B, N)``;
     ``joint_valid (B, N)`` agents that count in the joint occupancy; ``q_modes (B, N, M, D)``,
     ``traj_occ (B, N, M, T_occ, 2)`` and ``scores (B, N, M)`` of GTFormer level 0;
-    ``agent_size (B, N, 2)`` [length, width] (for the trajectory prior).
+    ``agent_size (B, N, 2)`` [length, width] (for the trajectory prior); ``traj_origin
+    (B, N, M, T_occ, 2)`` each mode's position at every frame's flow origin (``flow_interval``
+    steps earlier, the current position for the first frame; for the flow prior).
     Returns an :class:`~hpp.model.outputs.OccFormerOutput` (its fields are documented there).
     """
 
@@ -131,6 +159,22 @@ class MSOccFormer(nn.Module):
             # One learned weight and offset per scale, as the O^A prior's.
             self.mask_prior_weight = nn.Parameter(torch.ones(L))
             self.mask_prior_bias = nn.Parameter(torch.zeros(L))
+        self.full_res = cfg.occ_full_resolution
+        self.use_flow_prior = cfg.occ_flow_head and cfg.occ_flow_prior
+        if self.use_flow_prior and not (self.use_trajectory_prior or self.use_mask_prior):
+            cell_xy = grid_cell_positions(cfg, (cfg.grid_height, cfg.grid_width))
+            self.register_buffer("row_x", cell_xy[:, 0, 0].contiguous(), persistent=False)
+            self.register_buffer("col_y", cell_xy[0, :, 1].contiguous(), persistent=False)
+        # The heads are built last, so every other module draws the same initial weights with
+        # them on or off.
+        if cfg.occ_occluded_head:
+            self.occluded_head = nn.Linear(dims[-1], 1)
+            nn.init.constant_(self.occluded_head.bias, OCCLUDED_BIAS_INIT)
+        if cfg.occ_flow_head:
+            self.flow_head = MLP(dims[-1], dims[-1], 2)
+            # The residual on the modes' flow starts at zero.
+            nn.init.zeros_(self.flow_head.net[-1].weight)
+            nn.init.zeros_(self.flow_head.net[-1].bias)
 
     def trajectory_mixture(self, traj_occ: torch.Tensor, scores: torch.Tensor, agent_size: torch.Tensor) -> torch.Tensor:
         """``sum_m p_m exp(-|c - y_m,t|^2 / (2 s^2))`` per cell ``c`` of the full grid:
@@ -142,6 +186,14 @@ class MSOccFormer(nn.Module):
         The isotropic Gaussian separates, ``exp(-dx^2/2s^2) exp(-dy^2/2s^2)``, so the mixture is
         one batched ``(H x M) @ (M x W)`` product per agent and frame instead of an
         ``(N, M, T, H, W)`` tensor of squared distances (about 30x fewer element-wise ops)."""
+        row_term, col_term = self.mixture_factors(traj_occ, scores, agent_size)
+        return torch.einsum("bntmh,bntmw->btnhw", row_term, col_term)               # (B, T, N, H, W)
+
+    def mixture_factors(self, traj_occ: torch.Tensor, scores: torch.Tensor,
+                        agent_size: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The separable factors of :meth:`trajectory_mixture`: ``row (B, N, T_occ, M, H)``
+        ``p_m exp(-(x_row - x_m,t)^2 / 2 s^2)`` and ``col (B, N, T_occ, M, W)``
+        ``exp(-(y_col - y_m,t)^2 / 2 s^2)`` over the full grid's rows and columns (detached)."""
         prob = scores.detach().softmax(-1)                                           # (B, N, M)
         spread = (0.5 * (agent_size[..., 0] * agent_size[..., 1]).clamp(min=0).sqrt()).clamp(min=0.5)
         inv_two_var = (0.5 / spread.pow(2))[:, :, None, None, None]                  # (B, N, 1, 1, 1)
@@ -149,7 +201,32 @@ class MSOccFormer(nn.Module):
         row_term = torch.exp(-(self.row_x - traj[..., 0:1]).pow(2) * inv_two_var)    # (B, N, T, M, H)
         col_term = torch.exp(-(self.col_y - traj[..., 1:2]).pow(2) * inv_two_var)    # (B, N, T, M, W)
         row_term = row_term * prob[:, :, None, :, None]
-        return torch.einsum("bntmh,bntmw->btnhw", row_term, col_term)               # (B, T, N, H, W)
+        return row_term, col_term
+
+    @staticmethod
+    def pooled_mixture(row: torch.Tensor, col: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+        """The mixture max-pooled to an ``h x w`` grid, from its factors (``occ_full_resolution``
+        off): ``sum_m max_rows(row_m) max_cols(col_m)`` per coarse cell, ``(B, T_occ, N, h, w)``.
+        Exact for one mode (the bump is a product of a row and a column term); with several
+        modes an upper bound of the max of the sum that stays in [0, 1]. No full-grid tensor."""
+        b, n, t, m, height = row.shape
+        width = col.shape[-1]
+        r = F.adaptive_max_pool1d(row.reshape(-1, 1, height), hw[0]).view(b, n, t, m, hw[0])
+        c = F.adaptive_max_pool1d(col.reshape(-1, 1, width), hw[1]).view(b, n, t, m, hw[1])
+        return torch.einsum("bntmh,bntmw->btnhw", r, c)
+
+    @staticmethod
+    def joint_fields(row: torch.Tensor, col: torch.Tensor, joint_valid: torch.Tensor,
+                     displacement: torch.Tensor | None = None) -> torch.Tensor:
+        """Sums over the agents that count and their modes, at every full-grid cell, without a
+        per-agent tensor: ``(B, T_occ, H, W, C)``, channel 0 the summed mixture
+        ``sum_{a,m} w_{a,m}(c)`` and, with ``displacement (B, N, T_occ, M, 2)``, channels 1-2
+        ``sum_{a,m} w_{a,m}(c) d_{a,m}`` (the flow prior's numerator)."""
+        w = row * joint_valid[:, :, None, None, None].to(row.dtype)                  # (B, N, T, M, H)
+        parts = [w]
+        if displacement is not None:
+            parts += [w * displacement[..., 0:1], w * displacement[..., 1:2]]
+        return torch.einsum("bntmhc,bntmw->bthwc", torch.stack(parts, dim=-1), col)
 
     def trajectory_prior(self, traj_occ: torch.Tensor, scores: torch.Tensor, agent_size: torch.Tensor) -> torch.Tensor:
         """The O^A prior ``log(eps + mixture)``, eps = 1e-4: ``(B, T_occ, N, H, W)``."""
@@ -167,13 +244,22 @@ class MSOccFormer(nn.Module):
             out.append(log_prior(pooled).permute(0, 1, 3, 4, 2))
         return out
 
+    def flow_displacement(self, traj_occ: torch.Tensor, traj_origin: torch.Tensor) -> torch.Tensor:
+        """``(B, N, T_occ, M, 2)`` each mode's backward displacement (d_col, d_row) in cells from
+        frame t to its flow origin, detached (the flow prior conditions the flow, it does not
+        train the trajectories)."""
+        ppm = self.cfg.pixels_per_meter
+        move = (traj_occ - traj_origin).detach() * ppm                               # (B, N, M, T, 2)
+        # row = ego_row - x ppm, col = ego_col - y ppm: origin minus now in cells.
+        return torch.stack((move[..., 1], move[..., 0]), dim=-1).transpose(2, 3)
+
     def _attn_mask(self, prob: torch.Tensor, agent_valid: torch.Tensor) -> torch.Tensor:
         valid = agent_valid[:, None, None, :]
         m = (prob.detach() > self.thr) & valid
         return m | (~m.any(dim=-1, keepdim=True) & valid)
 
     def forward(self, q_b, q_agent, agent_valid, joint_valid, q_modes, traj_occ, scores,
-                agent_size=None) -> OccFormerOutput:
+                agent_size=None, traj_origin=None) -> OccFormerOutput:
         cfg = self.cfg
         b = q_b.shape[0]
         L = cfg.occ_scales
@@ -190,16 +276,26 @@ class MSOccFormer(nn.Module):
         global_kv = self.global_layer.project_memory(h_traj) if cfg.occ_global_integration else None
         local_kv = [layer.project_agents(h_traj) for layer in self.local_layers] \
             if cfg.occ_local_integration else None
-        if (self.use_trajectory_prior or self.use_mask_prior) and agent_size is None:
-            raise ValueError("the occupancy priors (occ_trajectory_prior, occ_mask_prior) need "
-                             "agent_size (B, N, 2)")
-        mixture = mask_prior = None
-        if self.use_mask_prior:
+        if (self.use_trajectory_prior or self.use_mask_prior or self.use_flow_prior) and agent_size is None:
+            raise ValueError("the occupancy priors (occ_trajectory_prior, occ_mask_prior, "
+                             "occ_flow_prior) need agent_size (B, N, 2)")
+        if self.use_flow_prior and traj_origin is None:
+            raise ValueError("occ_flow_prior needs traj_origin (B, N, M, T_occ, 2), the modes' "
+                             "positions at each frame's flow origin")
+        mixture = mask_prior = factors = None
+        if self.use_flow_prior or (not self.full_res and (self.use_trajectory_prior or self.use_mask_prior)):
+            # The separable factors (B, N, T, M, H|W): the decode-grid priors and the full-grid
+            # joint fields are built from them, never from a per-agent full-grid tensor.
+            factors = self.mixture_factors(traj_occ, scores, agent_size)
+        if self.use_mask_prior and self.full_res:
             mixture = self.trajectory_mixture(traj_occ, scores, agent_size)      # (B, T, N, H, W)
             # Weighted once per scale; the offset is added per frame (same order as w * p + b).
             mask_prior = [w * p for w, p in zip(self.mask_prior_weight, self.mask_priors(mixture))]
             if not self.use_trajectory_prior:
                 mixture = None
+        elif self.use_mask_prior:
+            mask_prior = [w * log_prior(self.pooled_mixture(*factors, hw)).permute(0, 1, 3, 4, 2)
+                          for w, hw in zip(self.mask_prior_weight, self.hw)]
         plain_mask = agent_valid[:, None, None, :].expand(b, 1, 1, agent_valid.shape[1])
         # Per scale and frame: the coarsest scale's mask logits, the finer scales' blended mask
         # probabilities (turned into logits once, after the loop), every scale's own head logits
@@ -246,7 +342,12 @@ class MSOccFormer(nn.Module):
             head_logits = [mask_logits[0]] + [torch.stack(m, dim=1) for m in head_terms[1:]]
         full = (cfg.grid_height, cfg.grid_width)
         finest = torch.stack(finest, dim=1)                                        # (B, T, h, w, C)
-        if cfg.occ_agent_conditioned:
+        fields = None
+        if factors is not None and (self.use_flow_prior or (not self.full_res and self.use_trajectory_prior
+                                                            and cfg.occ_agent_conditioned)):
+            displacement = self.flow_displacement(traj_occ, traj_origin) if self.use_flow_prior else None
+            fields = self.joint_fields(*factors, joint_valid, displacement)         # (B, T, H, W, 1|3)
+        if cfg.occ_agent_conditioned and self.full_res:
             # Eq. 3 for all frames at once. The tail works in (B, T, N, h|H, w|W) so that the
             # upsampling, the prior and the max over agents run on contiguous memory; the
             # (B, T, h|H, w|W, N) outputs are views.
@@ -266,12 +367,47 @@ class MSOccFormer(nn.Module):
             agent_logits = up.permute(0, 1, 3, 4, 2)
             joint_logits_decode = torch.where(count, logits, empty).amax(dim=2)
             joint_logits = torch.where(count, up, empty).amax(dim=2)
+        elif cfg.occ_agent_conditioned:
+            # occ_full_resolution off: O^A (eq. 3 + the prior max-pooled to the decode grid) at
+            # the decode grid only; the full-grid O swaps the max over agents and the prior's
+            # sum: Up(max_A e_A + b) + w log(eps + min(1, sum_A mixture_A)).
+            logits = torch.einsum("bthwc,btnc->btnhw", finest, occ_keys)            # (B, T, N, h, w)
+            h, w = logits.shape[-2:]
+            empty = torch.full((), EMPTY_LOGIT, dtype=logits.dtype, device=logits.device)
+            count = joint_valid[:, None, :, None, None]
+            if self.use_trajectory_prior:
+                agent_dec = torch.addcmul(logits + self.prior_bias,
+                                          log_prior(self.pooled_mixture(*factors, (h, w))), self.prior_weight)
+                base = torch.where(count, logits, empty).amax(dim=2) + self.prior_bias   # (B, T, h, w)
+                up = F.interpolate(base, size=full, mode="bilinear", align_corners=False)
+                joint = torch.addcmul(up, log_prior(fields[..., 0].clamp(max=1.0)), self.prior_weight)
+                joint_logits = torch.where(joint_valid.any(dim=1)[:, None, None, None], joint, empty)
+            else:
+                agent_dec = logits
+                joint_logits = F.interpolate(torch.where(count, logits, empty).amax(dim=2), size=full,
+                                             mode="bilinear", align_corners=False)
+            agent_logits_decode = agent_dec.permute(0, 1, 3, 4, 2)
+            agent_logits = None
+            joint_logits_decode = torch.where(count, agent_dec, empty).amax(dim=2)
         else:
             logits = self.joint_head(finest)[..., 0]                               # (B, T, h, w)
             agent_logits_decode = agent_logits = None
             joint_logits_decode = logits
             joint_logits = F.interpolate(logits, size=full, mode="bilinear", align_corners=False)
+        occluded_logits = flow = None
+        if cfg.occ_occluded_head:
+            occluded_logits = F.interpolate(self.occluded_head(finest)[..., 0], size=full,
+                                            mode="bilinear", align_corners=False)   # (B, T, H, W)
+        if cfg.occ_flow_head:
+            head = self.flow_head(finest)                                           # (B, T, h, w, 2)
+            t_occ, h, w = head.shape[1:4]
+            up = F.interpolate(head.permute(0, 1, 4, 2, 3).reshape(b, t_occ * 2, h, w), size=full,
+                               mode="bilinear", align_corners=False)
+            flow = up.view(b, t_occ, 2, *full).permute(0, 1, 3, 4, 2)               # (B, T, H, W, 2)
+            if self.use_flow_prior:
+                flow = flow + fields[..., 1:3] / (fields[..., 0:1] + FLOW_PRIOR_EPS)
         return OccFormerOutput(q_occ=q_occ, joint_logits_decode=joint_logits_decode,
                                joint_logits=joint_logits, agent_logits_decode=agent_logits_decode,
                                agent_logits=agent_logits, mask_logits=mask_logits,
-                               mask_head_logits=head_logits)
+                               mask_head_logits=head_logits, occluded_logits=occluded_logits,
+                               flow=flow)

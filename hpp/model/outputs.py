@@ -60,12 +60,19 @@ class OccFormerOutput:
         joint_logits: ``(B, T_occ, H, W)`` joint occupancy O (max over the agents that count
             of the upsampled per-agent logits; ``EMPTY_LOGIT`` where none counts).
         agent_logits_decode: ``(B, T_occ, h, w, N_A)`` per-agent occupancy O^A at the decode
-            grid; ``None`` when ``occ_agent_conditioned`` is off.
+            grid (before the trajectory prior; with ``occ_full_resolution`` off, with the prior
+            max-pooled to the decode grid, since this is then O^A itself); ``None`` when
+            ``occ_agent_conditioned`` is off.
         agent_logits: ``(B, T_occ, H, W, N_A)`` the same upsampled (with the trajectory prior);
-            ``None`` as ``agent_logits_decode``.
+            ``None`` as ``agent_logits_decode`` and when ``occ_full_resolution`` is off.
         mask_logits: per scale, coarsest first, ``(B, T_occ, h_l, w_l, N_A)`` logits of the
             blended attention masks M^l; empty when ``occ_attention_mask`` is off.
         mask_head_logits: the same per scale for each scale's own head M^^l (M^^0 = M^0).
+        occluded_logits: ``(B, T_occ, H, W)`` occluded-occupancy logits (agents not valid now,
+            present at the frame); ``None`` unless ``occ_occluded_head``.
+        flow: ``(B, T_occ, H, W, 2)`` backward flow (d_col, d_row) in grid cells (where each
+            cell's occupant was ``flow_interval`` steps earlier, Waymo's convention); ``None``
+            unless ``occ_flow_head``.
     """
     q_occ: torch.Tensor
     joint_logits_decode: torch.Tensor
@@ -74,6 +81,8 @@ class OccFormerOutput:
     agent_logits: torch.Tensor | None
     mask_logits: list[torch.Tensor] = field(default_factory=list)
     mask_head_logits: list[torch.Tensor] = field(default_factory=list)
+    occluded_logits: torch.Tensor | None = None
+    flow: torch.Tensor | None = None
 
 
 @dataclass
@@ -90,7 +99,8 @@ class HPPOutput:
         scores: ``(K, B, N_A, M)`` mode logits (softmax over M = p^).
         occ_agent_logits: ``(B, T_occ, H, W, N_A)`` marginal-conditioned (per-agent) occupancy
             O^A of eq. 3, bilinearly upsampled from the decode grid; ``None`` when
-            ``occ_agent_conditioned`` is off. Padded slots hold arbitrary values.
+            ``occ_agent_conditioned`` or ``occ_full_resolution`` is off (then O^A is
+            ``occ_agent_logits_decode``). Padded slots hold arbitrary values.
         occ_joint_logits: ``(B, T_occ, H, W)`` joint occupancy O = max over the agents that count
             (valid, of an occupancy type, the ego only if ``occ_include_ego``); a large negative
             value where no agent counts.
@@ -103,8 +113,14 @@ class HPPOutput:
             ``occ_attention_mask`` is off.
         plan: ``(B, T_p, 3)`` planned ego trajectory [x, y, heading].
         occ_agent_logits_decode: ``(B, T_occ, h, w, N_A)`` O^A logits at the decode grid
-            (``None`` as ``occ_agent_logits``), for cheaper losses.
+            (``None`` when ``occ_agent_conditioned`` is off; see
+            :class:`OccFormerOutput` for when they include the prior), for cheaper losses.
         occ_joint_logits_decode: ``(B, T_occ, h, w)`` joint logits at the decode grid.
+        occ_occluded_logits: ``(B, T_occ, H, W)`` occluded-occupancy logits (Waymo's "occluded":
+            agents not valid now but present at the frame); ``None`` unless
+            ``occ_occluded_head``. ``occ_joint_logits`` is the observed occupancy.
+        occ_flow: ``(B, T_occ, H, W, 2)`` backward flow (d_col, d_row) in grid cells; ``None``
+            unless ``occ_flow_head``.
     """
     trajectories: torch.Tensor
     log_sigma: torch.Tensor
@@ -116,6 +132,8 @@ class HPPOutput:
     occ_agent_logits_decode: torch.Tensor | None = None
     occ_joint_logits_decode: torch.Tensor | None = None
     mask_head_logits: list[torch.Tensor] = field(default_factory=list)
+    occ_occluded_logits: torch.Tensor | None = None
+    occ_flow: torch.Tensor | None = None
 
     @property
     def final_trajectories(self) -> torch.Tensor:
