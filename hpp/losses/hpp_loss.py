@@ -24,6 +24,15 @@ the blended masks ``M^l = λ Up(M^{l-1}) + (1-λ) M^^l`` the attention uses
 * The attention still uses the blended masks, as the paper's eq.; only the supervision moved.
 
 The measurements behind this: ``docs/results/design_measurements.md``.
+
+Occupancy flow (paper Table 5; :mod:`hpp.losses.flow`): a model with an occupancy-flow head
+(``ModelConfig.occ_flow_head`` / ``occ_occluded_head``, output ``occ_flow`` /
+``occ_occluded_logits`` not None) is also trained on Waymo's occupancy-flow objective on the
+full-grid joint maps: observed cross-entropy (``occ_joint_logits`` against ``occ_observed``),
+occluded cross-entropy, the flow L1 and STrajNet's flow-traced cross-entropy. Models without
+the heads (every paper preset) train on exactly the terms above. With
+``ModelConfig.occ_full_resolution`` off the per-agent O^A and its loss live at the decode grid
+(targets max-pooled), and the observed term is what trains the full-grid O.
 """
 from __future__ import annotations
 
@@ -34,9 +43,10 @@ import torch
 from torch import nn
 
 from hpp.data.batch import HPPBatch
+from hpp.losses.flow import flow_l1, flow_trace_xe, occupancy_xe
 from hpp.losses.imitation import ImitationLoss
 from hpp.losses.interaction import InteractionLoss
-from hpp.losses.occupancy import OccupancyLoss
+from hpp.losses.occupancy import OccupancyLoss, PooledOccupancy
 from hpp.losses.plan import PlanLoss
 
 
@@ -61,6 +71,16 @@ class LossConfig:
         mask_supervision: ``"heads"`` (default) supervises each scale's own mask head M^^l,
             ``"blended"`` (the paper) the blended masks M^l the attention uses (see the module
             doc for why the default differs).
+    Occupancy flow (:mod:`hpp.losses.flow`; only for a model with an occupancy-flow head, see
+    the module doc). Waymo's tutorial / STrajNet weigh the mean cross-entropies by 1000 and the
+    flow L1 (twice ours, see :func:`hpp.losses.flow.flow_l1`) by 1; ours are those weights
+    divided by 10 (so that the terms sit near the paper's O(1-10) terms once the background is
+    learned: a mean cross-entropy of ~0.03 on a grid with ~1-3 % occupied cells):
+        observed_weight: Waymo ``observed_xe`` on the joint O (100; reference 1000).
+        occluded_weight: ``occluded_xe`` (100; reference 1000).
+        flow_weight: the flow L1 in grid cells on the cells with non-zero true flow (0.2; the
+            reference's 1 on twice this value, / 10).
+        flow_trace_weight: STrajNet's flow-traced ``flow_warp_xe`` (100; reference 1000).
     """
     occupancy_weight: float = 1.0
     mask_weight: float = 1.0
@@ -75,6 +95,10 @@ class LossConfig:
     log_sigma_min: float = -2.0
     log_sigma_max: float = 2.0
     mask_supervision: str = "heads"
+    observed_weight: float = 100.0
+    occluded_weight: float = 100.0
+    flow_weight: float = 0.2
+    flow_trace_weight: float = 100.0
 
     def __post_init__(self) -> None:
         if self.mask_supervision not in ("heads", "blended"):
@@ -129,15 +153,22 @@ class HPPLoss(nn.Module):
         terms["imitation"] = torch.stack(imitation).sum()
         terms["interaction"] = torch.stack(interaction).sum() if interaction else terms["imitation"] * 0.0
         occ_mask = self._occupancy_mask(batch)                                          # (B, T_occ, N_A)
+        # The per-agent targets max-pooled once per resolution (each from the finest pooled one).
+        targets = PooledOccupancy(batch.occ_agents)
         if output.occ_agent_logits is not None:
             terms["occupancy"] = self.occupancy(output.occ_agent_logits, batch.occ_agents, occ_mask)
+        elif output.occ_agent_logits_decode is not None:  # occ_full_resolution off: O^A at the decode grid
+            logits = output.occ_agent_logits_decode
+            terms["occupancy"] = self.occupancy(logits, targets.at(logits.shape[2:4]), occ_mask)
         else:  # ablation without agent-conditioned occupancy (Table 9 row 3): supervise the joint map
             joint_target = (batch.occ_agents & agent_mask[:, None, None, None, :]).any(-1, keepdim=True)
             any_agent = agent_mask.any(-1, keepdim=True)
             terms["occupancy"] = self.occupancy(output.occ_joint_logits[..., None], joint_target, any_agent)
         mask_logits = output.mask_head_logits if cfg.mask_supervision == "heads" else output.attention_mask_logits
-        masks = [self.occupancy(logits, batch.occ_agents, occ_mask) for logits in mask_logits]
+        masks = [self.occupancy(logits, targets.at(logits.shape[2:4]), occ_mask) for logits in mask_logits]
         terms["attention_mask"] = torch.stack(masks).sum() if masks else terms["occupancy"] * 0.0
+        flow_terms = self._occupancy_flow_terms(output, batch)
+        terms.update(flow_terms)
         plan_steps = output.plan.shape[1]
         if stage == "end_to_end":
             terms["plan"] = self.plan(output.plan, batch.agent_future[:, 0, :plan_steps, :3],
@@ -147,11 +178,63 @@ class HPPLoss(nn.Module):
         terms["loss"] = (cfg.imitation_weight * terms["imitation"] + cfg.collision_weight * terms["interaction"]
                          + cfg.occupancy_weight * terms["occupancy"] + cfg.mask_weight * terms["attention_mask"]
                          + cfg.plan_weight * terms["plan"])
+        weights = {"observed_xe": cfg.observed_weight, "occluded_xe": cfg.occluded_weight,
+                   "flow": cfg.flow_weight, "flow_trace": cfg.flow_trace_weight}
+        for name, value in flow_terms.items():
+            terms["loss"] = terms["loss"] + weights[name] * value
         if stage != "end_to_end":
             # Keep every head in the graph with zero weight, so DDP sees no unused parameters.
             terms["loss"] = terms["loss"] + 0.0 * (output.trajectories.sum() + output.log_sigma.sum()
                                                    + output.scores.sum())
         return terms
+
+    def _occupancy_flow_terms(self, output, batch: HPPBatch) -> dict[str, torch.Tensor]:
+        """The Waymo occupancy-flow terms (:mod:`hpp.losses.flow`) a model with an occupancy-flow
+        head gets, each only with a non-zero weight and the output it needs."""
+        cfg = self.cfg
+        flow = getattr(output, "occ_flow", None)
+        occluded = getattr(output, "occ_occluded_logits", None)
+        if flow is None and occluded is None:
+            return {}
+        known = self._frame_known(batch)                                                # (B, T_occ)
+        # The flow's origin is the previous frame (the current step, always recorded, for k = 0).
+        with_origin = known & torch.cat((torch.ones_like(known[:, :1]), known[:, :-1]), dim=1)
+        terms: dict[str, torch.Tensor] = {}
+        if cfg.observed_weight:
+            # A sample where no agent counts has the constant EMPTY_LOGIT map: nothing to train.
+            from hpp.model.ms_occformer import EMPTY_LOGIT
+            predicted = output.occ_joint_logits.flatten(1).amax(1) > EMPTY_LOGIT / 2       # (B,)
+            terms["observed_xe"] = occupancy_xe(output.occ_joint_logits, batch.occ_observed,
+                                                known & predicted[:, None])
+        if occluded is not None and cfg.occluded_weight:
+            terms["occluded_xe"] = occupancy_xe(occluded, batch.occ_occluded, known)
+        if flow is not None and cfg.flow_weight:
+            terms["flow"] = flow_l1(flow, batch.flow, with_origin)
+        if flow is not None and cfg.flow_trace_weight:
+            terms["flow_trace"] = flow_trace_xe(output.occ_joint_logits, occluded, flow,
+                                                batch.flow_origin_occupancy, batch.occ_observed,
+                                                batch.occ_occluded, with_origin)
+        return terms
+
+    def _frame_known(self, batch: HPPBatch) -> torch.Tensor:
+        """``(B, T_occ)`` the occupancy frames whose ground truth is recorded: some agent slot has
+        a known state at the frame's step (the ego is recorded for the whole log, so a frame
+        without any is past its end, where the rasteriser draws an empty map). Without
+        ``occupancy_frames`` every frame counts."""
+        frames = batch.occ_observed.shape[1]
+        if self.occupancy_frames is None:
+            return torch.ones(batch.batch_size, frames, dtype=torch.bool, device=batch.occ_observed.device)
+        self._check_frames(batch)
+        valid = batch.agent_future_valid & batch.agent_valid[..., None]
+        return valid.index_select(2, self.occupancy_steps).any(1)
+
+    def _check_frames(self, batch: HPPBatch) -> None:
+        frames = batch.occ_agents.shape[1]
+        horizon = batch.agent_future_valid.shape[-1]
+        if len(self.occupancy_frames) != frames or max(self.occupancy_frames) > horizon \
+                or min(self.occupancy_frames) < 1:
+            raise ValueError(f"occupancy_frames {self.occupancy_frames} do not fit the batch: "
+                             f"{frames} occupancy frames, future steps 1..{horizon}")
 
     def _occupancy_mask(self, batch: HPPBatch) -> torch.Tensor:
         """``(B, T_occ, N_A)`` which per-agent occupancy frames are supervised."""
@@ -159,10 +242,6 @@ class HPPLoss(nn.Module):
         frames = batch.occ_agents.shape[1]
         if self.occupancy_frames is None:
             return agent_mask[:, None, :].expand(-1, frames, -1)
-        horizon = batch.agent_future_valid.shape[-1]
-        if len(self.occupancy_frames) != frames or max(self.occupancy_frames) > horizon \
-                or min(self.occupancy_frames) < 1:
-            raise ValueError(f"occupancy_frames {self.occupancy_frames} do not fit the batch: "
-                             f"{frames} occupancy frames, future steps 1..{horizon}")
+        self._check_frames(batch)
         known = batch.agent_future_valid.index_select(2, self.occupancy_steps).transpose(1, 2)  # (B, T_occ, N_A)
         return agent_mask[:, None, :] & known

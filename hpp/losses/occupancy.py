@@ -87,3 +87,38 @@ def downsample_occupancy(target: torch.Tensor, size: tuple[int, int]) -> torch.T
     grid = target.permute(0, 1, 4, 2, 3).reshape(batch * frames * agents, 1, height, width).float()
     pooled = F.max_pool2d(grid, kernel_size=(height // size[0], width // size[1]))
     return pooled.reshape(batch, frames, agents, size[0], size[1]).permute(0, 1, 3, 4, 2)
+
+
+class PooledOccupancy:
+    """A ``(B, T, H, W, N)`` occupancy target and its max-pooled versions, each resolution
+    computed once and from the finest one already pooled that it divides (max of maxes is the
+    max), as boolean ``any`` over the blocks: the per-agent target of the Waymo grid
+    (256 x 256 x 33 agents x 8 frames) is pooled several times per step (O^A and every mask
+    scale), and a float ``max_pool2d`` of it would first copy it to float32.
+
+    ``at((h, w))`` returns the same values as :func:`downsample_occupancy` (as bool for a bool
+    target) and raises the same error when ``(h, w)`` does not divide the grid.
+    """
+
+    def __init__(self, target: torch.Tensor):
+        self.cache: dict[tuple[int, int], torch.Tensor] = {tuple(target.shape[2:4]): target}
+
+    def at(self, size: tuple[int, int] | torch.Size) -> torch.Tensor:
+        size = (int(size[0]), int(size[1]))
+        if size in self.cache:
+            return self.cache[size]
+        # The smallest cached grid the requested one divides (the finest is always a candidate).
+        sources = [hw for hw in self.cache if hw[0] % size[0] == 0 and hw[1] % size[1] == 0]
+        if not sources:
+            full = max(self.cache)
+            raise ValueError(f"occupancy of {full[0]}x{full[1]} cannot be pooled to {size[0]}x{size[1]}")
+        src_hw = min(sources)
+        src = self.cache[src_hw]
+        if src.dtype == torch.bool:
+            b, t, h, w, n = src.shape
+            fh, fw = h // size[0], w // size[1]
+            pooled = src.reshape(b, t, size[0], fh, size[1], fw, n).any(dim=5).any(dim=3)
+        else:
+            pooled = downsample_occupancy(src, size)
+        self.cache[size] = pooled
+        return pooled

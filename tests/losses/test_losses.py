@@ -10,7 +10,7 @@ import torch
 from hpp.losses.hpp_loss import HPPLoss
 from hpp.losses.imitation import ImitationLoss, positive_mode
 from hpp.losses.interaction import InteractionLoss
-from hpp.losses.occupancy import OccupancyLoss, dice_loss, downsample_occupancy, topk_bce
+from hpp.losses.occupancy import OccupancyLoss, PooledOccupancy, dice_loss, downsample_occupancy, topk_bce
 from hpp.losses.plan import PlanLoss
 
 
@@ -140,3 +140,43 @@ def test_hpp_loss_skips_occupancy_frames_whose_state_is_unknown():
     assert torch.equal(HPPLoss()._occupancy_mask(batch), batch.agent_valid[:, None].expand(1, 3, 3))
     with pytest.raises(ValueError, match="do not fit"):
         HPPLoss(occupancy_frames=(2, 4, 8))._occupancy_mask(batch)
+
+
+def test_pooled_targets_equal_max_pooling_at_every_resolution():
+    g = torch.Generator().manual_seed(2)
+    target = torch.rand(2, 3, 16, 16, 4, generator=g) > 0.97
+    pooled = PooledOccupancy(target)
+    for size in ((8, 8), (2, 2), (4, 4), (16, 16), (1, 1)):
+        got = pooled.at(size)
+        assert got.dtype == torch.bool
+        assert torch.equal(got.float(), downsample_occupancy(target, size).float()), size
+    with pytest.raises(ValueError, match="cannot be pooled"):
+        pooled.at((5, 5))
+
+
+def _all_pairs_interaction(current, previous, agent_mask, d_col=3.0):
+    """The definition: every mode of i against every mode of every other j, max of the penalty."""
+    agents = current.shape[1]
+    previous = previous.detach()
+    dist = (current[:, :, :, :, None, None, :] - previous.permute(0, 3, 1, 2, 4)[:, None, None]).norm(dim=-1)
+    other = agent_mask[:, None, :] & ~torch.eye(agents, dtype=torch.bool)[None]
+    close = (dist < d_col) & other[:, :, None, None, :, None]
+    worst = torch.where(close, 1.0 / (1.0 + dist), torch.zeros_like(dist)).flatten(-2).amax(dim=-1)
+    weight = agent_mask[:, :, None, None].expand_as(worst)
+    return (worst * weight).sum() / weight.sum().clamp(min=1)
+
+
+def test_interaction_loss_equals_its_all_pairs_definition_with_its_gradient():
+    g = torch.Generator().manual_seed(3)
+    for _ in range(3):
+        current = (torch.randn(3, 7, 4, 9, 2, generator=g) * 4).requires_grad_()
+        previous = torch.randn(3, 7, 4, 9, 2, generator=g) * 4
+        mask = torch.rand(3, 7, generator=g) > 0.3
+        mask[0] = False
+        mask[0, 0] = True                                             # a sample with one agent
+        ours = InteractionLoss()(current, previous, mask)
+        reference = _all_pairs_interaction(current, previous, mask)
+        torch.testing.assert_close(ours, reference)
+        assert float(ours.detach()) > 0
+        torch.testing.assert_close(torch.autograd.grad(ours, current)[0],
+                                   torch.autograd.grad(reference, current)[0])
