@@ -25,8 +25,8 @@ class Prediction:
         trajectories: ``(B, N_A, M, T, 2)`` marginal mode means (last reasoning level).
         scores: ``(B, N_A, M)`` mode probabilities.
         plan: ``(B, T_p, 2)`` the network (or baseline) plan.
-        occupancy: ``(B, T_occ, H, W)`` joint occupancy probabilities of the agents observed now,
-            or ``None``.
+        occupancy: ``(B, T_occ, H, W)`` joint occupancy probabilities of the agents observed now
+            (Waymo's "observed" occupancy), or ``None``.
         refined_plan: ``(B, T_p, 2)`` after hybrid-prediction refinement, or ``None``.
         num_refine_fallbacks: samples where the refinement returned the network plan.
         flow: ``(B, T_occ, H, W, 2)`` backward flow (d_col, d_row) in cells, or ``None``.
@@ -34,6 +34,8 @@ class Prediction:
             (baselines): the refinement's eq. 8 fields use them.
         agent_occupancy: ``(B, T_occ, H, W, N_A)`` per-agent occupancy O^A (``occupancy`` is
             its max over the agents that count), or ``None``.
+        occluded_occupancy: ``(B, T_occ, H, W)`` probabilities that a cell is occupied by an
+            agent not valid now (Waymo's "occluded" occupancy), or ``None``.
     """
     trajectories: torch.Tensor
     scores: torch.Tensor
@@ -44,6 +46,7 @@ class Prediction:
     flow: torch.Tensor | None = None
     sigmas: torch.Tensor | None = None
     agent_occupancy: torch.Tensor | None = None
+    occluded_occupancy: torch.Tensor | None = None
 
     @property
     def final_plan(self) -> torch.Tensor:
@@ -112,17 +115,39 @@ def joint_occupancy_probability(output: Any) -> torch.Tensor:
     return output.occ_joint_logits.float().sigmoid()
 
 
+def agent_occupancy_probability(output: Any) -> torch.Tensor | None:
+    """``(B, T_occ, H, W, N_A)`` per-agent occupancy O^A on the data grid, or ``None`` without
+    agent-conditioned occupancy. A model with ``occ_full_resolution`` off has O^A at the decode
+    grid only: it is upsampled bilinearly here (logits, then the sigmoid), so the refinement gets
+    the grid it expects (a blurrier O^A than the full-grid O, which has the prior at full
+    resolution)."""
+    if output.occ_agent_logits is not None:
+        return output.occ_agent_logits.float().sigmoid()
+    decode = output.occ_agent_logits_decode
+    if decode is None:
+        return None
+    b, t, h, w, n = decode.shape
+    full = tuple(output.occ_joint_logits.shape[-2:])
+    flat = decode.float().permute(0, 1, 4, 2, 3).reshape(b, t * n, h, w)
+    up = torch.nn.functional.interpolate(flat, size=full, mode="bilinear", align_corners=False)
+    return up.view(b, t, n, *full).permute(0, 1, 3, 4, 2).sigmoid()
+
+
 def prediction_from_output(output: Any, agent_occupancy: bool = False) -> Prediction:
     """The :class:`Prediction` view of an ``HPPOutput`` (last level, probabilities; sigmas as
     the imitation loss clamps them, log sigma in [-2, 2]). ``agent_occupancy``: also the
-    per-agent occupancy O^A (the refinement's input; the largest tensor, so only on request)."""
-    per_agent = None
-    if agent_occupancy and output.occ_agent_logits is not None:
-        per_agent = output.occ_agent_logits.float().sigmoid()
+    per-agent occupancy O^A (the refinement's input; the largest tensor, so only on request).
+    The occupancy-flow heads' outputs (occluded occupancy, flow) are passed on when the model
+    has them."""
+    per_agent = agent_occupancy_probability(output) if agent_occupancy else None
+    occluded = getattr(output, "occ_occluded_logits", None)
+    flow = getattr(output, "occ_flow", None)
     return Prediction(output.trajectories[-1].float(), output.scores[-1].float().softmax(-1),
                       output.plan[..., :2].float(), joint_occupancy_probability(output),
                       sigmas=output.log_sigma[-1].float().clamp(-2.0, 2.0).exp(),
-                      agent_occupancy=per_agent)
+                      agent_occupancy=per_agent,
+                      occluded_occupancy=None if occluded is None else occluded.float().sigmoid(),
+                      flow=None if flow is None else flow.float())
 
 
 @torch.no_grad()
@@ -163,4 +188,5 @@ def log_replay(batch: HPPBatch, data_cfg: Any) -> Prediction:
     trajectories = future[:, :, None]
     scores = torch.ones(trajectories.shape[:3])
     return Prediction(trajectories, scores, future[:, 0, :data_cfg.plan_steps],
-                      batch.occ_observed.float(), flow=batch.flow.float())
+                      batch.occ_observed.float(), flow=batch.flow.float(),
+                      occluded_occupancy=batch.occ_occluded.float())

@@ -169,8 +169,10 @@ class HPPLightningModule(LightningModuleBase):
         from hpp.inference import prediction_from_output
         pred = prediction_from_output(output)
         cpu = batch.to("cpu")
+        cpu_or_none = lambda x: None if x is None else x.cpu()  # noqa: E731
         self._val_suite.update(cpu, pred.trajectories.cpu(), pred.scores.cpu(), pred.plan.cpu(),
-                               pred.occupancy.cpu())
+                               pred.occupancy.cpu(), cpu_or_none(pred.occluded_occupancy),
+                               cpu_or_none(pred.flow))
 
     def on_validation_epoch_end(self) -> None:
         results = self._val_suite.compute()

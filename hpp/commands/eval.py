@@ -88,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
             baseline_suite.update(batch, cv.trajectories, cv.scores, cv.plan, cv.occupancy, None, cv.flow)
         else:
             pred = (constant_velocity if args.baseline == "constant-velocity" else log_replay)(batch, data_cfg)
-        suite.update(batch, pred.trajectories, pred.scores, pred.final_plan, pred.occupancy, None, pred.flow)
+        suite.update(batch, pred.trajectories, pred.scores, pred.final_plan, pred.occupancy,
+                     pred.occluded_occupancy, pred.flow)
     results = suite.compute()
     method = args.baseline or ("HPP + refinement" if args.refine else "HPP")
     results["config"] = _run_config(args, model, preset, dataset)
@@ -149,7 +150,8 @@ def _compare_guidance(args: argparse.Namespace, model, preset, dataset, loader) 
         pred = prediction_from_output(output, agent_occupancy=True).to("cpu")
         network_plan = output.plan.float().cpu()
         scenarios += list(batch.scenario_id)
-        suites["raw"].update(batch, pred.trajectories, pred.scores, pred.plan, pred.occupancy, None, None)
+        suites["raw"].update(batch, pred.trajectories, pred.scores, pred.plan, pred.occupancy,
+                             pred.occluded_occupancy, pred.flow)
         record("raw", batch, pred.plan)
         for g, cfg in configs.items():
             result = refine_batch(network_plan, pred, batch, data_cfg, cfg)
