@@ -145,7 +145,8 @@ class ModelConfig:
             at full resolution exists; ``HPPOutput.occ_agent_logits`` is None).
         offset_scale_m: the trajectory and plan decoders output offsets (from the
             constant-velocity extrapolation) in units of this many metres; with Adam this sets
-            how fast metre-sized offsets are learned.
+            how fast metre-sized offsets are learned. The flow head's output is in the same unit
+            (``offset_scale_m * pixels_per_meter`` cells).
         collision_loss: Table 11 L_col (read by hpp.losses; no effect on the network).
         guide_occupancy: Table 11 "Occ." guidance (read by hpp.refine).
         guide_motion: Table 11 "none" | "most_likely" | "full" (read by hpp.refine).
@@ -163,7 +164,9 @@ class ModelConfig:
             the modes, ``sum_{a,m} w_{a,m}(c) d_{a,m,t} / (eps + sum_{a,m} w_{a,m}(c))`` with
             ``w`` the trajectory prior's Gaussian bumps (``p_m N(c; y_{a,m,t}, s_a)``, agents
             that count in O) and ``d`` the mode's backward displacement in cells; the learned
-            head is a residual on it (its last layer starts at zero).
+            head is a residual on it (its last layer starts at zero). The weights are detached
+            (as the occupancy priors), the displacements are not: the flow loss also trains
+            the modes' motion between frames.
     """
     name: str
     num_agents: int
@@ -301,7 +304,7 @@ NETWORK_SWITCHES = ("occ_score_scaling", "occ_motion_fusion", "occ_agent_conditi
                     "gt_score_scaling", "gt_reasoning", "gt_mode2occ", "planner_motion",
                     "planner_occ", "occ_global_integration", "occ_local_integration",
                     "occ_attention_mask", "planner_ego_status", "occ_trajectory_prior",
-                    "occ_mask_prior", "h_occ_source")
+                    "occ_mask_prior", "h_occ_source", "occ_full_resolution")
 
 #: Network version of a checkpoint / run config -> the defaults that version was built with
 #: (read by :func:`hpp.train.network_overrides`; runs saved before the version was recorded

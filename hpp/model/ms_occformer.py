@@ -45,14 +45,17 @@ gives no head for them:
 * ``occ_occluded_head``: a linear head on Q^{L,t}_occ -> occluded-occupancy logits at the
   decode grid, upsampled bilinearly. Occluded agents (not valid now) have no agent slot, so eq. 3
   cannot produce them; a per-cell head is what the paper's design leaves.
-* ``occ_flow_head``: an MLP on Q^{L,t}_occ -> backward flow (d_col, d_row) in cells of the full
-  grid, upsampled bilinearly (values are already in full-grid cells, so they are not rescaled),
+* ``occ_flow_head``: an MLP on Q^{L,t}_occ -> backward flow (d_col, d_row) in units of
+  ``offset_scale_m`` (converted to cells of the full grid), upsampled bilinearly (values are
+  in full-grid cells, so the upsampling does not rescale them),
   plus with ``occ_flow_prior`` the displacement field of the marginal modes: at cell c,
   ``sum_{a,m} w_{a,m}(c) d_{a,m,t} / (eps + sum w)``, ``w`` the trajectory prior's bumps of the
   agents that count in O and ``d_{a,m,t}`` the mode's move from the flow origin (frame t minus
   ``flow_interval`` steps; the current position for the first frame) to frame t, in cells
   (``d_col = (y_t - y_o) ppm``, ``d_row = (x_t - x_o) ppm``: the grid's row grows backwards,
-  its column to the right). The learned head starts at zero, i.e. at the modes' flow. The
+  its column to the right). The learned head starts at zero, i.e. at the modes' flow. The bump
+  weights are detached like the occupancy priors; the displacements are not, so the flow loss
+  also trains the modes' motion (see :meth:`MSOccFormer.flow_displacement` for why). The
   Gaussian factors separate as the prior's do, so the field is one ``(H x N M) @ (N M x W)``
   product per frame, with no per-agent tensor at full resolution.
 """
@@ -171,6 +174,7 @@ class MSOccFormer(nn.Module):
             self.occluded_head = nn.Linear(dims[-1], 1)
             nn.init.constant_(self.occluded_head.bias, OCCLUDED_BIAS_INIT)
         if cfg.occ_flow_head:
+            self.flow_unit = cfg.offset_scale_m * cfg.pixels_per_meter                 # cells
             self.flow_head = MLP(dims[-1], dims[-1], 2)
             # The residual on the modes' flow starts at zero.
             nn.init.zeros_(self.flow_head.net[-1].weight)
@@ -246,10 +250,14 @@ class MSOccFormer(nn.Module):
 
     def flow_displacement(self, traj_occ: torch.Tensor, traj_origin: torch.Tensor) -> torch.Tensor:
         """``(B, N, T_occ, M, 2)`` each mode's backward displacement (d_col, d_row) in cells from
-        frame t to its flow origin, detached (the flow prior conditions the flow, it does not
-        train the trajectories)."""
+        frame t to its flow origin. Unlike the occupancy priors (and the flow prior's bump
+        weights) it keeps its gradient: the flow loss then also trains the modes' motion between
+        frames. Detached, every update of the shared layers moved the trajectories, hence the
+        prior, in a direction the flow loss's gradient could not see: on real batches of
+        ``womd_occflow_small`` 15 steps on the flow loss alone *raised* it (9.97 -> 10.6 cells),
+        with the gradient they lower it (9.97 -> 8.3, 13.5 -> 9.9)."""
         ppm = self.cfg.pixels_per_meter
-        move = (traj_occ - traj_origin).detach() * ppm                               # (B, N, M, T, 2)
+        move = (traj_occ - traj_origin) * ppm                                        # (B, N, M, T, 2)
         # row = ego_row - x ppm, col = ego_col - y ppm: origin minus now in cells.
         return torch.stack((move[..., 1], move[..., 0]), dim=-1).transpose(2, 3)
 
@@ -403,7 +411,9 @@ class MSOccFormer(nn.Module):
             t_occ, h, w = head.shape[1:4]
             up = F.interpolate(head.permute(0, 1, 4, 2, 3).reshape(b, t_occ * 2, h, w), size=full,
                                mode="bilinear", align_corners=False)
-            flow = up.view(b, t_occ, 2, *full).permute(0, 1, 3, 4, 2)               # (B, T, H, W, 2)
+            # In units of offset_scale_m (as the trajectory decoders' offsets): with Adam this
+            # sets how fast flows of several cells are learned.
+            flow = up.view(b, t_occ, 2, *full).permute(0, 1, 3, 4, 2) * self.flow_unit  # (B, T, H, W, 2)
             if self.use_flow_prior:
                 flow = flow + fields[..., 1:3] / (fields[..., 0:1] + FLOW_PRIOR_EPS)
         return OccFormerOutput(q_occ=q_occ, joint_logits_decode=joint_logits_decode,

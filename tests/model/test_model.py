@@ -203,8 +203,11 @@ def test_mask_heads_are_what_the_blended_masks_are_made_of_and_what_the_loss_sup
     assert not torch.allclose(literal, on_heads)
 
 
-def test_every_parameter_gets_gradient(make_batch):
-    model, dc = build()
+@pytest.mark.parametrize("changes", [{}, {"occ_flow_head": True, "occ_occluded_head": True},
+                                     {"occ_flow_head": True, "occ_occluded_head": True,
+                                      "occ_full_resolution": False}])
+def test_every_parameter_gets_gradient(make_batch, changes):
+    model, dc = build(**changes)
     model.train()
     batch = make_batch(dc, 2, 3)
     # These scenes have no red light on the route: add one stop line so that input branch runs.
@@ -216,9 +219,18 @@ def test_every_parameter_gets_gradient(make_batch):
     # softmax, which is invariant to it: its gradient is zero up to rounding.
     invariant = {n for n, _ in model.named_parameters() if ".score.net." in n and n.endswith(".bias")
                  and n.split(".score.net.")[1].startswith(str(len(model.gtformer.decoders[0].score.net) - 1))}
-    missing = [n for n, p in model.named_parameters() if n not in invariant and
+    # The flow head's output layer starts at zero (the flow starts at the modes' flow), so its
+    # hidden layer gets no gradient before that layer has moved: checked after one step below.
+    hidden = {n for n, _ in model.named_parameters() if n.startswith("occformer.flow_head.net.0.")}
+    missing = [n for n, p in model.named_parameters() if n not in invariant | hidden and
                (p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0)]
     assert not missing, missing
+    if hidden:
+        torch.optim.SGD(model.parameters(), lr=1e-3).step()
+        model.zero_grad()
+        HPPLoss()(model(batch), batch)["loss"].backward()
+        params = dict(model.named_parameters())
+        assert all(params[n].grad is not None and params[n].grad.abs().sum() > 0 for n in hidden)
 
 
 @pytest.mark.parametrize("switch", NETWORK_SWITCHES)
@@ -273,11 +285,14 @@ def _op_count(make_batch, data_cfg, **model_changes) -> int:
     return c.count
 
 
-def test_no_python_loop_over_agents_or_modes(make_batch):
-    """The number of dispatched ops does not depend on N_A, M or N_M."""
+@pytest.mark.parametrize("changes", [{}, {"occ_flow_head": True, "occ_occluded_head": True,
+                                          "occ_full_resolution": False}])
+def test_no_python_loop_over_agents_or_modes(make_batch, changes):
+    """The number of dispatched ops does not depend on N_A, M or N_M (nor with the occupancy-flow
+    heads and the decode-grid O^A)."""
     dc = get_data_config("tiny")
-    base = _op_count(make_batch, dc)
-    other = _op_count(make_batch, dc.with_(num_agents=9, num_map_polylines=20), num_modes=4)
+    base = _op_count(make_batch, dc, **changes)
+    other = _op_count(make_batch, dc.with_(num_agents=9, num_map_polylines=20), num_modes=4, **changes)
     assert other == base
 
 
