@@ -73,13 +73,17 @@ class LossConfig:
             doc for why the default differs).
     Occupancy flow (:mod:`hpp.losses.flow`; only for a model with an occupancy-flow head, see
     the module doc). Waymo's tutorial / STrajNet weigh the mean cross-entropies by 1000 and the
-    flow L1 (twice ours, see :func:`hpp.losses.flow.flow_l1`) by 1; ours are those weights
-    divided by 10 (so that the terms sit near the paper's O(1-10) terms once the background is
-    learned: a mean cross-entropy of ~0.03 on a grid with ~1-3 % occupied cells):
+    flow L1 (twice ours, see :func:`hpp.losses.flow.flow_l1`) by 1. Ours: the cross-entropies
+    at a tenth of that (a mean cross-entropy of ~0.03 on a grid with ~1-3 % occupied cells
+    then weighs ~3, beside the paper's terms rather than above them), the flow at the
+    reference's weight (measured on real ``womd_occflow_small`` batches: at a tenth of it the
+    flow L1 did not fall in 25 steps of the whole objective, the early imitation loss being
+    ~60-300; at the reference weight it fell by a third on a busy scene). Not tuned by a
+    training run:
         observed_weight: Waymo ``observed_xe`` on the joint O (100; reference 1000).
         occluded_weight: ``occluded_xe`` (100; reference 1000).
-        flow_weight: the flow L1 in grid cells on the cells with non-zero true flow (0.2; the
-            reference's 1 on twice this value, / 10).
+        flow_weight: the flow L1 in grid cells on the cells with non-zero true flow (2; the
+            reference's 1 on twice this value).
         flow_trace_weight: STrajNet's flow-traced ``flow_warp_xe`` (100; reference 1000).
     """
     occupancy_weight: float = 1.0
@@ -97,7 +101,7 @@ class LossConfig:
     mask_supervision: str = "heads"
     observed_weight: float = 100.0
     occluded_weight: float = 100.0
-    flow_weight: float = 0.2
+    flow_weight: float = 2.0
     flow_trace_weight: float = 100.0
 
     def __post_init__(self) -> None:
