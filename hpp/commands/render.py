@@ -9,7 +9,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "render", help="draw HPP's predictions, plan and occupancy for one sample (PNG)",
         description="Runs HPP on one sample of FILE and draws map, agents, predicted modes (alpha by score), "
-                    "network and refined plan, logged futures, and the joint occupancy per frame.")
+                    "network and refined plan, logged futures, and the joint occupancy per frame; for a "
+                    "model with the occupancy-flow heads also the occluded occupancy and the predicted "
+                    "flow beside the ground-truth flow.")
     parser.add_argument("file", metavar="FILE", help="scenario file (pickle or TFRecord)")
     parser.add_argument("--out", required=True, metavar="PNG")
     parser.add_argument("--masks", default=None, metavar="PNG", help="also draw the attention masks (Fig. 6)")

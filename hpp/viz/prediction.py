@@ -2,7 +2,8 @@
 
 * :func:`render_prediction`: map, agents, marginal predictions (modes, alpha by score), the
   network plan and the refined plan, the logged futures dotted, and the joint occupancy heat map
-  per future frame.
+  per future frame; for a model with the occupancy-flow heads also the occluded occupancy and
+  the predicted backward flow beside the ground-truth flow, per frame (:func:`flow_image`).
 * :func:`render_attention_masks`: per occupancy scale, the learnable attention masks M^l beside
   the predicted and the ground-truth occupancy at a few frames (Fig. 6).
 
@@ -66,6 +67,22 @@ def _draw_agents(ax, batch: HPPBatch, i: int) -> None:
         ax.fill(px, py, color=colour, alpha=0.85, zorder=4, lw=0.5, ec="k")
 
 
+def flow_image(flow: np.ndarray, max_cells: float, weight: np.ndarray | None = None) -> np.ndarray:
+    """``(H, W, 3)`` RGB picture of a backward flow field ``(H, W, 2)`` (d_col, d_row) in cells:
+    hue = the direction of motion (the opposite of the backward flow, so a vehicle driving up
+    the image has the hue of "up"), brightness = its length over ``max_cells`` (clipped),
+    multiplied by ``weight (H, W)`` in [0, 1] where given (e.g. the predicted occupancy: the
+    flow of an empty cell means nothing)."""
+    from matplotlib.colors import hsv_to_rgb
+    motion_col, motion_row = -flow[..., 0], -flow[..., 1]
+    # Angle in the picture, counter-clockwise from "right" with rows growing downwards.
+    hue = (np.arctan2(-motion_row, motion_col) / (2 * np.pi)) % 1.0
+    value = np.clip(np.hypot(motion_col, motion_row) / max(float(max_cells), 1e-6), 0.0, 1.0)
+    if weight is not None:
+        value = value * np.clip(weight, 0.0, 1.0)
+    return hsv_to_rgb(np.stack([hue, np.ones_like(hue), value], axis=-1))
+
+
 def render_prediction(batch: HPPBatch, prediction: Any, out_png: str | os.PathLike, index: int = 0,
                       extent_m: float = 40.0, title: str | None = None,
                       occupancy_frames: Sequence[int] | None = None, dt: float = 0.1) -> Path:
@@ -74,16 +91,27 @@ def render_prediction(batch: HPPBatch, prediction: Any, out_png: str | os.PathLi
     Args:
         batch: the input batch.
         prediction: an :class:`hpp.inference.Prediction` (``trajectories (B, N_A, M, T, 2)``,
-            ``scores (B, N_A, M)``, ``plan (B, T_p, 2)``, optional ``refined_plan`` and
-            ``occupancy (B, T_occ, H, W)``).
+            ``scores (B, N_A, M)``, ``plan (B, T_p, 2)``, optional ``refined_plan``,
+            ``occupancy (B, T_occ, H, W)``, ``occluded_occupancy (B, T_occ, H, W)`` and ``flow
+            (B, T_occ, H, W, 2)``). Per frame the panels show the observed occupancy O (ground
+            truth outlined), then, when given, the occluded occupancy (its ground truth
+            outlined), the predicted flow weighted by the predicted occupancy
+            (``clip(O + O_occ, 0, 1)``) and the ground-truth flow (:func:`flow_image`, one
+            brightness scale for both: the largest ground-truth flow of the sample).
         extent_m: half-width of the left panel.
         occupancy_frames: 1-based future steps of the occupancy frames (panel titles).
     """
     i = index
     occupancy = _np(prediction.occupancy[i]) if prediction.occupancy is not None else None
+    occluded = getattr(prediction, "occluded_occupancy", None)
+    occluded = _np(occluded[i]) if occluded is not None else None
+    flow = getattr(prediction, "flow", None)
+    flow = _np(flow[i]) if flow is not None and occupancy is not None else None
     frames = 0 if occupancy is None else occupancy.shape[0]
     columns = min(frames, 5)
-    rows = (frames + columns - 1) // columns if frames else 0
+    rows_per_kind = (frames + columns - 1) // columns if frames else 0
+    kinds = 1 + (occluded is not None) + 2 * (flow is not None)
+    rows = rows_per_kind * kinds
     fig = plt.figure(figsize=(7 + 2.2 * columns, max(7.0, 2.4 * rows)))
     grid = fig.add_gridspec(max(rows, 1), 1 + columns, width_ratios=[3.2] + [1] * columns)
     ax = fig.add_subplot(grid[:, 0])
@@ -114,16 +142,47 @@ def render_prediction(batch: HPPBatch, prediction: Any, out_png: str | os.PathLi
     ax.set_ylabel("x (m), ego heading up")
     ax.legend(loc="lower left", fontsize=8)
     ax.set_title(title or f"scenario {batch.scenario_id[i]}")
+    true_flow = _np(batch.flow[i])
+    flow_scale = float(np.abs(true_flow).max()) if flow is not None else 1.0
+    flow_scale = max(flow_scale, 1.0)
+    predicted_all = None
+    if flow is not None:
+        predicted_all = occupancy + (occluded if occluded is not None else 0.0)
+
+    def panel(kind: int, frame: int):
+        sub = fig.add_subplot(grid[kind * rows_per_kind + frame // columns, 1 + frame % columns])
+        sub.set_xticks([])
+        sub.set_yticks([])
+        return sub
+
     for frame in range(frames):
-        sub = fig.add_subplot(grid[frame // columns, 1 + frame % columns])
+        step = occupancy_frames[frame] if occupancy_frames is not None else frame + 1
+        when = f"+{step * dt:.1f} s"
+        sub = panel(0, frame)
         sub.imshow(occupancy[frame], cmap="magma", vmin=0, vmax=1, interpolation="nearest")
         gt = _np(batch.occ_observed[i, frame])
         if gt.any():
             sub.contour(gt.astype(float), levels=[0.5], colors="#00d0ff", linewidths=0.6)
-        step = occupancy_frames[frame] if occupancy_frames is not None else frame + 1
-        sub.set_title(f"O at +{step * dt:.1f} s", fontsize=8)
-        sub.set_xticks([])
-        sub.set_yticks([])
+        sub.set_title(f"O at {when}", fontsize=8)
+        kind = 1
+        if occluded is not None:
+            sub = panel(kind, frame)
+            sub.imshow(occluded[frame], cmap="magma", vmin=0, vmax=1, interpolation="nearest")
+            gt = _np(batch.occ_occluded[i, frame])
+            if gt.any():
+                sub.contour(gt.astype(float), levels=[0.5], colors="#00d0ff", linewidths=0.6)
+            sub.set_title(f"occluded O at {when}", fontsize=8)
+            kind += 1
+        if flow is not None:
+            sub = panel(kind, frame)
+            sub.imshow(flow_image(flow[frame], flow_scale, predicted_all[frame]), interpolation="nearest")
+            sub.set_title(f"flow x O at {when}", fontsize=8)
+            sub = panel(kind + 1, frame)
+            sub.imshow(flow_image(true_flow[frame], flow_scale), interpolation="nearest")
+            sub.set_title(f"true flow at {when}", fontsize=8)
+    if flow is not None:
+        fig.text(0.99, 0.005, f"flow: hue = direction of motion, brightness = length (full at "
+                 f"{flow_scale:.0f} cells)", ha="right", va="bottom", fontsize=7)
     return save_figure(fig, out_png, dpi=90)
 
 
