@@ -37,7 +37,7 @@ from hpp.config import get_data_config  # noqa: E402
 from hpp.model import HPP, MODEL_INPUTS, get_model_config  # noqa: E402
 from tests.helpers.model import random_batch  # noqa: E402
 
-PRESETS = ("womd_planning", "carla", "nuscenes", "womd_occflow", "womd_small", "tiny")
+PRESETS = ("womd_planning", "carla", "nuscenes", "womd_occflow", "womd_occflow_small", "womd_small", "tiny")
 
 
 def matmul_ceiling(device: str = "cpu", reps: int = 10, dtype=torch.float32) -> tuple[float, float]:

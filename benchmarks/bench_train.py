@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-PRESETS = ("tiny", "womd_small", "womd_planning", "carla", "womd_occflow", "nuscenes")
+PRESETS = ("tiny", "womd_small", "womd_planning", "carla", "womd_occflow", "womd_occflow_small", "nuscenes")
 
 
 def _measure(preset_name: str, batch_size: int, steps: int, warmup: int, device: str, threads: int) -> dict:
