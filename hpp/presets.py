@@ -31,20 +31,12 @@ def get_preset(name: str, ablation: str | None = None, **model_overrides: Any) -
     return Preset(name=name, data=data, model=model, refine=refine_config_for(data).for_model(model))
 
 
-#: Per-preset refinement weights that differ from :class:`hpp.refine.config.RefineConfig`'s
-#: defaults, each chosen on training samples (never on val): ``womd_small``'s 5 s plans follow the
-#: network plan more closely (w_anchor 3 instead of 1: on 240 training samples collisions 7.9 ->
-#: 6.3 % and L2 @1 s 0.377 -> 0.327 m with guidance "both"; docs/model_card_womd_small.md).
-REFINE_PRESET_OVERRIDES: dict[str, dict[str, Any]] = {"womd_small": {"w_anchor": 3.0}}
-
-
 def refine_config_for(data: DataConfig):
     """Refinement per benchmark (paper "Implementation Details"): motion planning (MPC with the
-    reference route) on WOMD, path planning without a route on nuScenes and CARLA; plus
-    :data:`REFINE_PRESET_OVERRIDES`."""
+    reference route) on WOMD, path planning without a route on nuScenes and CARLA."""
     from hpp.refine.config import RefineConfig
     problem = "path" if data.name in ("nuscenes", "carla") else "motion"
-    return RefineConfig(problem=problem, dt=data.dt, **REFINE_PRESET_OVERRIDES.get(data.name, {}))
+    return RefineConfig(problem=problem, dt=data.dt)
 
 
 def build_model(preset: Preset):
