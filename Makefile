@@ -47,6 +47,7 @@ demo: $(STAMP)
 
 test: $(STAMP) $(REF_STAMP)
 	$(VENV)/bin/ruff check hpp tests benchmarks
+	$(VENV)/bin/ruff format --check hpp tests benchmarks
 	$(PY) -m pytest -q
 
 clean:

@@ -10,6 +10,7 @@ per-scenario map/lane-graph preprocessing that the first sample of each scenario
 BEV rasters and occupancy/flow frames unless ``--no-rasters``. ``--json PATH`` writes
 ``{"<preset>": {"samples_per_s_per_core": float, ...}}``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,6 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     import torch
+
     torch.set_num_threads(1)
     from hpp.config import DATA_PRESETS
     from hpp.data.features import build_sample_with_info
@@ -69,15 +71,22 @@ def main(argv: list[str] | None = None) -> int:
             build_sample_with_info(scenario, c, e, cfg, rasters=not args.no_rasters)
         elapsed = time.perf_counter() - t0
         rate = len(jobs) / elapsed if elapsed > 0 else 0.0
-        results[name] = {"samples_per_s_per_core": rate, "samples": len(jobs),
-                         "scenarios": len({id(j[0]) for j in jobs}), "seconds": elapsed,
-                         "rasters": not args.no_rasters, "read_s_per_scenario": read_s,
-                         "route_sources": route_source_counts()}
+        results[name] = {
+            "samples_per_s_per_core": rate,
+            "samples": len(jobs),
+            "scenarios": len({id(j[0]) for j in jobs}),
+            "seconds": elapsed,
+            "rasters": not args.no_rasters,
+            "read_s_per_scenario": read_s,
+            "route_sources": route_source_counts(),
+        }
 
     print(f"{'preset':<16}{'samples':>9}{'scenarios':>11}{'samples/s/core':>17}  rasters  route sources")
     for name, r in results.items():
-        print(f"{name:<16}{r['samples']:>9}{r['scenarios']:>11}{r['samples_per_s_per_core']:>17.1f}  "
-              f"{'yes' if r['rasters'] else 'no ':<7}  {r['route_sources']}")
+        print(
+            f"{name:<16}{r['samples']:>9}{r['scenarios']:>11}{r['samples_per_s_per_core']:>17.1f}  "
+            f"{'yes' if r['rasters'] else 'no ':<7}  {r['route_sources']}"
+        )
     print(f"(reading: {read_s * 1e3:.1f} ms per scenario, not included)")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))

@@ -15,6 +15,7 @@ both the start-of-run and the per-row ceilings).
     .venv/bin/python benchmarks/bench_model.py --json /tmp/bench_model.json
     .venv/bin/python benchmarks/bench_model.py --presets womd_planning --batch-sizes 1
 """
+
 from __future__ import annotations
 
 import argparse
@@ -54,7 +55,7 @@ def matmul_ceiling(device: str = "cpu", reps: int = 10, dtype=torch.float32) -> 
         a @ b
         _sync(device)
         times.append(time.perf_counter() - t)
-    flop = 2 * n ** 3 / 1e9
+    flop = 2 * n**3 / 1e9
     return flop / statistics.median(times), flop / min(times)
 
 
@@ -72,9 +73,11 @@ def _release_free_heap() -> None:
     """Give memory freed by earlier rows back to the OS (glibc ``malloc_trim``), so that the next
     forward's RSS increase measures what it allocates rather than what the heap already holds."""
     import gc
+
     gc.collect()
     try:
         import ctypes
+
         ctypes.CDLL("libc.so.6").malloc_trim(0)
     except (OSError, AttributeError):  # not glibc: the measurement is a lower bound
         pass
@@ -128,6 +131,7 @@ def module_times(model: HPP, inputs, device: str, reps: int = 3) -> dict[str, fl
         return "gtformer" if name.startswith("gtformer.") else name
 
     for name, mod in _breakdown_modules(model).items():
+
         def pre(_m, _i, name=name):
             _sync(device)
             start[name] = time.perf_counter()
@@ -135,6 +139,7 @@ def module_times(model: HPP, inputs, device: str, reps: int = 3) -> dict[str, fl
         def post(_m, _i, _o, name=name):
             _sync(device)
             cur[group(name)] += time.perf_counter() - start[name]
+
         handles.append(mod.register_forward_pre_hook(pre))
         handles.append(mod.register_forward_hook(post))
     try:
@@ -155,16 +160,18 @@ def module_flops(model: HPP, inputs) -> tuple[int, dict[str, float]]:
     with torch.inference_mode(), counter:
         model(inputs)
     total = counter.get_total_flops()
-    counts = {name.split(".", 1)[1]: sum(ops.values()) for name, ops in counter.get_flop_counts().items()
-              if "." in name}
+    counts = {
+        name.split(".", 1)[1]: sum(ops.values()) for name, ops in counter.get_flop_counts().items() if "." in name
+    }
     per: dict[str, float] = defaultdict(float)
     for fq in _breakdown_modules(model):
         per[fq.split(".")[0]] += counts.get(fq, 0) / 1e9
     return total, dict(per)
 
 
-def bench_one(preset: str, batch_size: int, reps: int, device: str = "cpu", autocast: bool = False,
-              breakdown: bool = True) -> dict:
+def bench_one(
+    preset: str, batch_size: int, reps: int, device: str = "cpu", autocast: bool = False, breakdown: bool = True
+) -> dict:
     dc = get_data_config(preset)
     cfg = get_model_config(preset, dc)
     torch.manual_seed(0)
@@ -172,15 +179,18 @@ def bench_one(preset: str, batch_size: int, reps: int, device: str = "cpu", auto
     batch = random_batch(dc, batch_size, seed=0).to(device)
     inputs = {k: getattr(batch, k) for k in MODEL_INPUTS}
     params = sum(p.numel() for p in model.parameters())
-    ctx = (torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16) if autocast
-           else torch.autocast(device_type="cpu", enabled=False))
+    ctx = (
+        torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16)
+        if autocast
+        else torch.autocast(device_type="cpu", enabled=False)
+    )
     with ctx:
         if device == "cpu":
             # The first forward: later ones reuse memory the allocator already holds, so their
             # RSS barely moves.
             with torch.inference_mode(), _PeakRSS() as rss:
                 model(inputs)
-            peak_mb = (rss.peak - rss.base) / 2 ** 20
+            peak_mb = (rss.peak - rss.base) / 2**20
         flops, per_flops = module_flops(model, inputs)
         with torch.inference_mode():
             for _ in range(2):
@@ -192,7 +202,7 @@ def bench_one(preset: str, batch_size: int, reps: int, device: str = "cpu", auto
                 base = torch.cuda.memory_allocated()
                 model(inputs)
                 _sync(device)
-                peak_mb = (torch.cuda.max_memory_allocated() - base) / 2 ** 20
+                peak_mb = (torch.cuda.max_memory_allocated() - base) / 2**20
             for _ in range(reps):
                 t = time.perf_counter()
                 model(inputs)
@@ -200,10 +210,18 @@ def bench_one(preset: str, batch_size: int, reps: int, device: str = "cpu", auto
                 times.append(time.perf_counter() - t)
         per_ms = module_times(model, inputs, device) if breakdown else {}
     lat = statistics.median(times)
-    return {"latency_ms": lat * 1000, "latency_min_ms": min(times) * 1000, "gflop": flops / 1e9, "gflops": flops / lat / 1e9,
-            "params": params, "peak_mem_mb": peak_mb,
-            "modules": {k: {"ms": per_ms.get(k, float("nan")), "gflop": per_flops.get(k, 0.0)}
-                        for k in sorted(set(per_ms) | set(per_flops))}}
+    return {
+        "latency_ms": lat * 1000,
+        "latency_min_ms": min(times) * 1000,
+        "gflop": flops / 1e9,
+        "gflops": flops / lat / 1e9,
+        "params": params,
+        "peak_mem_mb": peak_mb,
+        "modules": {
+            k: {"ms": per_ms.get(k, float("nan")), "gflop": per_flops.get(k, 0.0)}
+            for k in sorted(set(per_ms) | set(per_flops))
+        },
+    }
 
 
 def main(argv=None) -> int:
@@ -217,12 +235,20 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     ceiling, ceiling_best = matmul_ceiling()
-    result: dict = {"ceiling_gflops": ceiling, "ceiling_gflops_best": ceiling_best, "threads": args.threads,
-                    "load_average_at_start": os.getloadavg()}
-    print(f"CPU ({args.threads} threads) 2048^2 fp32 matmul ceiling: {ceiling:.1f} GFLOP/s (best rep "
-          f"{ceiling_best:.1f}); load average {os.getloadavg()}")
-    hdr = (f"{'preset':14s} {'B':>2s} {'ms':>8s} {'min ms':>8s} {'GFLOP':>7s} {'GFLOP/s':>8s} {'ceil':>6s} "
-           f"{'ceil%':>6s} {'best%':>6s} {'params':>9s} {'peakMB':>7s}")
+    result: dict = {
+        "ceiling_gflops": ceiling,
+        "ceiling_gflops_best": ceiling_best,
+        "threads": args.threads,
+        "load_average_at_start": os.getloadavg(),
+    }
+    print(
+        f"CPU ({args.threads} threads) 2048^2 fp32 matmul ceiling: {ceiling:.1f} GFLOP/s (best rep "
+        f"{ceiling_best:.1f}); load average {os.getloadavg()}"
+    )
+    hdr = (
+        f"{'preset':14s} {'B':>2s} {'ms':>8s} {'min ms':>8s} {'GFLOP':>7s} {'GFLOP/s':>8s} {'ceil':>6s} "
+        f"{'ceil%':>6s} {'best%':>6s} {'params':>9s} {'peakMB':>7s}"
+    )
     print(hdr)
     for preset in args.presets:
         result[preset] = {}
@@ -233,17 +259,24 @@ def main(argv=None) -> int:
             r["fraction_of_ceiling"] = r["gflops"] / row_ceiling
             r["fraction_of_ceiling_best"] = r["gflop"] / (r["latency_min_ms"] / 1000) / row_ceiling_best
             result[preset][f"batch{bs}"] = r
-            print(f"{preset:14s} {bs:2d} {r['latency_ms']:8.1f} {r['latency_min_ms']:8.1f} {r['gflop']:7.2f} {r['gflops']:8.1f} "
-                  f"{row_ceiling:6.1f} {100 * r['fraction_of_ceiling']:5.1f}% {100 * r['fraction_of_ceiling_best']:5.1f}% {r['params'] / 1e6:8.2f}M {r['peak_mem_mb']:7.0f}")
+            print(
+                f"{preset:14s} {bs:2d} {r['latency_ms']:8.1f} {r['latency_min_ms']:8.1f} {r['gflop']:7.2f} "
+                f"{r['gflops']:8.1f} {row_ceiling:6.1f} {100 * r['fraction_of_ceiling']:5.1f}% "
+                f"{100 * r['fraction_of_ceiling_best']:5.1f}% {r['params'] / 1e6:8.2f}M {r['peak_mem_mb']:7.0f}"
+            )
             for mod, v in r["modules"].items():
                 print(f"    {mod:24s} {v['ms']:8.1f} ms {v['gflop']:7.2f} GFLOP")
             sys.stdout.flush()
     if torch.cuda.is_available() and not args.no_cuda:
-        cuda: dict = {"device": torch.cuda.get_device_name(0),
-                      "ceiling_gflops_fp32": matmul_ceiling("cuda", 50)[0],
-                      "ceiling_gflops_bf16": matmul_ceiling("cuda", 50, torch.bfloat16)[0]}
-        print(f"CUDA {cuda['device']}: ceiling fp32 {cuda['ceiling_gflops_fp32']:.0f}, "
-              f"bf16 {cuda['ceiling_gflops_bf16']:.0f} GFLOP/s")
+        cuda: dict = {
+            "device": torch.cuda.get_device_name(0),
+            "ceiling_gflops_fp32": matmul_ceiling("cuda", 50)[0],
+            "ceiling_gflops_bf16": matmul_ceiling("cuda", 50, torch.bfloat16)[0],
+        }
+        print(
+            f"CUDA {cuda['device']}: ceiling fp32 {cuda['ceiling_gflops_fp32']:.0f}, "
+            f"bf16 {cuda['ceiling_gflops_bf16']:.0f} GFLOP/s"
+        )
         for preset in args.presets:
             cuda[preset] = {}
             for bs in args.batch_sizes:
@@ -253,9 +286,11 @@ def main(argv=None) -> int:
                     r["fraction_of_ceiling"] = r["gflops"] / ceil
                     r.pop("modules")
                     cuda[preset][f"batch{bs}_{mode}"] = r
-                    print(f"cuda {mode} {preset:14s} {bs:2d} {r['latency_ms']:8.2f} ms "
-                          f"{r['gflops']:9.0f} GFLOP/s {100 * r['fraction_of_ceiling']:5.1f}% "
-                          f"{r['peak_mem_mb']:7.0f} MB")
+                    print(
+                        f"cuda {mode} {preset:14s} {bs:2d} {r['latency_ms']:8.2f} ms "
+                        f"{r['gflops']:9.0f} GFLOP/s {100 * r['fraction_of_ceiling']:5.1f}% "
+                        f"{r['peak_mem_mb']:7.0f} MB"
+                    )
         result["cuda"] = cuda
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -11,6 +11,7 @@ imports; it is not a dependency (it needs SuiteSparse: ``apt-get install libsuit
 
     .venv/bin/python benchmarks/bench_refine.py [--json PATH] [--png PATH] [--repeats N]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,7 +38,7 @@ from hpp.refine.problems import build_problem  # noqa: E402
 from hpp.refine.refine import use_compiled_solver  # noqa: E402
 
 T, NUM_AGENTS, NUM_MODES, DT = 50, 11, 6, 0.1
-GRID = GridGeometry()   # WOMD planning preset: 128 x 128 at 2 px/m, frames 5..50
+GRID = GridGeometry()  # WOMD planning preset: 128 x 128 at 2 px/m, frames 5..50
 
 
 def make_scenes(B: int, seed: int = 0) -> dict:
@@ -46,7 +47,7 @@ def make_scenes(B: int, seed: int = 0) -> dict:
     t = torch.arange(1, T + 1) * DT
     R = 120
     s = torch.arange(R, dtype=torch.float32) - 10.0
-    curv = (torch.rand(B, 1, generator=g) - 0.5) * 0.02               # radius >= 50 m
+    curv = (torch.rand(B, 1, generator=g) - 0.5) * 0.02  # radius >= 50 m
     heading = curv * s.clamp_min(0)
     route = torch.zeros(B, R, 5)
     route[..., 0] = torch.cumsum(torch.cos(heading), 1) - 10.0
@@ -54,18 +55,17 @@ def make_scenes(B: int, seed: int = 0) -> dict:
     route[..., 2], route[..., 3], route[..., 4] = heading, curv.expand(B, R), s
     speed = 10.0
     idx = (speed * t).long().clamp(max=R - 1) + 10
-    plan = route[:, idx, :2].clone()                                  # along the route
+    plan = route[:, idx, :2].clone()  # along the route
     pred = torch.zeros(B, NUM_AGENTS, NUM_MODES, T, 2)
     pred[:, 0] = plan[:, None]
-    start = torch.rand(B, NUM_AGENTS, 1, 1, 2, generator=g) * torch.tensor([50.0, 16.0]) \
-        - torch.tensor([5.0, 8.0])
+    start = torch.rand(B, NUM_AGENTS, 1, 1, 2, generator=g) * torch.tensor([50.0, 16.0]) - torch.tensor([5.0, 8.0])
     vel = (torch.rand(B, NUM_AGENTS, NUM_MODES, 1, 2, generator=g) - 0.5) * torch.tensor([16.0, 3.0])
     pred[:, 1:] = (start + vel * t[:, None])[:, 1:]
     scores = torch.softmax(torch.randn(B, NUM_AGENTS, NUM_MODES, generator=g), -1)
     agent_valid = torch.ones(B, NUM_AGENTS, dtype=torch.bool)
     occ = torch.zeros(B, len(GRID.occupancy_frames), 128, 128)
-    for f, step in enumerate(GRID.occupancy_frames):                  # 4.5 x 2 m boxes
-        centre = (pred[:, 1:, :, step - 1] * scores[:, 1:, :, None]).sum(2)   # (B, 10, 2)
+    for f, step in enumerate(GRID.occupancy_frames):  # 4.5 x 2 m boxes
+        centre = (pred[:, 1:, :, step - 1] * scores[:, 1:, :, None]).sum(2)  # (B, 10, 2)
         rows = (GRID.ego_row - centre[..., 0] * GRID.pixels_per_meter).round().long()
         cols = (GRID.ego_col - centre[..., 1] * GRID.pixels_per_meter).round().long()
         for dr in range(-4, 5):
@@ -75,15 +75,25 @@ def make_scenes(B: int, seed: int = 0) -> dict:
                 b, a = torch.nonzero(ok, as_tuple=True)
                 occ[b, f, r[b, a], c[b, a]] = 0.3 + 0.6 * torch.rand(len(b), generator=g)
     ego_status = torch.tensor([[speed, 0.0, speed, 0.0, 0.0]]).repeat(B, 1)
-    boxes = torch.zeros(B, NUM_AGENTS, 5)                             # the agents now (t = 0)
+    boxes = torch.zeros(B, NUM_AGENTS, 5)  # the agents now (t = 0)
     boxes[..., :2] = pred[:, :, 0, 0] - vel[:, :, 0, 0] * DT
     boxes[..., 3], boxes[..., 4] = 4.5, 2.0
     sigmas = 0.3 + 0.1 * t[None, None, None, :, None].expand(B, NUM_AGENTS, NUM_MODES, T, 2)
-    return dict(plan=plan, predictions=pred, scores=scores, sigmas=sigmas.contiguous(),
-                agent_valid=agent_valid, agent_boxes=boxes, occupancy=occ, route=route,
-                route_valid=torch.ones(B, R, dtype=torch.bool),
-                route_speed_limit=torch.full((B, R), 13.0), route_stop_s=torch.zeros(B),
-                route_stop_valid=torch.zeros(B, dtype=torch.bool), ego_status=ego_status)
+    return dict(
+        plan=plan,
+        predictions=pred,
+        scores=scores,
+        sigmas=sigmas.contiguous(),
+        agent_valid=agent_valid,
+        agent_boxes=boxes,
+        occupancy=occ,
+        route=route,
+        route_valid=torch.ones(B, R, dtype=torch.bool),
+        route_speed_limit=torch.full((B, R), 13.0),
+        route_stop_s=torch.zeros(B),
+        route_stop_valid=torch.zeros(B, dtype=torch.bool),
+        ego_status=ego_status,
+    )
 
 
 def split_scene(scene: dict) -> tuple[torch.Tensor, RefineContext]:
@@ -96,7 +106,7 @@ def time_refine(B: int, cfg: RefineConfig, repeats: int) -> dict:
     plan, context = split_scene(scenes)
     load_before = os.getloadavg()
     with torch.no_grad():
-        refine_plan(plan, context, cfg=cfg, grid=GRID)                # warm-up
+        refine_plan(plan, context, cfg=cfg, grid=GRID)  # warm-up
         times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
@@ -104,18 +114,26 @@ def time_refine(B: int, cfg: RefineConfig, repeats: int) -> dict:
             times.append(time.perf_counter() - t0)
     med = statistics.median(times)
     occupied = int((scenes["occupancy"] > cfg.occupancy_threshold).sum() / (B * 10))
-    return {"ms_per_scene": 1000 * med / B, "ms_per_batch": 1000 * med,
-            "ms_per_scene_min": 1000 * min(times) / B, "repeats": repeats,
-            "iterations": int(res.iterations.max()), "mean_iterations": float(res.iterations.float().mean()),
-            "fallbacks": res.num_fallback, "cost_reduction": float((1 - res.final_cost / res.initial_cost).mean()),
-            "occupied_cells_per_frame": occupied,
-            "loadavg_before": load_before, "loadavg_after": os.getloadavg()}
+    return {
+        "ms_per_scene": 1000 * med / B,
+        "ms_per_batch": 1000 * med,
+        "ms_per_scene_min": 1000 * min(times) / B,
+        "repeats": repeats,
+        "iterations": int(res.iterations.max()),
+        "mean_iterations": float(res.iterations.float().mean()),
+        "fallbacks": res.num_fallback,
+        "cost_reduction": float((1 - res.final_cost / res.initial_cost).mean()),
+        "occupied_cells_per_frame": occupied,
+        "loadavg_before": load_before,
+        "loadavg_after": os.getloadavg(),
+    }
 
 
 def network_forward_ms(reps: int = 5) -> dict:
     """The HPP network's batch-1 forward time at the WOMD planning geometry (the refinement's
     scenes), measured in this run so the two can be compared on the same machine."""
     from bench_model import bench_one
+
     return bench_one("womd_planning", 1, reps, breakdown=False)
 
 
@@ -136,16 +154,20 @@ def scipy_agreement(cfg: RefineConfig, num: int = 1) -> dict:
         x0 = problem.initial_variables()
         # Ours: the solver refine_plan runs (normal equations from the structured derivatives);
         # scipy gets the dense residual Jacobian.
-        ours = levenberg_marquardt_normal(problem.normal_equations, x0, lower=problem.lower,
-                                          upper=problem.upper, max_iterations=300,
-                                          tolerance=1e-14)
-        ours20 = levenberg_marquardt_normal(problem.normal_equations, x0, lower=problem.lower,
-                                            upper=problem.upper, max_iterations=20,
-                                            tolerance=cfg.tolerance)
+        ours = levenberg_marquardt_normal(
+            problem.normal_equations, x0, lower=problem.lower, upper=problem.upper, max_iterations=300, tolerance=1e-14
+        )
+        ours20 = levenberg_marquardt_normal(
+            problem.normal_equations,
+            x0,
+            lower=problem.lower,
+            upper=problem.upper,
+            max_iterations=20,
+            tolerance=cfg.tolerance,
+        )
         kernel = None
         if compiled.available():
-            kernel = compiled.solve_motion(problem, x0, **cfg.solver_kwargs(max_iterations=300,
-                                                                            tolerance=1e-14))
+            kernel = compiled.solve_motion(problem, x0, **cfg.solver_kwargs(max_iterations=300, tolerance=1e-14))
         cache = {}
 
         def ev(x):
@@ -157,9 +179,17 @@ def scipy_agreement(cfg: RefineConfig, num: int = 1) -> dict:
             return cache[k]
 
         t0 = time.perf_counter()
-        ref = least_squares(lambda x: ev(x)[0].copy(), x0[0].numpy(), jac=lambda x: ev(x)[1].copy(),
-                            bounds=(problem.lower[0].numpy(), problem.upper[0].numpy()),
-                            method="trf", ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=4000)
+        ref = least_squares(
+            lambda x: ev(x)[0].copy(),
+            x0[0].numpy(),
+            jac=lambda x: ev(x)[1].copy(),
+            bounds=(problem.lower[0].numpy(), problem.upper[0].numpy()),
+            method="trf",
+            ftol=1e-12,
+            xtol=1e-12,
+            gtol=1e-12,
+            max_nfev=4000,
+        )
         t_scipy.append(time.perf_counter() - t0)
         # The reference must itself have converged (status > 0: a tolerance was met; 0: it ran
         # out of evaluations: with the footprint and interpolated frames 1,000 at 1e-15 were
@@ -170,12 +200,15 @@ def scipy_agreement(cfg: RefineConfig, num: int = 1) -> dict:
         diffs20.append((float(ours20.cost[0]) - ref.cost) / max(ref.cost, 1e-12))
         if kernel is not None:
             diffs_kernel.append(abs(float(kernel.cost[0]) - ref.cost) / max(ref.cost, 1e-12))
-    return {"rel_cost_diff_converged": max(diffs + diffs_kernel),
-            "rel_cost_diff_converged_torch": max(diffs),
-            "rel_cost_diff_converged_compiled": max(diffs_kernel) if diffs_kernel else None,
-            "rel_cost_excess_20_iterations": max(diffs20),
-            "scipy_ms_per_problem": 1000 * statistics.median(t_scipy),
-            "scipy_status": statuses, "scipy_nfev": nfevs}
+    return {
+        "rel_cost_diff_converged": max(diffs + diffs_kernel),
+        "rel_cost_diff_converged_torch": max(diffs),
+        "rel_cost_diff_converged_compiled": max(diffs_kernel) if diffs_kernel else None,
+        "rel_cost_excess_20_iterations": max(diffs20),
+        "scipy_ms_per_problem": 1000 * statistics.median(t_scipy),
+        "scipy_status": statuses,
+        "scipy_nfev": nfevs,
+    }
 
 
 def theseus_comparison(cfg: RefineConfig, seeds=(5, 6, 7)) -> dict | None:
@@ -203,23 +236,36 @@ def theseus_comparison(cfg: RefineConfig, seeds=(5, 6, 7)) -> dict | None:
         cost_fn = th.AutoDiffCostFunction(
             [th.Vector(tensor=x0.clone(), name="controls")],
             lambda optim_vars, aux_vars: problem.residuals(optim_vars[0].tensor),
-            problem.residuals(x0).shape[1], name="motion", autograd_mode="vmap",
-            cost_weight=th.ScaleCostWeight(torch.ones((), dtype=torch.float64)))
+            problem.residuals(x0).shape[1],
+            name="motion",
+            autograd_mode="vmap",
+            cost_weight=th.ScaleCostWeight(torch.ones((), dtype=torch.float64)),
+        )
         objective = th.Objective(dtype=torch.float64)
         objective.add(cost_fn)
 
         def run_theseus(iterations: int) -> torch.Tensor:
-            layer = th.TheseusLayer(th.LevenbergMarquardt(
-                objective, max_iterations=iterations, abs_err_tolerance=0.0, rel_err_tolerance=0.0))
+            layer = th.TheseusLayer(
+                th.LevenbergMarquardt(
+                    objective, max_iterations=iterations, abs_err_tolerance=0.0, rel_err_tolerance=0.0
+                )
+            )
             with torch.no_grad():
-                values, info = layer.forward({"controls": x0.clone()}, optimizer_kwargs=dict(
-                    damping=cfg.damping_init, adaptive_damping=True, ellipsoidal_damping=True,
-                    track_best_solution=True))
+                values, info = layer.forward(
+                    {"controls": x0.clone()},
+                    optimizer_kwargs=dict(
+                        damping=cfg.damping_init,
+                        adaptive_damping=True,
+                        ellipsoidal_damping=True,
+                        track_best_solution=True,
+                    ),
+                )
             return info.best_solution["controls"] if info.best_solution else values["controls"]
 
         def run_ours(iterations: int, tolerance: float):
-            return compiled.solve_motion(problem, x0, **cfg.solver_kwargs(max_iterations=iterations,
-                                                                          tolerance=tolerance))
+            return compiled.solve_motion(
+                problem, x0, **cfg.solver_kwargs(max_iterations=iterations, tolerance=tolerance)
+            )
 
         def ms(fn, repeats: int) -> float:
             times = []
@@ -229,23 +275,32 @@ def theseus_comparison(cfg: RefineConfig, seeds=(5, 6, 7)) -> dict | None:
                 times.append(time.perf_counter() - t0)
             return 1000 * statistics.median(times)
 
-        run_ours(20, cfg.tolerance)                                          # warm
+        run_ours(20, cfg.tolerance)  # warm
         ours_ms = ms(lambda: run_ours(20, cfg.tolerance), 5)
         theseus_ms = ms(lambda: run_theseus(20), 1)
         x_th = run_theseus(100)
         cost_th = float(0.5 * problem.residuals(x_th).square().sum())
         best = run_ours(300, 1e-14)
         on_limit = lambda x: bool(((x <= problem.lower + 1e-9) | (x >= problem.upper - 1e-9)).any())  # noqa: E731
-        rows.append({"seed": seed, "ours_ms": ours_ms, "theseus_ms": theseus_ms,
-                     "ratio": theseus_ms / ours_ms, "cost_initial": float(best.initial_cost[0]),
-                     "cost_converged_ours": float(best.cost[0]), "cost_converged_theseus": cost_th,
-                     "rel_cost_diff_converged": abs(cost_th - float(best.cost[0])) / float(best.cost[0]),
-                     "limits_active": on_limit(best.x) or on_limit(x_th)})
+        rows.append(
+            {
+                "seed": seed,
+                "ours_ms": ours_ms,
+                "theseus_ms": theseus_ms,
+                "ratio": theseus_ms / ours_ms,
+                "cost_initial": float(best.initial_cost[0]),
+                "cost_converged_ours": float(best.cost[0]),
+                "cost_converged_theseus": cost_th,
+                "rel_cost_diff_converged": abs(cost_th - float(best.cost[0])) / float(best.cost[0]),
+                "limits_active": on_limit(best.x) or on_limit(x_th),
+            }
+        )
     return {"ratio": statistics.median(r["ratio"] for r in rows), "per_seed": rows}
 
 
 def avoidance_png(path: str) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -255,16 +310,28 @@ def avoidance_png(path: str) -> None:
     fig, ax = plt.subplots(figsize=(10, 3.8))
     lead = scene["predictions"][0, 1, :, :30]
     for m in range(lead.shape[0]):
-        ax.plot(lead[m, :, 0], lead[m, :, 1], color="tab:red", alpha=0.4, lw=1,
-                label="lead vehicle modes" if m == 0 else None)
+        ax.plot(
+            lead[m, :, 0],
+            lead[m, :, 1],
+            color="tab:red",
+            alpha=0.4,
+            lw=1,
+            label="lead vehicle modes" if m == 0 else None,
+        )
     before = scene["plan"][0]
     d0 = float(min_distance_to_agent(scene["plan"], scene["predictions"]))
     ax.plot(before[:, 0], before[:, 1], "o-", ms=3, color="gray", label=f"network plan (min dist {d0:.2f} m)")
     for problem, color in (("path", "tab:blue"), ("motion", "tab:green")):
         res = refine_scene(scene, cfg=RefineConfig(problem=problem))
         d = float(min_distance_to_agent(res.plan, scene["predictions"]))
-        ax.plot(res.plan[0, :, 0], res.plan[0, :, 1], "o-", ms=3, color=color,
-                label=f"refined, {problem} problem (min dist {d:.2f} m)")
+        ax.plot(
+            res.plan[0, :, 0],
+            res.plan[0, :, 1],
+            "o-",
+            ms=3,
+            color=color,
+            label=f"refined, {problem} problem (min dist {d:.2f} m)",
+        )
     for t in (9, 19, 29):
         ax.annotate(f"t={t + 1}", (float(lead[0, t, 0]), float(lead[0, t, 1]) + 0.2), fontsize=7)
     ax.set_xlabel("x [m] (forward)")
@@ -291,54 +358,74 @@ def main() -> None:
     by_backend = {}
     for backend in backends:
         bcfg = cfg.with_(solver_backend=backend)
-        by_backend[backend] = {"batch1": time_refine(1, bcfg, max(args.repeats, 15)),
-                               "batch32": time_refine(32, bcfg, 3)}
+        by_backend[backend] = {
+            "batch1": time_refine(1, bcfg, max(args.repeats, 15)),
+            "batch32": time_refine(32, bcfg, 3),
+        }
     results = by_backend[default]
     network = network_forward_ms()
     agree = scipy_agreement(cfg)
     theseus = theseus_comparison(cfg)
     theseus_ratio = None if theseus is None else theseus["ratio"]
-    print(f"threads={torch.get_num_threads()}  T={T}  agents={NUM_AGENTS - 1}x{NUM_MODES} modes  "
-          f"occupied cells/frame~{results['batch1']['occupied_cells_per_frame']}")
-    print(f"{'backend':>9} {'batch':>6} {'ms/scene':>9} {'ms/batch':>9} {'max it':>7} {'mean it':>8}"
-          f" {'fallbacks':>9} {'cost red.':>9}")
+    print(
+        f"threads={torch.get_num_threads()}  T={T}  agents={NUM_AGENTS - 1}x{NUM_MODES} modes  "
+        f"occupied cells/frame~{results['batch1']['occupied_cells_per_frame']}"
+    )
+    print(
+        f"{'backend':>9} {'batch':>6} {'ms/scene':>9} {'ms/batch':>9} {'max it':>7} {'mean it':>8}"
+        f" {'fallbacks':>9} {'cost red.':>9}"
+    )
     for backend, rows in by_backend.items():
         for name, r in rows.items():
-            print(f"{backend:>9} {name[5:]:>6} {r['ms_per_scene']:9.2f} {r['ms_per_batch']:9.2f}"
-                  f" {r['iterations']:7d} {r['mean_iterations']:8.1f} {r['fallbacks']:9d}"
-                  f" {r['cost_reduction']:9.3f}   (min {r['ms_per_scene_min']:.2f} ms/scene; load"
-                  f" {r['loadavg_before'][0]:.2f} -> {r['loadavg_after'][0]:.2f})")
-    print(f"network forward (womd_planning, batch 1, same run): {network['latency_ms']:.1f} ms; "
-          f"refinement at batch 1 = {results['batch1']['ms_per_scene'] / network['latency_ms']:.3f}x of it")
+            print(
+                f"{backend:>9} {name[5:]:>6} {r['ms_per_scene']:9.2f} {r['ms_per_batch']:9.2f}"
+                f" {r['iterations']:7d} {r['mean_iterations']:8.1f} {r['fallbacks']:9d}"
+                f" {r['cost_reduction']:9.3f}   (min {r['ms_per_scene_min']:.2f} ms/scene; load"
+                f" {r['loadavg_before'][0]:.2f} -> {r['loadavg_after'][0]:.2f})"
+            )
+    print(
+        f"network forward (womd_planning, batch 1, same run): {network['latency_ms']:.1f} ms; "
+        f"refinement at batch 1 = {results['batch1']['ms_per_scene'] / network['latency_ms']:.3f}x of it"
+    )
     kernel_diff = agree["rel_cost_diff_converged_compiled"]
-    print(f"scipy trf: rel cost diff (ours converged: torch "
-          f"{agree['rel_cost_diff_converged_torch']:.2e}, compiled "
-          f"{'n/a' if kernel_diff is None else format(kernel_diff, '.2e')}), "
-          f"excess at 20 iterations {agree['rel_cost_excess_20_iterations']:.2e}, "
-          f"scipy {agree['scipy_ms_per_problem']:.1f} ms/problem "
-          f"(status {agree['scipy_status']}, {agree['scipy_nfev']} evaluations)")
+    print(
+        f"scipy trf: rel cost diff (ours converged: torch "
+        f"{agree['rel_cost_diff_converged_torch']:.2e}, compiled "
+        f"{'n/a' if kernel_diff is None else format(kernel_diff, '.2e')}), "
+        f"excess at 20 iterations {agree['rel_cost_excess_20_iterations']:.2e}, "
+        f"scipy {agree['scipy_ms_per_problem']:.1f} ms/problem "
+        f"(status {agree['scipy_status']}, {agree['scipy_nfev']} evaluations)"
+    )
     if min(agree["scipy_status"]) <= 0:
         print("WARNING: scipy did not converge; the agreement number is not meaningful")
     if theseus is None:
         print("theseus: not importable here (theseus-ai needs SuiteSparse to build); ratio null")
     else:
         for r in theseus["per_seed"]:
-            print(f"theseus, scene {r['seed']}: {r['theseus_ms']:.0f} ms vs ours {r['ours_ms']:.2f} ms"
-                  f" (20 iterations, batch 1) -> {r['ratio']:.0f}x; converged cost {r['cost_converged_theseus']:.3f}"
-                  f" vs ours {r['cost_converged_ours']:.3f} (start {r['cost_initial']:.0f}; limits active: "
-                  f"{r['limits_active']})")
+            print(
+                f"theseus, scene {r['seed']}: {r['theseus_ms']:.0f} ms vs ours {r['ours_ms']:.2f} ms"
+                f" (20 iterations, batch 1) -> {r['ratio']:.0f}x; converged cost {r['cost_converged_theseus']:.3f}"
+                f" vs ours {r['cost_converged_ours']:.3f} (start {r['cost_initial']:.0f}; limits active: "
+                f"{r['limits_active']})"
+            )
     avoidance_png(args.png)
     print(f"wrote {args.png}")
     if args.json:
-        out = {"batch1": {"ms_per_scene": results["batch1"]["ms_per_scene"],
-                          "iterations": results["batch1"]["iterations"]},
-               "batch32": {"ms_per_scene": results["batch32"]["ms_per_scene"],
-                           "iterations": results["batch32"]["iterations"]},
-               "scipy_rel_cost_diff": agree["rel_cost_diff_converged"],
-               "theseus_ratio": theseus_ratio, "backend": default,
-               "network_forward_batch1_ms": network["latency_ms"],
-               "details": {**results, "by_backend": by_backend, "scipy": agree,
-                           "theseus": theseus}}
+        out = {
+            "batch1": {
+                "ms_per_scene": results["batch1"]["ms_per_scene"],
+                "iterations": results["batch1"]["iterations"],
+            },
+            "batch32": {
+                "ms_per_scene": results["batch32"]["ms_per_scene"],
+                "iterations": results["batch32"]["iterations"],
+            },
+            "scipy_rel_cost_diff": agree["rel_cost_diff_converged"],
+            "theseus_ratio": theseus_ratio,
+            "backend": default,
+            "network_forward_batch1_ms": network["latency_ms"],
+            "details": {**results, "by_backend": by_backend, "scipy": agree, "theseus": theseus},
+        }
         with open(args.json, "w") as fh:
             json.dump(out, fh, indent=2)
         print(f"wrote {args.json}")

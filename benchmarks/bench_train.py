@@ -7,6 +7,7 @@ threads; ``--device cuda`` measures a GPU (peak from ``torch.cuda.max_memory_all
 
     python benchmarks/bench_train.py [--presets tiny womd_planning] [--batch-size 4] [--json out.json]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,7 +38,7 @@ def _measure(preset_name: str, batch_size: int, steps: int, warmup: int, device:
     dataset = ScenarioDataset([data], preset.data, split="train")
     batch = collate([dataset[i * 17 % len(dataset)] for i in range(batch_size)]).to(device)
     model = build_model(preset).to(device).train()
-    criterion = HPPLoss(occupancy_frames=preset.data.occupancy_frames)      # as the trainer
+    criterion = HPPLoss(occupancy_frames=preset.data.occupancy_frames)  # as the trainer
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
@@ -65,9 +66,15 @@ def _measure(preset_name: str, batch_size: int, steps: int, warmup: int, device:
         peak_mb = torch.cuda.max_memory_allocated() / 2**20
     else:
         peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
-    return {"samples_per_s": batch_size / median, "step_ms": 1000 * median, "batch_size": batch_size,
-            "peak_mem_mb": peak_mb, "params": sum(p.numel() for p in model.parameters()), "device": device,
-            "threads": threads}
+    return {
+        "samples_per_s": batch_size / median,
+        "step_ms": 1000 * median,
+        "batch_size": batch_size,
+        "peak_mem_mb": peak_mb,
+        "params": sum(p.numel() for p in model.parameters()),
+        "device": device,
+        "threads": threads,
+    }
 
 
 def main() -> int:
@@ -86,8 +93,22 @@ def main() -> int:
         return 0
     results = {}
     for name in args.presets:
-        cmd = [sys.executable, __file__, "--_child", name, "--batch-size", str(args.batch_size), "--steps",
-               str(args.steps), "--warmup", str(args.warmup), "--threads", str(args.threads), "--device", args.device]
+        cmd = [
+            sys.executable,
+            __file__,
+            "--_child",
+            name,
+            "--batch-size",
+            str(args.batch_size),
+            "--steps",
+            str(args.steps),
+            "--warmup",
+            str(args.warmup),
+            "--threads",
+            str(args.threads),
+            "--device",
+            args.device,
+        ]
         done = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
         if done.returncode != 0:
             print(f"{name}: failed\n{done.stderr[-2000:]}", file=sys.stderr)
@@ -95,8 +116,10 @@ def main() -> int:
         results[name] = json.loads(done.stdout.strip().splitlines()[-1])
     print(f"{'preset':<15}{'device':>8}{'batch':>7}{'samples/s':>12}{'step ms':>10}{'peak MB':>10}{'params':>12}")
     for name, r in results.items():
-        print(f"{name:<15}{r['device']:>8}{r['batch_size']:>7}{r['samples_per_s']:>12.2f}{r['step_ms']:>10.0f}"
-              f"{r['peak_mem_mb']:>10.0f}{r['params']:>12,}")
+        print(
+            f"{name:<15}{r['device']:>8}{r['batch_size']:>7}{r['samples_per_s']:>12.2f}{r['step_ms']:>10.0f}"
+            f"{r['peak_mem_mb']:>10.0f}{r['params']:>12,}"
+        )
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
     return 0

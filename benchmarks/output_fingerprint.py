@@ -3,13 +3,15 @@
 Runs the checkpoint (default: the shipped ``hpp/assets/hpp_tiny.pt``) on every
 ``--every``-th sample of the val split and hashes the input features (agent history, map,
 route, goal, ego status, BEV raster, observed occupancy) and the outputs (trajectories, scores,
-plan, occupancy, refined plan) as raw bytes. A refactor that claims bit-identical behaviour prints the same hash before and after::
+plan, occupancy, refined plan) as raw bytes. A refactor that claims bit-identical behaviour
+prints the same hash before and after::
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/output_fingerprint.py
 
 One thread, so that the reduction order, hence every bit, does not depend on the machine's
 thread count.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -60,8 +62,11 @@ def fingerprint(checkpoint: str, data: str, every: int, batch_size: int = 8) -> 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", default=str(CHECKPOINT), help=f"default {CHECKPOINT}")
-    parser.add_argument("--data", default=os.environ.get("HPP_DATA", str(REPO.parent / "shared" / "data")),
-                        help="data root holding womd/ (default: $HPP_DATA, else ../shared/data of the repository)")
+    parser.add_argument(
+        "--data",
+        default=os.environ.get("HPP_DATA", str(REPO.parent / "shared" / "data")),
+        help="data root holding womd/ (default: $HPP_DATA, else ../shared/data of the repository)",
+    )
     parser.add_argument("--every", type=int, default=7, help="hash every N-th val sample")
     args = parser.parse_args()
     torch.set_num_threads(1)

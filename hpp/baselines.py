@@ -5,6 +5,7 @@ Every agent keeps its current state (last history step: x, y, vx, vy, heading fr
 length, width; ego frame) for the whole horizon. All functions are vectorised over samples,
 agents, modes and frames.
 """
+
 from __future__ import annotations
 
 import torch
@@ -18,8 +19,13 @@ _X, _Y, _COS, _SIN, _VX, _VY, _LEN, _WID = 0, 1, 2, 3, 4, 5, 6, 7
 
 def _current(batch: HPPBatch):
     h = batch.agent_history[:, :, -1].to(torch.float32)
-    return h[..., _X:_Y + 1], h[..., _VX:_VY + 1], torch.atan2(h[..., _SIN], h[..., _COS]), \
-        h[..., _LEN], h[..., _WID]
+    return (
+        h[..., _X : _Y + 1],
+        h[..., _VX : _VY + 1],
+        torch.atan2(h[..., _SIN], h[..., _COS]),
+        h[..., _LEN],
+        h[..., _WID],
+    )
 
 
 def mode_speed_factors(num_modes: int, spread: float = 0.2) -> torch.Tensor:
@@ -30,8 +36,9 @@ def mode_speed_factors(num_modes: int, spread: float = 0.2) -> torch.Tensor:
     return (1.0 + sign * step * spread).clamp_min(0.0)
 
 
-def constant_velocity_predictions(batch: HPPBatch, num_steps: int, dt: float,
-                                  num_modes: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+def constant_velocity_predictions(
+    batch: HPPBatch, num_steps: int, dt: float, num_modes: int = 1
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Constant-velocity futures of every agent slot.
 
     Returns:
@@ -42,8 +49,9 @@ def constant_velocity_predictions(batch: HPPBatch, num_steps: int, dt: float,
     xy, v, _, _, _ = _current(batch)
     t = dt * torch.arange(1, num_steps + 1, dtype=torch.float32)
     f = mode_speed_factors(num_modes)
-    traj = xy[:, :, None, None, :] + f[None, None, :, None, None] * v[:, :, None, None, :] \
-        * t[None, None, None, :, None]
+    traj = (
+        xy[:, :, None, None, :] + f[None, None, :, None, None] * v[:, :, None, None, :] * t[None, None, None, :, None]
+    )
     valid = batch.agent_valid.to(torch.bool)
     traj = traj * valid[:, :, None, None, None]
     w = torch.exp(-torch.arange(num_modes, dtype=torch.float32))
@@ -133,7 +141,8 @@ def constant_velocity_flow(batch: HPPBatch, data_cfg: DataConfig) -> torch.Tenso
     b, k = batch.batch_size, data_cfg.num_occupancy_frames
     size = b * k * data_cfg.grid_height * data_cfg.grid_width
     total = torch.zeros(size, 2, dtype=torch.float32).index_add_(0, flat[keep], f[keep])
-    count = torch.zeros(size, dtype=torch.float32).index_add_(0, flat[keep],
-                                                              torch.ones_like(flat[keep], dtype=torch.float32))
+    count = torch.zeros(size, dtype=torch.float32).index_add_(
+        0, flat[keep], torch.ones_like(flat[keep], dtype=torch.float32)
+    )
     flow = total / count.clamp_min(1.0)[:, None]
     return flow.view(b, k, data_cfg.grid_height, data_cfg.grid_width, 2)

@@ -15,6 +15,7 @@ points up (towards row 0) and its left points towards column 0. A point (x, y) i
 (``x_img = round(x*ppm) + 128``, ``y_img = round(-y*ppm) + 192`` in Waymo's yaw-normalised
 frame, whose +y is the SDC heading) written in our ego frame.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
@@ -52,6 +53,7 @@ class DataConfig:
         sample_stride: stride between current steps when sampling a scenario.
         every_agent_ego: for training, use every valid vehicle as an ego (augmentation).
     """
+
     name: str
     num_agents: int = 11
     num_map_polylines: int = 100
@@ -70,8 +72,7 @@ class DataConfig:
     ego_row: int = 64
     ego_col: int = 64
     raster_history: tuple[int, ...] = (-10, -5, 0)
-    occupancy_types: tuple[int, ...] = (int(ObjectType.VEHICLE), int(ObjectType.PEDESTRIAN),
-                                        int(ObjectType.CYCLIST))
+    occupancy_types: tuple[int, ...] = (int(ObjectType.VEHICLE), int(ObjectType.PEDESTRIAN), int(ObjectType.CYCLIST))
     occupancy_include_ego: bool = False
     box_points_length: int = 48
     box_points_width: int = 16
@@ -106,44 +107,96 @@ DATA_PRESETS: dict[str, DataConfig] = {
     # Waymo occupancy & flow challenge: 256x256 at 3.2 px/m, SDC at (row 192, col 128),
     # 8 waypoints at 1 Hz, vehicles only, every vehicle (the SDC too) in the ground truth.
     "womd_occflow": DataConfig(
-        name="womd_occflow", num_agents=33, future_steps=80, plan_steps=80,
-        occupancy_frames=(10, 20, 30, 40, 50, 60, 70, 80), flow_interval=10,
-        grid_height=256, grid_width=256, pixels_per_meter=3.2, ego_row=192, ego_col=128,
-        raster_history=(-10, -5, 0), occupancy_types=(int(ObjectType.VEHICLE),),
-        occupancy_include_ego=True),
+        name="womd_occflow",
+        num_agents=33,
+        future_steps=80,
+        plan_steps=80,
+        occupancy_frames=(10, 20, 30, 40, 50, 60, 70, 80),
+        flow_interval=10,
+        grid_height=256,
+        grid_width=256,
+        pixels_per_meter=3.2,
+        ego_row=192,
+        ego_col=128,
+        raster_history=(-10, -5, 0),
+        occupancy_types=(int(ObjectType.VEHICLE),),
+        occupancy_include_ego=True,
+    ),
     # nuScenes (UniAD protocol): 200x200 over +-50 m, 2 Hz keyframes, planning 3 s,
     # motion 6 s, 4 future occupancy frames (2 s).
     "nuscenes": DataConfig(
-        name="nuscenes", num_agents=33, step_stride=5, history_steps=4, future_steps=12,
-        plan_steps=6, occupancy_frames=(1, 2, 3, 4), flow_interval=1, grid_height=200,
-        grid_width=200, pixels_per_meter=2.0, ego_row=100, ego_col=100,
-        raster_history=(-2, -1, 0), sample_stride=1, map_radius_m=75.0),
+        name="nuscenes",
+        num_agents=33,
+        step_stride=5,
+        history_steps=4,
+        future_steps=12,
+        plan_steps=6,
+        occupancy_frames=(1, 2, 3, 4),
+        flow_interval=1,
+        grid_height=200,
+        grid_width=200,
+        pixels_per_meter=2.0,
+        ego_row=100,
+        ego_col=100,
+        raster_history=(-2, -1, 0),
+        sample_stride=1,
+        map_radius_m=75.0,
+    ),
     # CARLA Longest6 (privileged perception): 128x128 over 64 m, 2 s at 2 Hz.
     "carla": DataConfig(
-        name="carla", num_map_polylines=50, future_steps=20, plan_steps=20,
-        occupancy_frames=(5, 10, 15, 20), route_points=60),
+        name="carla",
+        num_map_polylines=50,
+        future_steps=20,
+        plan_steps=20,
+        occupancy_frames=(5, 10, 15, 20),
+        route_points=60,
+    ),
     # WOMD planning task geometry (womd_planning: N_A 11, 5 s plans and motion at 10 Hz,
     # occupancy at 2 Hz, the 64 m x 64 m grid centred on the ego, the same map and route) at
     # half the grid resolution (1 px/m, 64x64 cells instead of 2 px/m, 128x128), which with the
     # narrow network of hpp.model.config makes a model that trains on a 2-core CPU.
     "womd_small": DataConfig(
-        name="womd_small", grid_height=64, grid_width=64, pixels_per_meter=1.0, ego_row=32, ego_col=32),
+        name="womd_small", grid_height=64, grid_width=64, pixels_per_meter=1.0, ego_row=32, ego_col=32
+    ),
     # The occupancy-flow benchmark's own geometry and horizon, unchanged (womd_occflow: the
     # 256x256 grid at 3.2 px/m, SDC at row 192 / col 128, 8 frames at 1 Hz over 8 s, 33 agents,
     # vehicles only, the SDC in the ground truth) for the narrow network of
     # hpp.model.config's "womd_occflow_small", which trains on a 2-core CPU.
     "womd_occflow_small": DataConfig(
-        name="womd_occflow_small", num_agents=33, future_steps=80, plan_steps=80,
-        occupancy_frames=(10, 20, 30, 40, 50, 60, 70, 80), flow_interval=10,
-        grid_height=256, grid_width=256, pixels_per_meter=3.2, ego_row=192, ego_col=128,
-        raster_history=(-10, -5, 0), occupancy_types=(int(ObjectType.VEHICLE),),
-        occupancy_include_ego=True),
+        name="womd_occflow_small",
+        num_agents=33,
+        future_steps=80,
+        plan_steps=80,
+        occupancy_frames=(10, 20, 30, 40, 50, 60, 70, 80),
+        flow_interval=10,
+        grid_height=256,
+        grid_width=256,
+        pixels_per_meter=3.2,
+        ego_row=192,
+        ego_col=128,
+        raster_history=(-10, -5, 0),
+        occupancy_types=(int(ObjectType.VEHICLE),),
+        occupancy_include_ego=True,
+    ),
     # Small preset for tests and CPU training.
     "tiny": DataConfig(
-        name="tiny", num_agents=6, num_map_polylines=32, points_per_polyline=10,
-        polyline_segment_m=15.0, map_radius_m=50.0, future_steps=30, plan_steps=30,
-        occupancy_frames=(10, 20, 30), flow_interval=10, grid_height=64, grid_width=64,
-        pixels_per_meter=1.0, ego_row=32, ego_col=32, route_points=60),
+        name="tiny",
+        num_agents=6,
+        num_map_polylines=32,
+        points_per_polyline=10,
+        polyline_segment_m=15.0,
+        map_radius_m=50.0,
+        future_steps=30,
+        plan_steps=30,
+        occupancy_frames=(10, 20, 30),
+        flow_interval=10,
+        grid_height=64,
+        grid_width=64,
+        pixels_per_meter=1.0,
+        ego_row=32,
+        ego_col=32,
+        route_points=60,
+    ),
 }
 
 

@@ -1,4 +1,5 @@
 """Exception types of ours: every data problem names the file, the record and the byte offset."""
+
 from __future__ import annotations
 
 
@@ -16,8 +17,7 @@ class DataError(HPPError, ValueError):
         reason: what is wrong, in words.
     """
 
-    def __init__(self, reason: str, path: str | None = None, record: int | None = None,
-                 offset: int | None = None):
+    def __init__(self, reason: str, path: str | None = None, record: int | None = None, offset: int | None = None):
         self.reason = reason
         self.path = None if path is None else str(path)
         self.record = record

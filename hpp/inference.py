@@ -5,6 +5,7 @@ command that takes ``--checkpoint`` defaults to it. A checkpoint is either a Lig
 from `hpp train` or the compact ``.pt`` export (:func:`export_checkpoint`: weights, preset and
 configs, no optimiser state).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
@@ -37,6 +38,7 @@ class Prediction:
         occluded_occupancy: ``(B, T_occ, H, W)`` probabilities that a cell is occupied by an
             agent not valid now (Waymo's "occluded" occupancy), or ``None``.
     """
+
     trajectories: torch.Tensor
     scores: torch.Tensor
     plan: torch.Tensor
@@ -54,8 +56,11 @@ class Prediction:
 
     def to(self, device: str | torch.device) -> "Prediction":
         """The same prediction with every tensor on ``device``."""
-        moved = {f.name: getattr(self, f.name).to(device) for f in fields(self)
-                 if isinstance(getattr(self, f.name), torch.Tensor)}
+        moved = {
+            f.name: getattr(self, f.name).to(device)
+            for f in fields(self)
+            if isinstance(getattr(self, f.name), torch.Tensor)
+        }
         return replace(self, **moved)
 
 
@@ -65,8 +70,17 @@ def export_checkpoint(ckpt_path: str | Path, out_path: str | Path) -> Path:
     train_cfg = ckpt["hyper_parameters"]["train_cfg"]
     state = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
     out_path = Path(out_path)
-    torch.save({"format": "hpp-checkpoint-v1", "preset": train_cfg["preset"], "train_cfg": train_cfg,
-                "state_dict": state, "epoch": ckpt.get("epoch"), "global_step": ckpt.get("global_step")}, out_path)
+    torch.save(
+        {
+            "format": "hpp-checkpoint-v1",
+            "preset": train_cfg["preset"],
+            "train_cfg": train_cfg,
+            "state_dict": state,
+            "epoch": ckpt.get("epoch"),
+            "global_step": ckpt.get("global_step"),
+        },
+        out_path,
+    )
     return out_path
 
 
@@ -89,6 +103,7 @@ def with_later_switches(overrides: dict[str, Any], state: Any, prefix: str = "")
 def load_checkpoint(path: str | Path | None = None, map_location: str | torch.device = "cpu"):
     """Load a checkpoint → ``(model in eval mode, Preset)``; ``None`` loads :data:`DEFAULT_CHECKPOINT`."""
     from hpp.presets import build_model, get_preset
+
     path = Path(path) if path is not None else DEFAULT_CHECKPOINT
     if not path.exists():
         raise FileNotFoundError(f"checkpoint not found: {path}")
@@ -101,6 +116,7 @@ def load_checkpoint(path: str | Path | None = None, map_location: str | torch.de
     else:
         raise ValueError(f"{path} is neither an hpp export nor a Lightning checkpoint of hpp")
     from hpp.model.config import network_overrides
+
     overrides = network_overrides(train_cfg.get("network_version"), train_cfg.get("model_overrides", {}))
     overrides = with_later_switches(overrides, state)
     preset = get_preset(train_cfg["preset"], train_cfg.get("ablation"), **overrides)
@@ -142,12 +158,16 @@ def prediction_from_output(output: Any, agent_occupancy: bool = False) -> Predic
     per_agent = agent_occupancy_probability(output) if agent_occupancy else None
     occluded = getattr(output, "occ_occluded_logits", None)
     flow = getattr(output, "occ_flow", None)
-    return Prediction(output.trajectories[-1].float(), output.scores[-1].float().softmax(-1),
-                      output.plan[..., :2].float(), joint_occupancy_probability(output),
-                      sigmas=output.log_sigma[-1].float().clamp(-2.0, 2.0).exp(),
-                      agent_occupancy=per_agent,
-                      occluded_occupancy=None if occluded is None else occluded.float().sigmoid(),
-                      flow=None if flow is None else flow.float())
+    return Prediction(
+        output.trajectories[-1].float(),
+        output.scores[-1].float().softmax(-1),
+        output.plan[..., :2].float(),
+        joint_occupancy_probability(output),
+        sigmas=output.log_sigma[-1].float().clamp(-2.0, 2.0).exp(),
+        agent_occupancy=per_agent,
+        occluded_occupancy=None if occluded is None else occluded.float().sigmoid(),
+        flow=None if flow is None else flow.float(),
+    )
 
 
 @torch.no_grad()
@@ -159,6 +179,7 @@ def predict(model: torch.nn.Module, batch: HPPBatch, data_cfg: Any, refine_cfg: 
     prediction = prediction_from_output(output, agent_occupancy=refine_cfg is not None).to(batch_device)
     if refine_cfg is not None:
         from hpp.refine import refine_batch
+
         result = refine_batch(output.plan.float().to(batch_device), prediction, batch, data_cfg, refine_cfg)
         prediction.refined_plan = result.plan[..., :2]
         prediction.num_refine_fallbacks = result.num_fallback
@@ -174,11 +195,17 @@ def constant_velocity(batch: HPPBatch, data_cfg: Any) -> Prediction:
         constant_velocity_plan,
         constant_velocity_predictions,
     )
+
     trajectories, scores = constant_velocity_predictions(batch, data_cfg.future_steps, data_cfg.dt)
     plan = constant_velocity_plan(batch, data_cfg.plan_steps, data_cfg.dt)
     occupancy = constant_velocity_occupancy(batch, data_cfg)
-    return Prediction(trajectories.float(), scores.float(), plan.float(), occupancy.float(),
-                      flow=constant_velocity_flow(batch, data_cfg).float())
+    return Prediction(
+        trajectories.float(),
+        scores.float(),
+        plan.float(),
+        occupancy.float(),
+        flow=constant_velocity_flow(batch, data_cfg).float(),
+    )
 
 
 @torch.no_grad()
@@ -187,6 +214,11 @@ def log_replay(batch: HPPBatch, data_cfg: Any) -> Prediction:
     future = batch.agent_future[..., :2].float() * batch.agent_future_valid[..., None]
     trajectories = future[:, :, None]
     scores = torch.ones(trajectories.shape[:3])
-    return Prediction(trajectories, scores, future[:, 0, :data_cfg.plan_steps],
-                      batch.occ_observed.float(), flow=batch.flow.float(),
-                      occluded_occupancy=batch.occ_occluded.float())
+    return Prediction(
+        trajectories,
+        scores,
+        future[:, 0, : data_cfg.plan_steps],
+        batch.occ_observed.float(),
+        flow=batch.flow.float(),
+        occluded_occupancy=batch.occ_occluded.float(),
+    )

@@ -1,4 +1,5 @@
 """Where hpp's shipped files live (no heavy imports, so CLI help stays fast)."""
+
 from __future__ import annotations
 
 from pathlib import Path

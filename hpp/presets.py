@@ -4,6 +4,7 @@
 ``.model`` (:class:`hpp.model.config.ModelConfig`) and ``.refine``
 (:class:`hpp.refine.config.RefineConfig`).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ def get_preset(name: str, ablation: str | None = None, **model_overrides: Any) -
     """The preset ``name``; ``ablation`` names a paper ablation row (see :mod:`hpp.model.config`),
     ``model_overrides`` replace :class:`~hpp.model.config.ModelConfig` fields (e.g. ``dropout=0``)."""
     from hpp.model.config import get_model_config
+
     data = get_data_config(name)
     model = get_model_config(name, data, ablation=ablation, **model_overrides)
     return Preset(name=name, data=data, model=model, refine=refine_config_for(data).for_model(model))
@@ -35,6 +37,7 @@ def refine_config_for(data: DataConfig):
     """Refinement per benchmark (paper "Implementation Details"): motion planning (MPC with the
     reference route) on WOMD, path planning without a route on nuScenes and CARLA."""
     from hpp.refine.config import RefineConfig
+
     problem = "path" if data.name in ("nuscenes", "carla") else "motion"
     return RefineConfig(problem=problem, dt=data.dt)
 
@@ -42,4 +45,5 @@ def refine_config_for(data: DataConfig):
 def build_model(preset: Preset):
     """A freshly initialised HPP network for ``preset``."""
     from hpp.model import HPP
+
     return HPP(preset.model)

@@ -11,6 +11,7 @@ Two-stage schedule (paper Sec. III-F): with privileged perception there are no p
 decoders to warm up, so stage 1 (``warmup_epochs``) trains the scene encoder, MS-OccFormer and
 GTFormer level 0 on L_occ + L^0_IL only; stage 2 trains end to end on every term.
 """
+
 from __future__ import annotations
 
 import json
@@ -71,6 +72,7 @@ class TrainConfig:
             (:data:`hpp.model.config.NETWORK_VERSION_DEFAULTS`; configs saved before the field
             existed are version 1).
     """
+
     preset: str = "tiny"
     epochs: int = 20
     batch_size: int = 8
@@ -137,6 +139,7 @@ class HPPLightningModule(LightningModuleBase):
         cfg = train_cfg if isinstance(train_cfg, TrainConfig) else TrainConfig.from_dict(train_cfg)
         self.save_hyperparameters({"train_cfg": cfg.to_dict()})
         from hpp.presets import build_model, get_preset
+
         self.cfg = cfg
         self.preset = get_preset(cfg.preset, cfg.ablation, **cfg.network_overrides())
         self.model = build_model(self.preset)
@@ -152,32 +155,49 @@ class HPPLightningModule(LightningModuleBase):
 
     def training_step(self, batch: HPPBatch, batch_idx: int) -> torch.Tensor:
         terms = self.criterion(self.model(batch), batch, stage=self.stage())
-        self.log_dict({f"train/{k}": v.detach() for k, v in terms.items()}, batch_size=batch.batch_size,
-                      prog_bar=False, on_step=True, on_epoch=True, sync_dist=False)
+        self.log_dict(
+            {f"train/{k}": v.detach() for k, v in terms.items()},
+            batch_size=batch.batch_size,
+            prog_bar=False,
+            on_step=True,
+            on_epoch=True,
+            sync_dist=False,
+        )
         self.log("loss", terms["loss"].detach(), prog_bar=True, batch_size=batch.batch_size, logger=False)
         return terms["loss"]
 
     def on_validation_epoch_start(self) -> None:
         from hpp.metrics.suite import EvalSuite
+
         self._val_suite = EvalSuite(self.preset.data)  # metric states live on the CPU
 
     def validation_step(self, batch: HPPBatch, batch_idx: int) -> None:
         output = self.model(batch)
         terms = self.criterion(output, batch)
-        self.log("val/loss", terms["loss"], batch_size=batch.batch_size, on_epoch=True, sync_dist=True,
-                 prog_bar=True)
+        self.log("val/loss", terms["loss"], batch_size=batch.batch_size, on_epoch=True, sync_dist=True, prog_bar=True)
         from hpp.inference import prediction_from_output
+
         pred = prediction_from_output(output)
         cpu = batch.to("cpu")
         cpu_or_none = lambda x: None if x is None else x.cpu()  # noqa: E731
-        self._val_suite.update(cpu, pred.trajectories.cpu(), pred.scores.cpu(), pred.plan.cpu(),
-                               pred.occupancy.cpu(), cpu_or_none(pred.occluded_occupancy),
-                               cpu_or_none(pred.flow))
+        self._val_suite.update(
+            cpu,
+            pred.trajectories.cpu(),
+            pred.scores.cpu(),
+            pred.plan.cpu(),
+            pred.occupancy.cpu(),
+            cpu_or_none(pred.occluded_occupancy),
+            cpu_or_none(pred.flow),
+        )
 
     def on_validation_epoch_end(self) -> None:
         results = self._val_suite.compute()
-        flat = {f"val/{group}/{name}": float(value) for group, values in results.items() if isinstance(values, dict)
-                for name, value in values.items()}
+        flat = {
+            f"val/{group}/{name}": float(value)
+            for group, values in results.items()
+            if isinstance(values, dict)
+            for name, value in values.items()
+        }
         self.log_dict(flat, sync_dist=False)  # torchmetrics states are already reduced across ranks
         if self.trainer.world_size > 1 and self.trainer.log_dir:
             # Every rank writes what it computed, so a run can show that the ranks agree.
@@ -204,11 +224,14 @@ class HPPLightningModule(LightningModuleBase):
         import random
 
         import numpy as np
+
         # numpy's key array as a tensor: Lightning reads checkpoints with weights_only=True.
         kind, keys, pos, has_gauss, cached = np.random.get_state()
-        checkpoint["rng_states"] = {"torch": torch.get_rng_state(), "python": random.getstate(),
-                                    "numpy": (kind, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss),
-                                              float(cached))}
+        checkpoint["rng_states"] = {
+            "torch": torch.get_rng_state(),
+            "python": random.getstate(),
+            "numpy": (kind, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(cached)),
+        }
         if torch.cuda.is_available() and torch.cuda.is_initialized():
             checkpoint["rng_states"]["cuda"] = torch.cuda.get_rng_state_all()
 
@@ -216,6 +239,7 @@ class HPPLightningModule(LightningModuleBase):
         import random
 
         import numpy as np
+
         states = checkpoint.get("rng_states")
         if states is None:  # saved before the random state was kept
             return
@@ -241,10 +265,19 @@ class HPPDataModuleResumable(pl.LightningDataModule if pl is not None else objec
         max_train_samples, max_val_samples: optional caps (smoke runs, tests).
     """
 
-    def __init__(self, preset: str, paths: Sequence[str], batch_size: int, num_workers: int = 0, seed: int = 0,
-                 every_agent_ego: bool = True, max_train_samples: int | None = None,
-                 max_val_samples: int | None = None, train_sample_stride: int | None = None,
-                 mirror: bool = False):
+    def __init__(
+        self,
+        preset: str,
+        paths: Sequence[str],
+        batch_size: int,
+        num_workers: int = 0,
+        seed: int = 0,
+        every_agent_ego: bool = True,
+        max_train_samples: int | None = None,
+        max_val_samples: int | None = None,
+        train_sample_stride: int | None = None,
+        mirror: bool = False,
+    ):
         _require_lightning()
         super().__init__()
         self.preset_name = preset
@@ -270,18 +303,23 @@ class HPPDataModuleResumable(pl.LightningDataModule if pl is not None else objec
 
         from hpp.data.dataset import ScenarioDataset, ShardDataset
         from hpp.presets import get_preset
+
         data_cfg = get_preset(self.preset_name).data
         if len(self.paths) == 1 and Path(self.paths[0], "index.json").exists():
             if self.mirror or self.train_sample_stride is not None:
-                raise ValueError(f"{self.paths[0]} holds prepared shards: mirror and train_sample_stride apply "
-                                 "to raw scenario files only (train on the scenario files instead)")
+                raise ValueError(
+                    f"{self.paths[0]} holds prepared shards: mirror and train_sample_stride apply "
+                    "to raw scenario files only (train on the scenario files instead)"
+                )
             self.train_set = ShardDataset(self.paths[0], split="train")
             self.val_set = ShardDataset(self.paths[0], split="val")
         else:
-            train_cfg = (data_cfg if self.train_sample_stride is None
-                         else data_cfg.with_(sample_stride=self.train_sample_stride))
-            self.train_set = ScenarioDataset(self.paths, train_cfg, split="train", every_agent_ego=self.every_agent_ego,
-                                             mirror=self.mirror)
+            train_cfg = (
+                data_cfg if self.train_sample_stride is None else data_cfg.with_(sample_stride=self.train_sample_stride)
+            )
+            self.train_set = ScenarioDataset(
+                self.paths, train_cfg, split="train", every_agent_ego=self.every_agent_ego, mirror=self.mirror
+            )
             self.val_set = ScenarioDataset(self.paths, data_cfg, split="val", every_agent_ego=False)
         if self.max_train_samples is not None:
             self.train_set = Subset(self.train_set, range(min(self.max_train_samples, len(self.train_set))))
@@ -293,8 +331,14 @@ class HPPDataModuleResumable(pl.LightningDataModule if pl is not None else objec
         rank = trainer.global_rank if trainer is not None else 0
         world = trainer.world_size if trainer is not None else 1
         sampler = ResumableSampler(len(dataset), shuffle=shuffle, seed=self.seed, rank=rank, world_size=world)
-        return ResumableDataLoader(dataset, sampler, batch_size=self.batch_size, num_workers=self.num_workers,
-                                   collate_fn=collate, persistent_workers=self.num_workers > 0)
+        return ResumableDataLoader(
+            dataset,
+            sampler,
+            batch_size=self.batch_size,
+            num_workers=self.num_workers,
+            collate_fn=collate,
+            persistent_workers=self.num_workers > 0,
+        )
 
     def train_dataloader(self) -> ResumableDataLoader:
         loader = self._loader(self.train_set, shuffle=True)
@@ -329,6 +373,7 @@ def training_endpoints(dataset, max_samples: int, seed: int = 0):
     with their types, from up to ``max_samples`` random training samples: ``((K, 2), (K,))``.
     Used to fit the intention anchors by k-means (paper Sec. III-D)."""
     import numpy as np
+
     rng = np.random.default_rng(seed)
     picks = rng.permutation(len(dataset))[:max_samples]
     ends, kinds = [], []
@@ -349,8 +394,9 @@ def training_endpoints(dataset, max_samples: int, seed: int = 0):
     return np.concatenate(ends), np.concatenate(kinds)
 
 
-def _warn_if_epoch_counted_done(saved_epoch: int, fit_loop: dict[str, Any], loader_state: dict[str, Any] | None,
-                                path: Path) -> None:
+def _warn_if_epoch_counted_done(
+    saved_epoch: int, fit_loop: dict[str, Any], loader_state: dict[str, Any] | None, path: Path
+) -> None:
     """A last.ckpt written when ``--max-steps`` stopped a run mid-epoch says (Lightning's fit loop)
     that the epoch is finished while the loader says it is not (Lightning issue #19617 and
     relatives): the resumed run then trains one partial epoch less than an uninterrupted one.
@@ -360,17 +406,33 @@ def _warn_if_epoch_counted_done(saved_epoch: int, fit_loop: dict[str, Any], load
     if fit_loop.get("epoch_loop.batch_progress", {}).get("is_last_batch", True):
         return  # the epoch really ended (a finished run, or a checkpoint at the epoch's end)
     if saved_epoch > int(loader_state.get("epoch", 0)):
-        warnings.warn(f"{path}: written when --max-steps stopped the run after {loader_state['batches_done']} "
-                      f"batches of epoch {loader_state['epoch']}; Lightning counts that epoch as finished, so "
-                      f"the resumed run skips its remaining batches (an uninterrupted run would not)",
-                      RuntimeWarning, stacklevel=3)
+        warnings.warn(
+            f"{path}: written when --max-steps stopped the run after {loader_state['batches_done']} "
+            f"batches of epoch {loader_state['epoch']}; Lightning counts that epoch as finished, so "
+            f"the resumed run skips its remaining batches (an uninterrupted run would not)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
 
-def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices: int | str = 1, num_nodes: int = 1,
-          strategy: str = "auto", precision: str = "32-true", accelerator: str = "auto", resume: bool = False,
-          max_steps: int = -1, max_train_samples: int | None = None, max_val_samples: int | None = None,
-          limit_val_batches: float | int = 1.0, val_check_interval: float | int = 1.0,
-          enable_progress_bar: bool = True) -> Path:
+def train(
+    cfg: TrainConfig,
+    data: Sequence[str],
+    out_dir: str | Path,
+    *,
+    devices: int | str = 1,
+    num_nodes: int = 1,
+    strategy: str = "auto",
+    precision: str = "32-true",
+    accelerator: str = "auto",
+    resume: bool = False,
+    max_steps: int = -1,
+    max_train_samples: int | None = None,
+    max_val_samples: int | None = None,
+    limit_val_batches: float | int = 1.0,
+    val_check_interval: float | int = 1.0,
+    enable_progress_bar: bool = True,
+) -> Path:
     """Train and return the path of the best checkpoint (``out_dir/checkpoints/best.ckpt``)."""
     _require_lightning()
     from lightning.pytorch.callbacks import EarlyStopping, LearningRateMonitor, ModelCheckpoint
@@ -394,8 +456,7 @@ def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices
         # logged before this resume beside it (hpp.viz.training.read_metrics joins the parts).
         metrics_csv = out_dir / "logs" / "metrics.csv"
         if metrics_csv.exists():
-            metrics_csv.rename(metrics_csv.with_name(
-                f"metrics_before_step{int(saved_ckpt.get('global_step', 0))}.csv"))
+            metrics_csv.rename(metrics_csv.with_name(f"metrics_before_step{int(saved_ckpt.get('global_step', 0))}.csv"))
         saved_fit_loop = saved_ckpt.get("loops", {}).get("fit_loop", {})
         # A run saved before a later network switch resumes with its own network (switch off).
         overrides = with_later_switches(cfg.model_overrides, saved_ckpt.get("state_dict", {}), prefix="model.")
@@ -403,14 +464,33 @@ def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices
         if overrides != cfg.model_overrides:
             cfg = replace(cfg, model_overrides=overrides)
     else:
-        config_path.write_text(json.dumps({"train": cfg.to_dict(), "data": [str(p) for p in data],
-                                           "devices": devices, "num_nodes": num_nodes, "strategy": strategy,
-                                           "precision": precision}, indent=1))
+        config_path.write_text(
+            json.dumps(
+                {
+                    "train": cfg.to_dict(),
+                    "data": [str(p) for p in data],
+                    "devices": devices,
+                    "num_nodes": num_nodes,
+                    "strategy": strategy,
+                    "precision": precision,
+                },
+                indent=1,
+            )
+        )
     pl.seed_everything(cfg.seed, workers=True)
     module = HPPLightningModule(cfg)
-    datamodule = HPPDataModuleResumable(cfg.preset, data, cfg.batch_size, cfg.num_workers, cfg.seed,
-                                        cfg.every_agent_ego, max_train_samples, max_val_samples,
-                                        train_sample_stride=cfg.train_sample_stride, mirror=cfg.mirror)
+    datamodule = HPPDataModuleResumable(
+        cfg.preset,
+        data,
+        cfg.batch_size,
+        cfg.num_workers,
+        cfg.seed,
+        cfg.every_agent_ego,
+        max_train_samples,
+        max_val_samples,
+        train_sample_stride=cfg.train_sample_stride,
+        mirror=cfg.mirror,
+    )
     if resume:
         loader_states = saved_fit_loop.get("state_dict", {}).get("combined_loader", [])
         datamodule.resume_loader_state = loader_states[0] if loader_states else None
@@ -421,22 +501,48 @@ def train(cfg: TrainConfig, data: Sequence[str], out_dir: str | Path, *, devices
         module.model.set_anchors_from_endpoints(endpoints, types, seed=cfg.seed)
     # last.ckpt is refreshed every N steps (so a kill loses at most N steps) and at every
     # validation; best.ckpt follows the validation loss.
-    step_ckpt = ModelCheckpoint(dirpath=out_dir / "checkpoints", every_n_train_steps=cfg.checkpoint_every_n_steps,
-                                save_top_k=0, save_last=True)
-    best_ckpt = ModelCheckpoint(dirpath=out_dir / "checkpoints", filename="best", monitor="val/loss", mode="min",
-                                save_top_k=1, save_last=True, enable_version_counter=False)
+    step_ckpt = ModelCheckpoint(
+        dirpath=out_dir / "checkpoints", every_n_train_steps=cfg.checkpoint_every_n_steps, save_top_k=0, save_last=True
+    )
+    best_ckpt = ModelCheckpoint(
+        dirpath=out_dir / "checkpoints",
+        filename="best",
+        monitor="val/loss",
+        mode="min",
+        save_top_k=1,
+        save_last=True,
+        enable_version_counter=False,
+    )
     trainer = pl.Trainer(
-        default_root_dir=out_dir, max_epochs=cfg.epochs, max_steps=max_steps, devices=devices, num_nodes=num_nodes,
-        strategy=strategy, precision=precision, accelerator=accelerator, gradient_clip_val=cfg.grad_clip,
-        deterministic=True, use_distributed_sampler=False, enable_progress_bar=enable_progress_bar,
+        default_root_dir=out_dir,
+        max_epochs=cfg.epochs,
+        max_steps=max_steps,
+        devices=devices,
+        num_nodes=num_nodes,
+        strategy=strategy,
+        precision=precision,
+        accelerator=accelerator,
+        gradient_clip_val=cfg.grad_clip,
+        deterministic=True,
+        use_distributed_sampler=False,
+        enable_progress_bar=enable_progress_bar,
         # The CSV log is flushed every step, so a killed run loses at most the step it was in
         # (the resumed part continues from the last checkpoint, hpp.viz.training.read_metrics).
-        logger=[CSVLogger(out_dir, name="logs", version="", flush_logs_every_n_steps=1),
-                TensorBoardLogger(out_dir, name="tb", version="")],
+        logger=[
+            CSVLogger(out_dir, name="logs", version="", flush_logs_every_n_steps=1),
+            TensorBoardLogger(out_dir, name="tb", version=""),
+        ],
         callbacks=[step_ckpt, best_ckpt, LearningRateMonitor("step")]
-        + ([EarlyStopping("val/loss", patience=cfg.early_stop_patience, mode="min")]
-           if cfg.early_stop_patience is not None else []),
-        limit_val_batches=limit_val_batches, val_check_interval=val_check_interval, log_every_n_steps=1,
-        limit_train_batches=cfg.train_batches_per_epoch or 1.0, plugins=[_atomic_checkpoint_io()])
+        + (
+            [EarlyStopping("val/loss", patience=cfg.early_stop_patience, mode="min")]
+            if cfg.early_stop_patience is not None
+            else []
+        ),
+        limit_val_batches=limit_val_batches,
+        val_check_interval=val_check_interval,
+        log_every_n_steps=1,
+        limit_train_batches=cfg.train_batches_per_epoch or 1.0,
+        plugins=[_atomic_checkpoint_io()],
+    )
     trainer.fit(module, datamodule=datamodule, ckpt_path=str(last) if resume else None)
     return out_dir / "checkpoints" / "best.ckpt"

@@ -2,6 +2,7 @@
 
 Outside CI a missing data directory skips the data tests; in CI (CI=true) it is a failure.
 """
+
 from __future__ import annotations
 
 import csv

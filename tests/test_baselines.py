@@ -1,4 +1,5 @@
 """Constant-velocity baselines on hand-built batches."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,5 @@
 """The package has no import cycles, and every module imports on its own in a fresh interpreter."""
+
 from __future__ import annotations
 
 import ast
@@ -36,10 +37,16 @@ def import_graph() -> dict[str, set[str]]:
         deps = set()
         for node in ast.walk(ast.parse(path.read_text())):
             targets = []
-            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module and \
-                    node.module.split(".")[0] == "hpp":
-                targets = [f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in modules else node.module
-                           for a in node.names]
+            if (
+                isinstance(node, ast.ImportFrom)
+                and node.level == 0
+                and node.module
+                and node.module.split(".")[0] == "hpp"
+            ):
+                targets = [
+                    f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in modules else node.module
+                    for a in node.names
+                ]
             elif isinstance(node, ast.Import):
                 targets = [a.name for a in node.names if a.name.split(".")[0] == "hpp"]
             for target in targets:
@@ -96,8 +103,9 @@ def test_every_module_imports_alone_in_a_fresh_interpreter():
     module group is enough to catch an order dependence: the two ends of the old
     features <-> route cycle and the refinement kernel are each imported first, then everything."""
     # waymo_official runs in the TensorFlow reference environment, never in this one.
-    names = sorted(name for name in _modules() if not name.endswith("__main__")
-                   and name != "hpp.metrics.reference.waymo_official")
+    names = sorted(
+        name for name in _modules() if not name.endswith("__main__") and name != "hpp.metrics.reference.waymo_official"
+    )
     firsts = ["hpp.data.route", "hpp.data.geometry", "hpp.refine.compiled"]
     for first in firsts:
         code = "import importlib\n" + "".join(f"importlib.import_module({n!r})\n" for n in [first] + names)

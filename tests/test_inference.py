@@ -1,5 +1,6 @@
 """Checkpoints: the shipped one loads as the preset it was trained with, and a checkpoint made
 before a later network switch existed loads with that switch off."""
+
 from __future__ import annotations
 
 import pytest
@@ -23,8 +24,15 @@ def test_checkpoint_without_a_later_switch_loads_with_it_off(tmp_path):
     old = build_model(get_preset("tiny", occ_mask_prior=False))
     assert "occformer.mask_prior_weight" not in old.state_dict()
     path = tmp_path / "old.pt"
-    torch.save({"format": "hpp-checkpoint-v1", "preset": "tiny", "train_cfg": {"preset": "tiny", "network_version": 2},
-                "state_dict": old.state_dict()}, path)
+    torch.save(
+        {
+            "format": "hpp-checkpoint-v1",
+            "preset": "tiny",
+            "train_cfg": {"preset": "tiny", "network_version": 2},
+            "state_dict": old.state_dict(),
+        },
+        path,
+    )
     model, preset = load_checkpoint(path)
     assert preset.model.occ_mask_prior is False
     loaded = model.state_dict()
@@ -32,8 +40,15 @@ def test_checkpoint_without_a_later_switch_loads_with_it_off(tmp_path):
         assert torch.equal(loaded[name], value), name
     # A checkpoint with the switch's weights keeps it on.
     new = build_model(get_preset("tiny"))
-    torch.save({"format": "hpp-checkpoint-v1", "preset": "tiny", "train_cfg": {"preset": "tiny", "network_version": 2},
-                "state_dict": new.state_dict()}, path)
+    torch.save(
+        {
+            "format": "hpp-checkpoint-v1",
+            "preset": "tiny",
+            "train_cfg": {"preset": "tiny", "network_version": 2},
+            "state_dict": new.state_dict(),
+        },
+        path,
+    )
     assert load_checkpoint(path)[1].model.occ_mask_prior is True
     assert set(LATER_SWITCHES) == {"occ_mask_prior"}
 

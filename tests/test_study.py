@@ -2,6 +2,7 @@
 2 closed-loop scenarios of 10 steps), resumability (a second invocation does nothing; a study
 interrupted after its first variant, then killed mid-training, continues and ends with the
 same tables), the paired difference of a row with itself, claim verdicts, study-file checks."""
+
 from __future__ import annotations
 
 import hashlib
@@ -25,42 +26,101 @@ from hpp.study.training import ensure_trained  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 STEPS = 3
 RUN_IDS = ["hpp_s0", "hpp_s1", "vanilla-il_s0"]
-METRICS = ["raw.collision", "raw.l2_1s", "raw.l2_3s", "raw.plan_ade", "refined.collision", "refined.collision_1s",
-           "refined.l2_3s", "min_ade", "min_fde", "occ_auc", "occ_iou", "cl.success", "cl.progress", "cl.pos_err_3s"]
+METRICS = [
+    "raw.collision",
+    "raw.l2_1s",
+    "raw.l2_3s",
+    "raw.plan_ade",
+    "refined.collision",
+    "refined.collision_1s",
+    "refined.l2_3s",
+    "min_ade",
+    "min_fde",
+    "occ_auc",
+    "occ_iou",
+    "cl.success",
+    "cl.progress",
+    "cl.pos_err_3s",
+]
 
 
 def _micro(data: list[str]) -> dict:
     return {
-        "name": "micro", "preset": "tiny", "steps": STEPS, "seeds": [0], "data": data,
-        "train": {"batch_size": 2, "checkpoint_every_n_steps": 1, "anchor_samples": 20, "num_workers": 0,
-                  "train_batches_per_epoch": 3},
+        "name": "micro",
+        "preset": "tiny",
+        "steps": STEPS,
+        "seeds": [0],
+        "data": data,
+        "train": {
+            "batch_size": 2,
+            "checkpoint_every_n_steps": 1,
+            "anchor_samples": 20,
+            "num_workers": 0,
+            "train_batches_per_epoch": 3,
+        },
         # No dropout: hpp.train re-seeds on resume (the RNG state is not in the checkpoint), so
         # dropout masks after a resume differ from an uninterrupted run's; the rest is exact.
         "model_overrides": {"dropout": 0.0},
-        "max_train_samples": 12, "max_val_samples": 2, "val_batches": 1,
-        "eval": {"max_eval_samples": 8, "batch_size": 4, "closed_loop_scenarios": 2, "closed_loop_max_steps": 10,
-                 "bootstrap_resamples": 200},
+        "max_train_samples": 12,
+        "max_val_samples": 2,
+        "val_batches": 1,
+        "eval": {
+            "max_eval_samples": 8,
+            "batch_size": 4,
+            "closed_loop_scenarios": 2,
+            "closed_loop_max_steps": 10,
+            "bootstrap_resamples": 200,
+        },
         "variants": [
             {"name": "HPP", "paper": "Table 9 ID 0", "seeds": [0, 1]},
-            {"name": "Vanilla IL", "paper": "Table 6 Vanilla IL", "ablation": "T9-9",
-             "loss": {"collision_weight": 0}, "guidance": "none", "tables": ["table6", "table9"]},
+            {
+                "name": "Vanilla IL",
+                "paper": "Table 6 Vanilla IL",
+                "ablation": "T9-9",
+                "loss": {"collision_weight": 0},
+                "guidance": "none",
+                "tables": ["table6", "table9"],
+            },
         ],
-        "guidance_rows": [{"name": "Occ. only", "guidance": "occupancy", "paper": "Table 11 row 5"},
-                          {"name": "No guidance", "guidance": "none", "paper": "Table 11 row 2"}],
+        "guidance_rows": [
+            {"name": "Occ. only", "guidance": "occupancy", "paper": "Table 11 row 5"},
+            {"name": "No guidance", "guidance": "none", "paper": "Table 11 row 2"},
+        ],
         "claims": [
-            {"statement": "motion guidance lowers collisions", "paper": "Table 11 rows 0 vs 5", "table": "table11",
-             "row": "Occ. only", "reference": "HPP", "metric": "refined.collision"},
-            {"statement": "HPP collides less than Vanilla IL", "paper": "Table 6", "table": "table6",
-             "row": "Vanilla IL", "reference": "HPP", "metric": "raw.collision"},
-            {"statement": "HPP succeeds more often", "paper": "Table 7", "table": "table7", "row": "Vanilla IL",
-             "reference": "HPP", "metric": "cl.success"},
+            {
+                "statement": "motion guidance lowers collisions",
+                "paper": "Table 11 rows 0 vs 5",
+                "table": "table11",
+                "row": "Occ. only",
+                "reference": "HPP",
+                "metric": "refined.collision",
+            },
+            {
+                "statement": "HPP collides less than Vanilla IL",
+                "paper": "Table 6",
+                "table": "table6",
+                "row": "Vanilla IL",
+                "reference": "HPP",
+                "metric": "raw.collision",
+            },
+            {
+                "statement": "HPP succeeds more often",
+                "paper": "Table 7",
+                "table": "table7",
+                "row": "Vanilla IL",
+                "reference": "HPP",
+                "metric": "cl.success",
+            },
         ],
     }
 
 
 def _hashes(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def _tables(results: Path) -> dict[str, dict]:
@@ -72,14 +132,25 @@ def micro(tmp_path_factory, manifest, shared_data):
     """The micro study, run once: 2 train + 2 val WOMD scenarios (91 steps, real ego)."""
     picks = {"train": [], "val": []}
     for row in manifest:
-        if row["dataset"] == "waymo" and row["n_steps"] == "91" and row["has_sdc"] == "True" \
-                and row["file"].endswith(".pkl") and len(picks[row["split"].strip()]) < 2:
+        if (
+            row["dataset"] == "waymo"
+            and row["n_steps"] == "91"
+            and row["has_sdc"] == "True"
+            and row["file"].endswith(".pkl")
+            and len(picks[row["split"].strip()]) < 2
+        ):
             picks[row["split"].strip()].append(str(shared_data / row["file"]))
     study = study_from_dict(_micro(picks["train"] + picks["val"]))
     out = tmp_path_factory.mktemp("study")
     log = run_study(study, out, out / "results", progress=False)
-    return SimpleNamespace(study=study, out=out, log=log, tables=_tables(out / "results"),
-                           runs=_hashes(out / "runs"), evals=_hashes(out / "eval"))
+    return SimpleNamespace(
+        study=study,
+        out=out,
+        log=log,
+        tables=_tables(out / "results"),
+        runs=_hashes(out / "runs"),
+        evals=_hashes(out / "eval"),
+    )
 
 
 def test_micro_study_writes_every_table_with_intervals(micro):
@@ -91,9 +162,15 @@ def test_micro_study_writes_every_table_with_intervals(micro):
         png = (results / name).read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000, name
     expected = {
-        "table6": {"HPP (seed 0) · raw", "HPP (seed 0) · refined (both)", "HPP (seed 1) · raw",
-                   "HPP (seed 1) · refined (both)", "Vanilla IL · raw", "Vanilla IL · refined (none)",
-                   "Constant velocity"},
+        "table6": {
+            "HPP (seed 0) · raw",
+            "HPP (seed 0) · refined (both)",
+            "HPP (seed 1) · raw",
+            "HPP (seed 1) · refined (both)",
+            "Vanilla IL · raw",
+            "Vanilla IL · refined (none)",
+            "Constant velocity",
+        },
         "table7": {"HPP (seed 0)", "HPP (seed 1)", "Vanilla IL", "Occ. only", "No guidance", "Constant velocity"},
         "table9": {"HPP (seed 0)", "HPP (seed 1)", "Vanilla IL", "Constant velocity"},
         "table10": {"HPP (seed 0)", "HPP (seed 1)", "Constant velocity"},
@@ -129,7 +206,7 @@ def test_second_invocation_trains_and_evaluates_nothing(micro):
     assert log["trained"] == [] and log["resumed"] == [] and log["evaluated"] == []
     assert log["train_cached"] == RUN_IDS
     assert len(log["eval_cached"]) == len(micro.log["evaluated"])
-    assert _hashes(micro.out / "runs") == micro.runs          # checkpoints, exports, markers untouched
+    assert _hashes(micro.out / "runs") == micro.runs  # checkpoints, exports, markers untouched
     assert _hashes(micro.out / "eval") == micro.evals
     assert _tables(micro.out / "results") == micro.tables
 
@@ -157,7 +234,7 @@ def test_interrupted_study_continues_where_it_stopped(micro, tmp_path, monkeypat
 
     class KillAfterTwoSteps(pl.Callback):
         def on_train_batch_start(self, trainer, *args):
-            if trainer.global_step == 2:                         # step 2's checkpoint is written
+            if trainer.global_step == 2:  # step 2's checkpoint is written
                 raise Killed()
 
     init = pl.Trainer.__init__
@@ -201,9 +278,9 @@ def test_claim_verdicts_follow_the_metric_direction():
     worse = {"mean": 0.1, "low": 0.05, "high": 0.2, "num_samples": 10}
     better = {"mean": -0.1, "low": -0.2, "high": -0.05, "num_samples": 10}
     unclear = {"mean": 0.1, "low": -0.05, "high": 0.2, "num_samples": 10}
-    assert claim_verdict(worse, lower) == "reproduced"          # more collisions than the reference
+    assert claim_verdict(worse, lower) == "reproduced"  # more collisions than the reference
     assert claim_verdict(better, lower) == "not reproduced"
-    assert claim_verdict(better, higher) == "reproduced"        # lower success than the reference
+    assert claim_verdict(better, higher) == "reproduced"  # lower success than the reference
     assert claim_verdict(worse, higher) == "not reproduced"
     assert claim_verdict(unclear, lower).startswith("inconclusive")
     assert claim_verdict({"mean": 0.0, "low": 0.0, "high": 0.0, "num_samples": 5}, lower).startswith("inconclusive")
@@ -222,16 +299,19 @@ def test_default_study_file_is_valid_and_sized():
     assert {c.table for c in study.claims} == set(TABLE_KEYS)
 
 
-@pytest.mark.parametrize("change, message", [
-    (lambda d: d["variants"][1].update(ablation="T9-99"), "unknown ablation"),
-    (lambda d: d["variants"][1].update(model_overrides={"planner_occc": False}), "unknown ModelConfig field"),
-    (lambda d: d["variants"][1].update(guidance="occupancy+modes"), "guidance must be one of"),
-    (lambda d: d["claims"][0].update(metric="refined.colision"), "unknown metric"),
-    (lambda d: d["claims"][0].update(row="HPQ"), "no row 'HPQ'"),
-    (lambda d: d.update(steps=4, train={**d["train"], "checkpoint_every_n_steps": 3}), "multiple of"),
-    (lambda d: d["train"].update(epochs=3), "cannot be shared"),
-    (lambda d: d.update(stpes=3), "unknown field"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda d: d["variants"][1].update(ablation="T9-99"), "unknown ablation"),
+        (lambda d: d["variants"][1].update(model_overrides={"planner_occc": False}), "unknown ModelConfig field"),
+        (lambda d: d["variants"][1].update(guidance="occupancy+modes"), "guidance must be one of"),
+        (lambda d: d["claims"][0].update(metric="refined.colision"), "unknown metric"),
+        (lambda d: d["claims"][0].update(row="HPQ"), "no row 'HPQ'"),
+        (lambda d: d.update(steps=4, train={**d["train"], "checkpoint_every_n_steps": 3}), "multiple of"),
+        (lambda d: d["train"].update(epochs=3), "cannot be shared"),
+        (lambda d: d.update(stpes=3), "unknown field"),
+    ],
+)
 def test_study_file_errors_name_the_problem(change, message):
     values = _micro(["unused.pkl"])
     change(values)

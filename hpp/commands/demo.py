@@ -4,6 +4,7 @@ inspect → features → ground-truth render → HPP (shipped checkpoint) with r
 velocity, open-loop metrics of that scenario → prediction and attention-mask figures → one
 closed-loop log-replay episode at 2 Hz with a GIF. Prints every output path and the wall time.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -23,11 +24,14 @@ def _data_root() -> Path:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "demo", help="run the whole pipeline on the embedded default scenario",
-        description="inspect -> features -> render -> HPP vs constant velocity -> closed loop, with PNG and GIF.")
+        "demo",
+        help="run the whole pipeline on the embedded default scenario",
+        description="inspect -> features -> render -> HPP vs constant velocity -> closed loop, with PNG and GIF.",
+    )
     parser.add_argument("--out", default="demo_out", help="output directory (default demo_out)")
-    parser.add_argument("--scenario", default=None,
-                        help=f"scenario file (default $HPP_DATA or ../shared/data / {DEFAULT_SCENARIO})")
+    parser.add_argument(
+        "--scenario", default=None, help=f"scenario file (default $HPP_DATA or ../shared/data / {DEFAULT_SCENARIO})"
+    )
     parser.add_argument("--checkpoint", default=None, help="checkpoint (default: the shipped one)")
     parser.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop episode")
     parser.set_defaults(func=run)
@@ -75,8 +79,10 @@ def run(args: argparse.Namespace) -> int:
     for name in ("agent_history", "map_points", "route", "bev_raster", "occ_agents", "flow"):
         array = getattr(sample, name)
         print(f"      {name:<14} {tuple(array.shape)} {array.dtype}")
-    print(f"      valid agents {int(sample.agent_valid.sum())}/{data_cfg.num_agents}, "
-          f"polylines {int(sample.map_valid.sum())}/{data_cfg.num_map_polylines}")
+    print(
+        f"      valid agents {int(sample.agent_valid.sum())}/{data_cfg.num_agents}, "
+        f"polylines {int(sample.map_valid.sum())}/{data_cfg.num_map_polylines}"
+    )
 
     print("[3/6] render the scenario and its occupancy ground truth")
     scenario_png = render_scenario(scenario, data_cfg, scenario.current_index, out / "scenario.png")
@@ -88,8 +94,7 @@ def run(args: argparse.Namespace) -> int:
         batch = collate([dataset[i] for i in range(len(dataset))])
         hpp_suite, cv_suite = EvalSuite(data_cfg), EvalSuite(data_cfg)
         prediction = predict(model, batch, data_cfg, preset.refine)
-        hpp_suite.update(batch, prediction.trajectories, prediction.scores, prediction.final_plan,
-                         prediction.occupancy)
+        hpp_suite.update(batch, prediction.trajectories, prediction.scores, prediction.final_plan, prediction.occupancy)
         cv = constant_velocity(batch, data_cfg)
         cv_suite.update(batch, cv.trajectories, cv.scores, cv.plan, cv.occupancy)
         print(format_table(hpp_suite.compute(), cv_suite.compute(), model_name="HPP + refinement"))
@@ -98,8 +103,9 @@ def run(args: argparse.Namespace) -> int:
         print("[5/6] prediction and attention-mask figures (paper Figs. 8 and 6)")
         first = collate([dataset[0]])
         first_prediction = predict(model, first, data_cfg, preset.refine)
-        outputs["prediction PNG"] = render_prediction(first, first_prediction, out / "prediction.png",
-                                                      occupancy_frames=data_cfg.occupancy_frames, dt=data_cfg.dt)
+        outputs["prediction PNG"] = render_prediction(
+            first, first_prediction, out / "prediction.png", occupancy_frames=data_cfg.occupancy_frames, dt=data_cfg.dt
+        )
         with torch.no_grad():
             outputs["attention masks PNG"] = render_attention_masks(first, model(first), out / "attention_masks.png")
 
@@ -107,10 +113,12 @@ def run(args: argparse.Namespace) -> int:
             from hpp.sim.gif import log_replay_gif
             from hpp.sim.log_replay import LogReplayConfig, simulate_log_replay
             from hpp.sim.planners import HPPPlanner, refine_with_hpp_outputs
+
             print("[6/6] closed loop: log replay, HPP + refinement replanning at 2 Hz")
             planner = HPPPlanner(model, data_cfg, refine=refine_with_hpp_outputs(data_cfg, preset.refine))
-            result = simulate_log_replay(scenario, planner, LogReplayConfig(replan_hz=2.0, record=True),
-                                         data_cfg=data_cfg)
+            result = simulate_log_replay(
+                scenario, planner, LogReplayConfig(replan_hz=2.0, record=True), data_cfg=data_cfg
+            )
             keys = ("success", "collision", "off_route", "progress_m", "pos_err_3s", "pos_err_5s", "pos_err_8s")
             print("      " + ", ".join(f"{k}={result.stats.get(k)}" for k in keys if k in result.stats))
             outputs["closed-loop GIF"] = log_replay_gif(out / "closed_loop.gif", scenario, result)

@@ -1,4 +1,5 @@
 """`hpp eval`: benchmark metrics of HPP (or a baseline) over every sample of the given scenarios."""
+
 from __future__ import annotations
 
 import argparse
@@ -11,29 +12,47 @@ from hpp.refine.config import GUIDANCE
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "eval", help="open-loop metrics of HPP or a baseline (JSON + paper-style tables)",
+        "eval",
+        help="open-loop metrics of HPP or a baseline (JSON + paper-style tables)",
         description="Runs the model (default: the shipped checkpoint) or a baseline over every sample of "
-                    "the scenarios and writes planning/motion/occupancy metrics. With the model, the "
-                    "constant-velocity baseline is evaluated on the same samples and shown beside it.")
+        "the scenarios and writes planning/motion/occupancy metrics. With the model, the "
+        "constant-velocity baseline is evaluated on the same samples and shown beside it.",
+    )
     parser.add_argument("--checkpoint", default=None, help="checkpoint (default: the shipped one)")
     parser.add_argument("--data", nargs="+", required=True, metavar="PATH")
     parser.add_argument("--out", required=True, metavar="metrics.json")
     parser.add_argument("--preset", default=None, help="preset (default: the checkpoint's; womd_small for baselines)")
     parser.add_argument("--split", default=None, choices=["train", "val"], help="only this split")
-    parser.add_argument("--refine", action=argparse.BooleanOptionalAction, default=False,
-                        help="refine the plan with hybrid-prediction guidance")
-    parser.add_argument("--guidance", nargs="+", default=["both"], choices=list(GUIDANCE),
-                        help="refinement guidance (Table 11): both = occupancy + every mode (the "
-                             "paper's HPP), occupancy, modes (full motion), most_likely, none. "
-                             "Several: one network pass, each refined plan scored beside the raw "
-                             "one (a Table 11 comparison on the same samples)")
-    parser.add_argument("--baseline", choices=["constant-velocity", "log"], default=None,
-                        help="evaluate a baseline instead of the model")
+    parser.add_argument(
+        "--refine",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="refine the plan with hybrid-prediction guidance",
+    )
+    parser.add_argument(
+        "--guidance",
+        nargs="+",
+        default=["both"],
+        choices=list(GUIDANCE),
+        help="refinement guidance (Table 11): both = occupancy + every mode (the "
+        "paper's HPP), occupancy, modes (full motion), most_likely, none. "
+        "Several: one network pass, each refined plan scored beside the raw "
+        "one (a Table 11 comparison on the same samples)",
+    )
+    parser.add_argument(
+        "--baseline",
+        choices=["constant-velocity", "log"],
+        default=None,
+        help="evaluate a baseline instead of the model",
+    )
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--max-samples", type=int, default=None)
     parser.add_argument("--num-workers", type=int, default=0)
-    parser.add_argument("--device", default="cpu", help="where the network runs (cpu, cuda, ...); the metrics "
-                        "and the refinement run on the CPU")
+    parser.add_argument(
+        "--device",
+        default="cpu",
+        help="where the network runs (cpu, cuda, ...); the metrics and the refinement run on the CPU",
+    )
     parser.set_defaults(func=run)
 
 
@@ -88,13 +107,17 @@ def run(args: argparse.Namespace) -> int:
             baseline_suite.update(batch, cv.trajectories, cv.scores, cv.plan, cv.occupancy, None, cv.flow)
         else:
             pred = (constant_velocity if args.baseline == "constant-velocity" else log_replay)(batch, data_cfg)
-        suite.update(batch, pred.trajectories, pred.scores, pred.final_plan, pred.occupancy,
-                     pred.occluded_occupancy, pred.flow)
+        suite.update(
+            batch, pred.trajectories, pred.scores, pred.final_plan, pred.occupancy, pred.occluded_occupancy, pred.flow
+        )
     results = suite.compute()
     method = args.baseline or ("HPP + refinement" if args.refine else "HPP")
     results["config"] = _run_config(args, model, preset, dataset)
-    results["config"].update(method=method, refine_fallbacks=fallbacks,
-                             womd_motion_config=None if suite.womd is None else asdict(suite.womd.config))
+    results["config"].update(
+        method=method,
+        refine_fallbacks=fallbacks,
+        womd_motion_config=None if suite.womd is None else asdict(suite.womd.config),
+    )
     baseline = None
     if baseline_suite is not None:
         baseline = baseline_suite.compute()
@@ -107,16 +130,24 @@ def run(args: argparse.Namespace) -> int:
 
 
 #: What the model is told of the ego's intent and state (printed into every results file).
-INPUTS_NOTE = ("goal = the logged ego position at the plan horizon (the paper: navigation "
-               "commands or coordinates); route = the logged ego path's lanes; ego status in the "
-               "Ego Planner only with the HPP-ego (HPP‡) switch")
+INPUTS_NOTE = (
+    "goal = the logged ego position at the plan horizon (the paper: navigation "
+    "commands or coordinates); route = the logged ego path's lanes; ego status in the "
+    "Ego Planner only with the HPP-ego (HPP‡) switch"
+)
 
 
 def _run_config(args: argparse.Namespace, model, preset, dataset) -> dict:
-    return {"preset": preset.name, "checkpoint": None if model is None else str(args.checkpoint or "default"),
-            "refine": bool(args.refine), "guidance": args.guidance if args.refine else None,
-            "split": args.split, "data": [str(p) for p in args.data], "skipped_inputs": dataset.skipped,
-            "ego_inputs": INPUTS_NOTE if model is not None else None}
+    return {
+        "preset": preset.name,
+        "checkpoint": None if model is None else str(args.checkpoint or "default"),
+        "refine": bool(args.refine),
+        "guidance": args.guidance if args.refine else None,
+        "split": args.split,
+        "data": [str(p) for p in args.data],
+        "skipped_inputs": dataset.skipped,
+        "ego_inputs": INPUTS_NOTE if model is not None else None,
+    }
 
 
 def _compare_guidance(args: argparse.Namespace, model, preset, dataset, loader) -> int:
@@ -150,8 +181,9 @@ def _compare_guidance(args: argparse.Namespace, model, preset, dataset, loader) 
         pred = prediction_from_output(output, agent_occupancy=True).to("cpu")
         network_plan = output.plan.float().cpu()
         scenarios += list(batch.scenario_id)
-        suites["raw"].update(batch, pred.trajectories, pred.scores, pred.plan, pred.occupancy,
-                             pred.occluded_occupancy, pred.flow)
+        suites["raw"].update(
+            batch, pred.trajectories, pred.scores, pred.plan, pred.occupancy, pred.occluded_occupancy, pred.flow
+        )
         record("raw", batch, pred.plan)
         for g, cfg in configs.items():
             result = refine_batch(network_plan, pred, batch, data_cfg, cfg)
@@ -167,23 +199,38 @@ def _compare_guidance(args: argparse.Namespace, model, preset, dataset, loader) 
         for g in names[1:]:
             if g == base:
                 continue
-            paired[f"{g} - {base}"] = {key: paired_difference(per_sample[g][key], per_sample[base][key], scenarios)
-                                       for key in per_sample[g]}
-    results = {"config": _run_config(args, model, preset, dataset),
-               "guidance": {name: suite.compute() for name, suite in suites.items()},
-               "paired_differences_95ci": paired, "refine_fallbacks": fallbacks,
-               "num_scenarios": len(set(scenarios))}
+            paired[f"{g} - {base}"] = {
+                key: paired_difference(per_sample[g][key], per_sample[base][key], scenarios) for key in per_sample[g]
+            }
+    results = {
+        "config": _run_config(args, model, preset, dataset),
+        "guidance": {name: suite.compute() for name, suite in suites.items()},
+        "paired_differences_95ci": paired,
+        "refine_fallbacks": fallbacks,
+        "num_scenarios": len(set(scenarios)),
+    }
     with open(args.out, "w") as handle:
         json.dump(results, handle, indent=1, default=float)
-    print(format_planning_rows([(name, results["guidance"][name]) for name in names],
-                               "Refinement guidance (Table 11 at inference; raw = the network plan)"))
-    print(f"\nPaired differences, mean [95 % interval, scenario bootstrap over "
-          f"{len(set(scenarios))} scenarios]: collision in percentage points, L2 in m")
+    print(
+        format_planning_rows(
+            [(name, results["guidance"][name]) for name in names],
+            "Refinement guidance (Table 11 at inference; raw = the network plan)",
+        )
+    )
+    print(
+        f"\nPaired differences, mean [95 % interval, scenario bootstrap over "
+        f"{len(set(scenarios))} scenarios]: collision in percentage points, L2 in m"
+    )
     for name, diff in paired.items():
         c = diff["collision"]
-        l2 = "".join(f"  L2@{key[3:]} {d['mean']:+.3f} [{d['low']:+.3f}, {d['high']:+.3f}]"
-                     for key, d in diff.items() if key.startswith("l2_"))
+        l2 = "".join(
+            f"  L2@{key[3:]} {d['mean']:+.3f} [{d['low']:+.3f}, {d['high']:+.3f}]"
+            for key, d in diff.items()
+            if key.startswith("l2_")
+        )
         print(f"{name:>22}: collision {100 * c['mean']:+.2f} [{100 * c['low']:+.2f}, {100 * c['high']:+.2f}]{l2}")
-    print(f"{suites['raw'].num_samples} samples, {len(dataset.skipped)} skipped inputs; "
-          f"refinement fallbacks {fallbacks}; wrote {args.out}")
+    print(
+        f"{suites['raw'].num_samples} samples, {len(dataset.skipped)} skipped inputs; "
+        f"refinement fallbacks {fallbacks}; wrote {args.out}"
+    )
     return 0

@@ -1,4 +1,5 @@
 """`hpp inspect PATH... [--json]`: one summary per scenario; bad files are reported, not fatal."""
+
 from __future__ import annotations
 
 import argparse
@@ -8,9 +9,11 @@ import sys
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "inspect", help="summarise scenario files (WOMD TFRecords, ScenarioNet pickles)",
+        "inspect",
+        help="summarise scenario files (WOMD TFRecords, ScenarioNet pickles)",
         description="Print one summary per scenario. Directories are searched recursively. A bad "
-                    "file is reported and skipped; the exit code is 1 if any file was bad.")
+        "file is reported and skipped; the exit code is 1 if any file was bad.",
+    )
     parser.add_argument("paths", nargs="+", metavar="PATH", help="scenario files or directories")
     parser.add_argument("--json", action="store_true", help="print a JSON list of summaries")
     parser.set_defaults(func=run)
@@ -40,13 +43,17 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         json.dump(summaries, sys.stdout, indent=1)
         sys.stdout.write("\n")
-    print(f"hpp inspect: {len(summaries)} scenarios from {len(files) - len(failures)} files, "
-          f"{len(failures)} bad files", file=sys.stderr)
+    print(
+        f"hpp inspect: {len(summaries)} scenarios from {len(files) - len(failures)} files, {len(failures)} bad files",
+        file=sys.stderr,
+    )
     return 1 if failures else 0
 
 
 def _line(summary: dict, source: str) -> str:
     counts = ", ".join(f"{k}={v}" for k, v in summary["map_feature_counts"].items())
-    return (f"{summary['scenario_id']} [{summary['dataset']}] tracks={summary['num_tracks']} "
-            f"steps={summary['num_steps']} dt={summary['dt']:.3f} current={summary['current_index']} "
-            f"sdc={summary['sdc_index']} tl_steps={summary['num_traffic_light_steps']} map: {counts}  ({source})")
+    return (
+        f"{summary['scenario_id']} [{summary['dataset']}] tracks={summary['num_tracks']} "
+        f"steps={summary['num_steps']} dt={summary['dt']:.3f} current={summary['current_index']} "
+        f"sdc={summary['sdc_index']} tl_steps={summary['num_traffic_light_steps']} map: {counts}  ({source})"
+    )

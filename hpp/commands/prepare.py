@@ -19,6 +19,7 @@ Exit code: 0 when every selected input was prepared (skipped scenarios/samples i
 not count as failures); 1 when at least one input could not be read (the others are still
 prepared; a summary line says how many failed); 2 for bad arguments.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,8 +29,12 @@ from typing import Any
 
 
 def register(subparsers: Any) -> None:
-    parser = subparsers.add_parser("prepare", help="build training shards from raw scenario files",
-                                   description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = subparsers.add_parser(
+        "prepare",
+        help="build training shards from raw scenario files",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--preset", required=True, help="data preset (hpp.config.DATA_PRESETS)")
     parser.add_argument("--data", required=True, nargs="+", metavar="PATH", help="scenario files or directories")
     parser.add_argument("--out", required=True, metavar="DIR", help="output directory")
@@ -62,33 +67,51 @@ def prepare_input(path: str, out_dir: str, preset: str, every_agent_ego: bool) -
         for record, scenario in enumerate(read_scenarios(path)):
             pairs = sample_indices(scenario, cfg, every_agent_ego)
             if not pairs:
-                skipped.append({"input": path, "record": record, "scenario_id": scenario.scenario_id,
-                                "reason": f"no sample: no current step with a valid ego and a future within "
-                                          f"{cfg.future_steps} steps ({scenario.num_steps} steps in the log)"})
+                skipped.append(
+                    {
+                        "input": path,
+                        "record": record,
+                        "scenario_id": scenario.scenario_id,
+                        "reason": f"no sample: no current step with a valid ego and a future within "
+                        f"{cfg.future_steps} steps ({scenario.num_steps} steps in the log)",
+                    }
+                )
             split = split_of(scenario.scenario_id, scenario.metadata)
             for current_index, ego_row in pairs:
                 try:
                     sample, info = build_sample_with_info(scenario, current_index, ego_row, cfg)
                 except DataError as error:
-                    skipped.append({"input": path, "record": record, "scenario_id": scenario.scenario_id,
-                                    "current_index": current_index, "ego_row": ego_row, "reason": str(error)})
+                    skipped.append(
+                        {
+                            "input": path,
+                            "record": record,
+                            "scenario_id": scenario.scenario_id,
+                            "current_index": current_index,
+                            "ego_row": ego_row,
+                            "reason": str(error),
+                        }
+                    )
                     continue
-                writer.add(sample, split=split, route_source=info["route_source"],
-                           record=record, ego_row=int(ego_row))
+                writer.add(sample, split=split, route_source=info["route_source"], record=record, ego_row=int(ego_row))
     except DataError as error:
         status, reason = ("failed" if writer.count == 0 and record < 0 else "partial"), str(error)
-        skipped.append({"input": path, "record": getattr(error, "record", None), "reason": reason,
-                        "status": status})
+        skipped.append({"input": path, "record": getattr(error, "record", None), "reason": reason, "status": status})
     except Exception as error:  # noqa: BLE001 - a worker must report, not die
         writer.abort()
         reason = f"unexpected {type(error).__name__}: {error}"
-        return {"input": path, "name": name, "status": "failed", "num_samples": 0,
-                "skipped": [{"input": path, "reason": reason, "status": "failed"}]}
+        return {
+            "input": path,
+            "name": name,
+            "status": "failed",
+            "num_samples": 0,
+            "skipped": [{"input": path, "reason": reason, "status": "failed"}],
+        }
     if status == "failed":
         writer.abort()  # nothing readable: no shard, so a rerun retries the input
         return {"input": path, "name": name, "status": status, "num_samples": 0, "skipped": skipped}
-    writer.commit({"input": path, "preset": preset, "every_agent_ego": every_agent_ego, "skipped": skipped,
-                   "status": status})
+    writer.commit(
+        {"input": path, "preset": preset, "every_agent_ego": every_agent_ego, "skipped": skipped, "status": status}
+    )
     return {"input": path, "name": name, "status": status, "num_samples": writer.count, "skipped": skipped}
 
 
@@ -147,13 +170,16 @@ def run(args: argparse.Namespace) -> int:
     write_jsonl(out / SKIPPED, records)
     index = write_index(out, {"preset": args.preset, "every_agent_ego": bool(args.every_agent_ego)})
 
-    counts = {status: sum(r["status"] == status for r in results)
-              for status in ("ok", "partial", "done_before", "failed")}
+    counts = {
+        status: sum(r["status"] == status for r in results) for status in ("ok", "partial", "done_before", "failed")
+    }
     new_samples = sum(r["num_samples"] for r in results)
-    print(f"hpp prepare: {len(jobs)} inputs ({counts['ok']} prepared, {counts['done_before']} already done, "
-          f"{counts['partial']} partial, {counts['failed']} failed), {new_samples} new samples in "
-          f"{time.time() - started:.1f} s; {index['num_samples']} samples in {index['num_shards']} shards "
-          f"under {out}; route sources {index['route_sources']}; skipped: {len(records)} entries in {out / SKIPPED}")
+    print(
+        f"hpp prepare: {len(jobs)} inputs ({counts['ok']} prepared, {counts['done_before']} already done, "
+        f"{counts['partial']} partial, {counts['failed']} failed), {new_samples} new samples in "
+        f"{time.time() - started:.1f} s; {index['num_samples']} samples in {index['num_shards']} shards "
+        f"under {out}; route sources {index['route_sources']}; skipped: {len(records)} entries in {out / SKIPPED}"
+    )
     bad = counts["failed"] + counts["partial"]
     if bad:
         print(f"hpp prepare: {bad} input(s) could not be read (fully or partly); see {out / SKIPPED}", file=sys.stderr)

@@ -1,4 +1,5 @@
 """`hpp render-scenario`: draw one scenario sample and its rasters to a PNG."""
+
 from __future__ import annotations
 
 import argparse
@@ -7,16 +8,24 @@ import sys
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "render-scenario", help="draw a scenario (ego frame) and its BEV rasters to a PNG",
+        "render-scenario",
+        help="draw a scenario (ego frame) and its BEV rasters to a PNG",
         description="Draw the scene around the ego at one step and, beside it, the occupancy/flow "
-                    "ground truth and roadgraph rasters of that sample, to check them by eye.")
+        "ground truth and roadgraph rasters of that sample, to check them by eye.",
+    )
     parser.add_argument("file", metavar="FILE", help="a ScenarioNet pickle or a WOMD TFRecord")
     parser.add_argument("--out", required=True, metavar="PNG", help="output picture")
-    parser.add_argument("--index", type=int, default=None, metavar="T",
-                        help="current step (native timeline; default: the scenario's current step)")
+    parser.add_argument(
+        "--index",
+        type=int,
+        default=None,
+        metavar="T",
+        help="current step (native timeline; default: the scenario's current step)",
+    )
     parser.add_argument("--preset", default="womd_planning", help="data preset (default: womd_planning)")
-    parser.add_argument("--record", type=int, default=0, metavar="N",
-                        help="which scenario of a multi-record file (default: 0)")
+    parser.add_argument(
+        "--record", type=int, default=0, metavar="N", help="which scenario of a multi-record file (default: 0)"
+    )
     parser.set_defaults(func=run)
 
 

@@ -23,6 +23,7 @@ pos_err_3s, pos_err_5s, pos_err_8s, num_scenarios, per_scenario`` (rates are fra
 written as null) plus extra rates (predicted-only collisions, at-fault collisions), the
 expert's own statistics and the run settings.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,32 +41,58 @@ SIMS = ("log-replay", "metadrive", "highway")
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "simulate", help="closed-loop evaluation: WOMD log replay, MetaDrive (real maps, reactive traffic) or highway-env",
+        "simulate",
+        help="closed-loop evaluation: WOMD log replay, MetaDrive (real maps, reactive traffic) or highway-env",
         description="Drive the ego with a planner in closed loop and report success, collision, "
-                    "off-route, progress, comfort and position error to the expert.")
-    parser.add_argument("--sim", choices=SIMS, default=None,
-                        help="simulator (default: log-replay with --data, highway with --interactive)")
-    parser.add_argument("--data", nargs="+", metavar="PATH",
-                        help="scenario files or directories (log-replay, metadrive)")
-    parser.add_argument("--traffic", choices=("replay", "reactive"), default="replay",
-                        help="metadrive: other agents replay the log or react (MetaDrive's IDM)")
-    parser.add_argument("--ego-control", choices=("kinematic", "physics"), default="kinematic",
-                        help="metadrive: ego placed on the follower's rollout every step (kinematic) or "
-                             "driven through MetaDrive's vehicle dynamics by a pure-pursuit tracker (physics)")
-    parser.add_argument("--cache-dir", default=None,
-                        help="metadrive: where its dataset index and asset markers go "
-                             "(default $HPP_CACHE/metadrive or ~/.cache/hpp/metadrive)")
-    parser.add_argument("--interactive", choices=("highway", "merge", "roundabout", "intersection"),
-                        help="run seeded highway-env episodes instead of log replay")
+        "off-route, progress, comfort and position error to the expert.",
+    )
+    parser.add_argument(
+        "--sim",
+        choices=SIMS,
+        default=None,
+        help="simulator (default: log-replay with --data, highway with --interactive)",
+    )
+    parser.add_argument(
+        "--data", nargs="+", metavar="PATH", help="scenario files or directories (log-replay, metadrive)"
+    )
+    parser.add_argument(
+        "--traffic",
+        choices=("replay", "reactive"),
+        default="replay",
+        help="metadrive: other agents replay the log or react (MetaDrive's IDM)",
+    )
+    parser.add_argument(
+        "--ego-control",
+        choices=("kinematic", "physics"),
+        default="kinematic",
+        help="metadrive: ego placed on the follower's rollout every step (kinematic) or "
+        "driven through MetaDrive's vehicle dynamics by a pure-pursuit tracker (physics)",
+    )
+    parser.add_argument(
+        "--cache-dir",
+        default=None,
+        help="metadrive: where its dataset index and asset markers go "
+        "(default $HPP_CACHE/metadrive or ~/.cache/hpp/metadrive)",
+    )
+    parser.add_argument(
+        "--interactive",
+        choices=("highway", "merge", "roundabout", "intersection"),
+        help="run seeded highway-env episodes instead of log replay",
+    )
     parser.add_argument("--out", required=True, help="output JSON path")
     parser.add_argument("--planner", choices=PLANNERS, default="hpp")
-    parser.add_argument("--checkpoint", default=None,
-                        help=f"HPP checkpoint (only for --planner hpp; default {DEFAULT_CHECKPOINT})")
+    parser.add_argument(
+        "--checkpoint", default=None, help=f"HPP checkpoint (only for --planner hpp; default {DEFAULT_CHECKPOINT})"
+    )
     parser.add_argument("--refine", action="store_true", help="HPP with the hybrid-prediction refinement")
     parser.add_argument("--preset", default=None, help="data preset (default: the checkpoint's, else womd_planning)")
     parser.add_argument("--replan-hz", type=float, default=2.0, help="replanning rate (paper: 2; also 10)")
-    parser.add_argument("--follower", choices=("auto", "bicycle", "exact"), default="auto",
-                        help="log replay: how the ego executes plans (auto: exact for the log planner)")
+    parser.add_argument(
+        "--follower",
+        choices=("auto", "bicycle", "exact"),
+        default="auto",
+        help="log replay: how the ego executes plans (auto: exact for the log planner)",
+    )
     parser.add_argument("--max-scenarios", type=int, default=None)
     parser.add_argument("--max-steps", type=int, default=None, help="log replay: cap on simulated steps")
     parser.add_argument("--episodes", type=int, default=20, help="interactive: number of episodes")
@@ -98,8 +125,9 @@ def _planner(args: argparse.Namespace):
     try:
         model, preset = load_hpp_model(ckpt, device=args.device)
     except (FileNotFoundError, ValueError, KeyError, RuntimeError) as error:
-        raise SystemExit(f"hpp simulate: --planner hpp needs a loadable checkpoint "
-                         f"(--checkpoint CKPT): {error}") from None
+        raise SystemExit(
+            f"hpp simulate: --planner hpp needs a loadable checkpoint (--checkpoint CKPT): {error}"
+        ) from None
     data_cfg = get_data_config(args.preset) if args.preset else preset.data
     refine = refine_with_hpp_outputs(data_cfg, preset.refine) if args.refine else None
     return HPPPlanner(model, data_cfg, refine=refine, device=args.device), data_cfg
@@ -113,11 +141,15 @@ def run(args: argparse.Namespace) -> int:
     if sim == "highway":
         args.interactive = args.interactive or "highway"
     if (args.data is None) != (sim == "highway") or (args.interactive and sim != "highway"):
-        print("hpp simulate: give either --data PATH... (--sim log-replay|metadrive) or --interactive ENV "
-              "(--sim highway)", file=sys.stderr)
+        print(
+            "hpp simulate: give either --data PATH... (--sim log-replay|metadrive) or --interactive ENV "
+            "(--sim highway)",
+            file=sys.stderr,
+        )
         return 2
     if sim == "metadrive":
         from hpp.sim.metadrive_setup import require_metadrive
+
         try:
             require_metadrive()
         except RuntimeError as error:
@@ -132,8 +164,19 @@ def run(args: argparse.Namespace) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(summary, indent=1) + "\n")
     if not args.quiet:
-        keys = ("success_rate", "collision_rate", "off_route_rate", "progress_m", "acc", "jerk", "lat_acc",
-                "pos_err_3s", "pos_err_5s", "pos_err_8s", "num_scenarios")
+        keys = (
+            "success_rate",
+            "collision_rate",
+            "off_route_rate",
+            "progress_m",
+            "acc",
+            "jerk",
+            "lat_acc",
+            "pos_err_3s",
+            "pos_err_5s",
+            "pos_err_8s",
+            "num_scenarios",
+        )
         print(" ".join(f"{k}={_fmt(summary.get(k))}" for k in keys), file=sys.stderr)
         print(f"hpp simulate: wrote {out}", file=sys.stderr)
     return 0
@@ -170,8 +213,9 @@ def _run_log_replay(args, planner, data_cfg):
                 break
             reason = replay_skip_reason(scenario, cfg, data_cfg)
             if reason:
-                skipped.append({"scenario_id": str(scenario.scenario_id), "source": str(scenario.source),
-                                "reason": reason})
+                skipped.append(
+                    {"scenario_id": str(scenario.scenario_id), "source": str(scenario.source), "reason": reason}
+                )
                 continue
             tic = time.perf_counter()
             result = simulate_log_replay(scenario, planner, cfg, data_cfg=data_cfg, follower=follower)
@@ -183,11 +227,21 @@ def _run_log_replay(args, planner, data_cfg):
                 result.stats["gif"] = str(gif)
             if not args.quiet:
                 s = result.stats
-                print(f"{s['scenario_id']}: {s['end_reason']} after {s['duration_s']:.1f}s, progress "
-                      f"{s['progress_m']:.1f} m, calls {s['planner_calls']}", file=sys.stderr)
-    summary = summarize(records, mode="log_replay", planner=planner.name, replan_hz=args.replan_hz,
-                        follower=args.follower, preset=data_cfg.name, skipped=skipped,
-                        rates_are_fractions=True)
+                print(
+                    f"{s['scenario_id']}: {s['end_reason']} after {s['duration_s']:.1f}s, progress "
+                    f"{s['progress_m']:.1f} m, calls {s['planner_calls']}",
+                    file=sys.stderr,
+                )
+    summary = summarize(
+        records,
+        mode="log_replay",
+        planner=planner.name,
+        replan_hz=args.replan_hz,
+        follower=args.follower,
+        preset=data_cfg.name,
+        skipped=skipped,
+        rates_are_fractions=True,
+    )
     _add_timing(summary, records)
     return summary
 
@@ -214,8 +268,9 @@ def _run_interactive(args, planner, data_cfg):
     records = []
     try:
         for seed in range(args.seed, args.seed + args.episodes):
-            result = run_interactive_episode(env, planner, seed, args.replan_hz, args.duration,
-                                             record=args.gif is not None)
+            result = run_interactive_episode(
+                env, planner, seed, args.replan_hz, args.duration, record=args.gif is not None
+            )
             if args.gif:
                 gif = Path(args.gif) / f"{args.interactive}_seed{seed}_{planner.name}_{args.replan_hz:g}hz.gif"
                 interactive_gif(gif, result)
@@ -223,13 +278,24 @@ def _run_interactive(args, planner, data_cfg):
             records.append(result.stats)
             if not args.quiet:
                 s = result.stats
-                print(f"{s['scenario_id']}: {s['end_reason']} after {s['duration_s']:.1f}s, "
-                      f"progress {s['progress_m']:.1f} m", file=sys.stderr)
+                print(
+                    f"{s['scenario_id']}: {s['end_reason']} after {s['duration_s']:.1f}s, "
+                    f"progress {s['progress_m']:.1f} m",
+                    file=sys.stderr,
+                )
     finally:
         env.close()
-    summary = summarize(records, mode="interactive", env=args.interactive, planner=planner.name,
-                        replan_hz=args.replan_hz, duration_s=args.duration, seeds=[args.seed, args.seed + args.episodes - 1],
-                        preset=data_cfg.name, rates_are_fractions=True)
+    summary = summarize(
+        records,
+        mode="interactive",
+        env=args.interactive,
+        planner=planner.name,
+        replan_hz=args.replan_hz,
+        duration_s=args.duration,
+        seeds=[args.seed, args.seed + args.episodes - 1],
+        preset=data_cfg.name,
+        rates_are_fractions=True,
+    )
     summary["off_road_rate"] = summary.get("off_route_rate")
     for key in ("log_progress_m", "log_acc", "log_jerk", "log_lat_acc"):  # no expert here
         summary.pop(key, None)
@@ -259,8 +325,14 @@ def _run_metadrive(args, planner, data_cfg):
     except FileNotFoundError as error:
         print(f"hpp simulate: {error}", file=sys.stderr)
         return None
-    cfg = MetaDriveConfig(traffic=args.traffic, replan_hz=args.replan_hz, max_steps=args.max_steps,
-                          record=args.gif is not None, cache_dir=args.cache_dir, ego_control=args.ego_control)
+    cfg = MetaDriveConfig(
+        traffic=args.traffic,
+        replan_hz=args.replan_hz,
+        max_steps=args.max_steps,
+        record=args.gif is not None,
+        cache_dir=args.cache_dir,
+        ego_control=args.ego_control,
+    )
     follower = {"auto": None, "bicycle": BicycleFollower(), "exact": ExactFollower()}[args.follower]
     from hpp.sim.metadrive_convert import resample_scenario, write_converted
     from hpp.sim.metadrive_setup import default_cache_dir
@@ -289,7 +361,7 @@ def _run_metadrive(args, planner, data_cfg):
                 reason = "no logged step after the first history window"
             elif not scenario.valid[ego, start]:
                 reason = "SDC invalid at the start"
-            elif not scenario.valid[ego, start + 1:].any():
+            elif not scenario.valid[ego, start + 1 :].any():
                 reason = "no logged SDC future after the first history window"
             if reason:
                 skipped.append({"scenario_id": str(scenario.scenario_id), "source": str(path), "reason": reason})
@@ -307,8 +379,9 @@ def _run_metadrive(args, planner, data_cfg):
                 try:
                     episode = sim.run_episode(i, planner, scenario=scenario, follower=follower)
                 except (MetaDriveScenarioError, ValueError) as error:
-                    skipped.append({"scenario_id": str(scenario.scenario_id), "source": str(path),
-                                    "reason": str(error)})
+                    skipped.append(
+                        {"scenario_id": str(scenario.scenario_id), "source": str(path), "reason": str(error)}
+                    )
                     print(f"[{i + 1}/{len(runnable)}] {scenario.scenario_id}: skipped: {error}", file=sys.stderr)
                     continue
                 s = episode.stats
@@ -317,25 +390,47 @@ def _run_metadrive(args, planner, data_cfg):
                     s["converted"] = str(md_path)
                     s["resampled_from_dt"] = scenario.metadata.get("resampled_from_dt")
                 if args.gif:
-                    gif = Path(args.gif) / (f"{scenario.scenario_id}_metadrive_{args.traffic}_{planner.name}_"
-                                            f"{args.replan_hz:g}hz.gif")
+                    gif = Path(args.gif) / (
+                        f"{scenario.scenario_id}_metadrive_{args.traffic}_{planner.name}_{args.replan_hz:g}hz.gif"
+                    )
                     metadrive_gif(gif, scenario, episode)
                     s["gif"] = str(gif)
                 records.append(s)
                 if not args.quiet:
                     crashes = ",".join(k for k in ("vehicle", "object", "human") if s[f"crash_{k}"]) or "none"
-                    print(f"[{i + 1}/{len(runnable)}] {s['scenario_id']}: {s['end_reason']} after "
-                          f"{s['duration_s']:.1f}s, route {s['route_completion']:.2f}, crash {crashes}, "
-                          f"progress {s['progress_m']:.1f} m, {s['wall_seconds']:.1f}s wall", file=sys.stderr)
-    summary = summarize(records, mode="metadrive", sim="metadrive", traffic=args.traffic, planner=planner.name,
-                        ego_control=args.ego_control,
-                        replan_hz=args.replan_hz, follower=args.follower, preset=data_cfg.name, skipped=skipped,
-                        rates_are_fractions=True)
-    for key in ("arrive_dest", "success_no_crash", "crash_vehicle", "crash_object", "crash_human", "out_of_road",
-                "route_completion", "pos_err_mean"):
+                    print(
+                        f"[{i + 1}/{len(runnable)}] {s['scenario_id']}: {s['end_reason']} after "
+                        f"{s['duration_s']:.1f}s, route {s['route_completion']:.2f}, crash {crashes}, "
+                        f"progress {s['progress_m']:.1f} m, {s['wall_seconds']:.1f}s wall",
+                        file=sys.stderr,
+                    )
+    summary = summarize(
+        records,
+        mode="metadrive",
+        sim="metadrive",
+        traffic=args.traffic,
+        planner=planner.name,
+        ego_control=args.ego_control,
+        replan_hz=args.replan_hz,
+        follower=args.follower,
+        preset=data_cfg.name,
+        skipped=skipped,
+        rates_are_fractions=True,
+    )
+    for key in (
+        "arrive_dest",
+        "success_no_crash",
+        "crash_vehicle",
+        "crash_object",
+        "crash_human",
+        "out_of_road",
+        "route_completion",
+        "pos_err_mean",
+    ):
         vals = [r[key] for r in records if r.get(key) is not None and r[key] == r[key]]
-        summary[f"{key}_rate" if key.startswith(("crash", "out", "arrive", "success")) else key] = \
+        summary[f"{key}_rate" if key.startswith(("crash", "out", "arrive", "success")) else key] = (
             (sum(vals) / len(vals)) if vals else None
+        )
     summary["static_sdc_count"] = sum(bool(r.get("static_sdc")) for r in records)
     for key in ("log_progress_m", "log_acc", "log_jerk", "log_lat_acc"):  # no expert statistics here
         summary.pop(key, None)

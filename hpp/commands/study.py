@@ -5,6 +5,7 @@
 
 Resumable: run the same command again after a kill and it continues where it stopped.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -13,29 +14,51 @@ import sys
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "study", help="ablation study: train every variant, evaluate open/closed loop, tables with 95 % intervals",
+        "study",
+        help="ablation study: train every variant, evaluate open/closed loop, tables with 95 % intervals",
         description="Trains each variant of the study file with the same data, step budget and seeds, evaluates "
-                    "each on the val split open loop and closed loop (log replay), and writes one table per "
-                    "paper table (study_table{6,7,9,10,11}.md + .json) and two plots, with scenario-bootstrap "
-                    "intervals and paired differences to full HPP. Resumable: finished trainings and evaluations "
-                    "are kept; a partial training resumes.")
-    parser.add_argument("study", metavar="STUDY", help="study file (.yaml or .json), e.g. benchmarks/study_default.yaml")
-    parser.add_argument("--out", default=None, metavar="DIR",
-                        help="working directory: runs/ and eval/ caches (default runs/study_<name>, "
-                             "runs/study_<name>_smoke with a smoke option)")
-    parser.add_argument("--results", default=None, metavar="DIR",
-                        help="where the tables and the plot go (default docs/results for a full study, OUT/results "
-                             "with --only or a smoke option)")
+        "each on the val split open loop and closed loop (log replay), and writes one table per "
+        "paper table (study_table{6,7,9,10,11}.md + .json) and two plots, with scenario-bootstrap "
+        "intervals and paired differences to full HPP. Resumable: finished trainings and evaluations "
+        "are kept; a partial training resumes.",
+    )
+    parser.add_argument(
+        "study", metavar="STUDY", help="study file (.yaml or .json), e.g. benchmarks/study_default.yaml"
+    )
+    parser.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="working directory: runs/ and eval/ caches (default runs/study_<name>, "
+        "runs/study_<name>_smoke with a smoke option)",
+    )
+    parser.add_argument(
+        "--results",
+        default=None,
+        metavar="DIR",
+        help="where the tables and the plot go (default docs/results for a full study, OUT/results "
+        "with --only or a smoke option)",
+    )
     parser.add_argument("--data", nargs="+", default=None, metavar="PATH", help="replace the study's data paths")
-    parser.add_argument("--only", nargs="+", default=None, metavar="VARIANT",
-                        help="train and evaluate only these variants now (a later run without --only does the rest)")
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        default=None,
+        metavar="VARIANT",
+        help="train and evaluate only these variants now (a later run without --only does the rest)",
+    )
     parser.add_argument("--plan", action="store_true", help="print the runs, the budget and their state; do nothing")
     smoke = parser.add_argument_group(
-        "smoke runs", "replace the study's budget or evaluation size (e.g. to check a study file end to end in "
-                      "minutes); with any of them the tables go to OUT/results unless --results is given")
-    smoke.add_argument("--steps", type=int, default=None,
-                       help="optimiser steps per run (checkpoint only at the end if the study's interval does not "
-                            "divide it)")
+        "smoke runs",
+        "replace the study's budget or evaluation size (e.g. to check a study file end to end in "
+        "minutes); with any of them the tables go to OUT/results unless --results is given",
+    )
+    smoke.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="optimiser steps per run (checkpoint only at the end if the study's interval does not divide it)",
+    )
     smoke.add_argument("--max-eval-samples", type=int, default=None, help="open-loop val samples")
     smoke.add_argument("--closed-loop-scenarios", type=int, default=None, help="closed-loop val scenarios")
     smoke.add_argument("--closed-loop-max-steps", type=int, default=None, help="simulated steps per scenario")
@@ -45,8 +68,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 #: Options that shrink a study (argument name -> where it goes in the study).
-SMOKE_OPTIONS = {"steps": None, "max_eval_samples": "eval", "closed_loop_scenarios": "eval",
-                 "closed_loop_max_steps": "eval"}
+SMOKE_OPTIONS = {
+    "steps": None,
+    "max_eval_samples": "eval",
+    "closed_loop_scenarios": "eval",
+    "closed_loop_max_steps": "eval",
+}
 
 
 def with_smoke_options(study, args: argparse.Namespace):
@@ -85,6 +112,7 @@ def run(args: argparse.Namespace) -> int:
         print(plan_text(study, out))
         return 0
     import torch
+
     torch.set_num_threads(max(1, args.threads))
     print(plan_text(study, out), file=sys.stderr)
     try:
@@ -94,7 +122,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     for path in log["tables"].values():
         print(Path(path).read_text())
-    print(f"hpp study: trained {len(log['trained'])}, resumed {len(log['resumed'])}, kept {len(log['train_cached'])} "
-          f"runs; evaluated {len(log['evaluated'])}, kept {len(log['eval_cached'])} evaluations; tables in "
-          f"{Path(log['tables']['table6']).parent}, plots {log['plot']} and {log['plot_differences']}", file=sys.stderr)
+    print(
+        f"hpp study: trained {len(log['trained'])}, resumed {len(log['resumed'])}, kept {len(log['train_cached'])} "
+        f"runs; evaluated {len(log['evaluated'])}, kept {len(log['eval_cached'])} evaluations; tables in "
+        f"{Path(log['tables']['table6']).parent}, plots {log['plot']} and {log['plot_differences']}",
+        file=sys.stderr,
+    )
     return 0

@@ -1,4 +1,5 @@
 """`hpp train`: Lightning training from one CPU to multi-node DDP."""
+
 from __future__ import annotations
 
 import argparse
@@ -6,9 +7,11 @@ import argparse
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "train", help="train HPP (Lightning; CPU, GPU, multi-node DDP)",
+        "train",
+        help="train HPP (Lightning; CPU, GPU, multi-node DDP)",
         description="Train on raw scenario files or a directory of shards from `hpp prepare`. Writes "
-                    "RUN_DIR/config.json, CSV and TensorBoard logs, checkpoints/last.ckpt and best.ckpt.")
+        "RUN_DIR/config.json, CSV and TensorBoard logs, checkpoints/last.ckpt and best.ckpt.",
+    )
     parser.add_argument("--preset", default="tiny", help="preset name (default: tiny)")
     parser.add_argument("--data", nargs="+", required=True, metavar="PATH", help="scenario files/dirs or a shard dir")
     parser.add_argument("--out", required=True, metavar="RUN_DIR")
@@ -19,12 +22,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--num-workers", type=int, default=0)
     parser.add_argument("--no-every-agent-ego", action="store_true", help="train on the recorded ego only")
-    parser.add_argument("--train-sample-stride", type=int, default=None,
-                        help="steps between training current times (1 = every valid one; default: the preset's)")
-    parser.add_argument("--mirror", action="store_true",
-                        help="left/right mirror augmentation of the training split (doubles it)")
-    parser.add_argument("--early-stop-patience", type=int, default=None,
-                        help="stop after this many validations without a lower val loss")
+    parser.add_argument(
+        "--train-sample-stride",
+        type=int,
+        default=None,
+        help="steps between training current times (1 = every valid one; default: the preset's)",
+    )
+    parser.add_argument(
+        "--mirror", action="store_true", help="left/right mirror augmentation of the training split (doubles it)"
+    )
+    parser.add_argument(
+        "--early-stop-patience",
+        type=int,
+        default=None,
+        help="stop after this many validations without a lower val loss",
+    )
     parser.add_argument("--devices", default="1", help="devices per node (int or 'auto')")
     parser.add_argument("--num-nodes", type=int, default=1)
     parser.add_argument("--strategy", default="auto", help="e.g. ddp, ddp_spawn, auto")
@@ -35,15 +47,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--max-train-samples", type=int, default=None)
     parser.add_argument("--max-val-samples", type=int, default=None)
     parser.add_argument("--checkpoint-every", type=int, default=50, help="refresh last.ckpt every N steps")
-    parser.add_argument("--train-batches-per-epoch", type=int, default=None,
-                        help="cap per epoch (a new random subset each epoch)")
-    parser.add_argument("--anchor-samples", type=int, default=1000,
-                        help="training samples whose endpoints fit the intention anchors")
+    parser.add_argument(
+        "--train-batches-per-epoch", type=int, default=None, help="cap per epoch (a new random subset each epoch)"
+    )
+    parser.add_argument(
+        "--anchor-samples", type=int, default=1000, help="training samples whose endpoints fit the intention anchors"
+    )
     parser.add_argument("--ablation", default=None, help="paper ablation row, e.g. T9-3 (see hpp.model.config)")
-    parser.add_argument("--model-override", action="append", default=[], metavar="FIELD=VALUE",
-                        help="replace a ModelConfig field, e.g. dropout=0.0 (repeatable)")
-    parser.add_argument("--loss-override", action="append", default=[], metavar="FIELD=VALUE",
-                        help="replace a LossConfig field, e.g. mask_supervision=blended (repeatable)")
+    parser.add_argument(
+        "--model-override",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="replace a ModelConfig field, e.g. dropout=0.0 (repeatable)",
+    )
+    parser.add_argument(
+        "--loss-override",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="replace a LossConfig field, e.g. mask_supervision=blended (repeatable)",
+    )
     parser.set_defaults(func=run)
 
 
@@ -65,18 +89,39 @@ def run(args: argparse.Namespace) -> int:
     from hpp.losses.hpp_loss import LossConfig
     from hpp.train import TrainConfig, train
 
-    cfg = TrainConfig(preset=args.preset, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-                      warmup_epochs=args.warmup_epochs, seed=args.seed, num_workers=args.num_workers,
-                      every_agent_ego=not args.no_every_agent_ego, train_sample_stride=args.train_sample_stride,
-                      mirror=args.mirror, early_stop_patience=args.early_stop_patience,
-                      checkpoint_every_n_steps=args.checkpoint_every,
-                      train_batches_per_epoch=args.train_batches_per_epoch, anchor_samples=args.anchor_samples,
-                      ablation=args.ablation, model_overrides=_field_values(args.model_override),
-                      loss=LossConfig(**_field_values(args.loss_override)))
+    cfg = TrainConfig(
+        preset=args.preset,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        warmup_epochs=args.warmup_epochs,
+        seed=args.seed,
+        num_workers=args.num_workers,
+        every_agent_ego=not args.no_every_agent_ego,
+        train_sample_stride=args.train_sample_stride,
+        mirror=args.mirror,
+        early_stop_patience=args.early_stop_patience,
+        checkpoint_every_n_steps=args.checkpoint_every,
+        train_batches_per_epoch=args.train_batches_per_epoch,
+        anchor_samples=args.anchor_samples,
+        ablation=args.ablation,
+        model_overrides=_field_values(args.model_override),
+        loss=LossConfig(**_field_values(args.loss_override)),
+    )
     devices = args.devices if args.devices == "auto" else int(args.devices)
-    best = train(cfg, args.data, args.out, devices=devices, num_nodes=args.num_nodes, strategy=args.strategy,
-                 precision=args.precision, accelerator=args.accelerator, resume=args.resume,
-                 max_steps=args.max_steps, max_train_samples=args.max_train_samples,
-                 max_val_samples=args.max_val_samples)
+    best = train(
+        cfg,
+        args.data,
+        args.out,
+        devices=devices,
+        num_nodes=args.num_nodes,
+        strategy=args.strategy,
+        precision=args.precision,
+        accelerator=args.accelerator,
+        resume=args.resume,
+        max_steps=args.max_steps,
+        max_train_samples=args.max_train_samples,
+        max_val_samples=args.max_val_samples,
+    )
     print(f"best checkpoint: {best}")
     return 0

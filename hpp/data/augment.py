@@ -9,6 +9,7 @@ rasters, routes, goals and occupancy targets are all computed from the mirrored 
 pixel-rounding shift (flipping the BEV tensor itself would move the ego by one cell on an
 even-sized grid).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -26,8 +27,12 @@ def _mirror_points(points: np.ndarray) -> np.ndarray:
 
 
 def _mirror_feature(feature: MapFeature) -> MapFeature:
-    return dataclasses.replace(feature, points=_mirror_points(feature.points),
-                               left_neighbors=feature.right_neighbors, right_neighbors=feature.left_neighbors)
+    return dataclasses.replace(
+        feature,
+        points=_mirror_points(feature.points),
+        left_neighbors=feature.right_neighbors,
+        right_neighbors=feature.left_neighbors,
+    )
 
 
 def mirror_scenario(scenario: Scenario) -> Scenario:
@@ -48,5 +53,9 @@ def mirror_scenario(scenario: Scenario) -> Scenario:
     lights = scenario.traffic_lights
     mirrored_lights = TrafficLights(lights.lane_ids, lights.states, lights.observed, _mirror_points(lights.stop_points))
     return dataclasses.replace(
-        scenario, states=states, map_features=tuple(_mirror_feature(f) for f in scenario.map_features),
-        traffic_lights=mirrored_lights, metadata={**scenario.metadata, "mirrored": True})
+        scenario,
+        states=states,
+        map_features=tuple(_mirror_feature(f) for f in scenario.map_features),
+        traffic_lights=mirrored_lights,
+        metadata={**scenario.metadata, "mirrored": True},
+    )

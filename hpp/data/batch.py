@@ -8,6 +8,7 @@ into an :class:`HPPBatch` of torch tensors with a leading ``B``. Shapes below ar
 Padding is explicit: every padded agent, polyline, point or step has its mask False and its
 values zero.
 """
+
 from __future__ import annotations
 
 import math
@@ -21,8 +22,21 @@ if TYPE_CHECKING:
     from hpp.config import DataConfig
 
 #: Columns of ``agent_history`` (per step).
-AGENT_FEATURES = ("x", "y", "cos_heading", "sin_heading", "vx", "vy", "length", "width", "height",
-                  "is_vehicle", "is_pedestrian", "is_cyclist", "is_other")
+AGENT_FEATURES = (
+    "x",
+    "y",
+    "cos_heading",
+    "sin_heading",
+    "vx",
+    "vy",
+    "length",
+    "width",
+    "height",
+    "is_vehicle",
+    "is_pedestrian",
+    "is_cyclist",
+    "is_other",
+)
 #: Columns of ``agent_future``.
 FUTURE_FEATURES = ("x", "y", "heading", "vx", "vy")
 
@@ -31,7 +45,7 @@ def feature_columns(*names: str, features: tuple[str, ...] = AGENT_FEATURES) -> 
     """The slice of the consecutive columns ``names`` of ``features`` (the layout is defined
     once, by the tuples above; code slices by name, never by number)."""
     first = features.index(names[0])
-    if tuple(features[first:first + len(names)]) != names:
+    if tuple(features[first : first + len(names)]) != names:
         raise ValueError(f"{names} are not consecutive columns of {features}")
     return slice(first, first + len(names))
 
@@ -44,10 +58,24 @@ AGENT_SIZE = feature_columns("length", "width")
 #: Columns of ``map_points`` (per point; the tangent is the unit direction to the next point).
 MAP_POINT_FEATURES = ("x", "y", "tangent_cos", "tangent_sin")
 #: Values of ``map_type``.
-MAP_TYPES = ("LANE_FREEWAY", "LANE_SURFACE_STREET", "LANE_BIKE_LANE", "LANE_UNKNOWN",
-             "ROAD_LINE_BROKEN_WHITE", "ROAD_LINE_SOLID_WHITE", "ROAD_LINE_BROKEN_YELLOW",
-             "ROAD_LINE_SOLID_YELLOW", "ROAD_LINE_UNKNOWN", "ROAD_EDGE_BOUNDARY", "ROAD_EDGE_MEDIAN",
-             "ROAD_EDGE_UNKNOWN", "CROSSWALK", "SPEED_BUMP", "DRIVEWAY", "UNKNOWN")
+MAP_TYPES = (
+    "LANE_FREEWAY",
+    "LANE_SURFACE_STREET",
+    "LANE_BIKE_LANE",
+    "LANE_UNKNOWN",
+    "ROAD_LINE_BROKEN_WHITE",
+    "ROAD_LINE_SOLID_WHITE",
+    "ROAD_LINE_BROKEN_YELLOW",
+    "ROAD_LINE_SOLID_YELLOW",
+    "ROAD_LINE_UNKNOWN",
+    "ROAD_EDGE_BOUNDARY",
+    "ROAD_EDGE_MEDIAN",
+    "ROAD_EDGE_UNKNOWN",
+    "CROSSWALK",
+    "SPEED_BUMP",
+    "DRIVEWAY",
+    "UNKNOWN",
+)
 #: Values of ``map_traffic_light`` / ``ego_traffic_light``: coarse signal state.
 TRAFFIC_LIGHT_STATES = ("NONE_OR_UNKNOWN", "STOP", "CAUTION", "GO")
 #: Columns of ``route``.
@@ -98,8 +126,18 @@ FIELD_SPECS: dict[str, tuple[tuple[str | int, ...], str]] = {
 #: the log and the map, where a bad value in a file would pass through. The rasters
 #: (``bev_raster``, ``flow``: 0/1 cells and differences of integer cells, from a checked finite
 #: ego pose) cannot hold one and are most of the bytes, so they are left out.
-FINITE_FIELDS = ("agent_history", "agent_future", "map_points", "map_speed_limit", "route",
-                 "route_speed_limit", "route_stop_s", "goal", "ego_status", "ego_pose")
+FINITE_FIELDS = (
+    "agent_history",
+    "agent_future",
+    "map_points",
+    "map_speed_limit",
+    "route",
+    "route_speed_limit",
+    "route_stop_s",
+    "goal",
+    "ego_status",
+    "ego_pose",
+)
 
 
 def _dtype_kind(dtype: torch.dtype) -> str:
@@ -127,10 +165,19 @@ def _named(dims: tuple[str | int, ...]) -> str:
 def preset_sizes(cfg: "DataConfig") -> dict[str, int]:
     """The named sizes of :data:`FIELD_SPECS` a data preset fixes (all but B)."""
     from hpp.data.raster import bev_channels
-    return {"N_A": cfg.num_agents, "T_h": cfg.history_steps, "T_f": cfg.future_steps,
-            "N_M": cfg.num_map_polylines, "P": cfg.points_per_polyline, "R": cfg.route_points,
-            "C_bev": bev_channels(cfg), "T_occ": cfg.num_occupancy_frames, "H": cfg.grid_height,
-            "W": cfg.grid_width}
+
+    return {
+        "N_A": cfg.num_agents,
+        "T_h": cfg.history_steps,
+        "T_f": cfg.future_steps,
+        "N_M": cfg.num_map_polylines,
+        "P": cfg.points_per_polyline,
+        "R": cfg.route_points,
+        "C_bev": bev_channels(cfg),
+        "T_occ": cfg.num_occupancy_frames,
+        "H": cfg.grid_height,
+        "W": cfg.grid_width,
+    }
 
 
 @dataclass
@@ -183,6 +230,7 @@ class HPPBatch:
         current_index: ``(B,)`` int64 current step in the scenario's native timeline.
         scenario_id: list of B scenario ids.
     """
+
     agent_history: torch.Tensor
     agent_history_valid: torch.Tensor
     agent_valid: torch.Tensor
@@ -246,26 +294,29 @@ class HPPBatch:
             expected = tuple(sizes[d] if isinstance(d, str) else d for d in dims)
             if expected != shape:
                 sources = sorted({origin[d] for d in dims if isinstance(d, str)} - {name})
-                raise ValueError(f"HPPBatch.{name}: expected shape ({_named(dims)}) = {expected} (sizes from "
-                                 f"{', '.join(sources) or name}), got {shape}")
+                raise ValueError(
+                    f"HPPBatch.{name}: expected shape ({_named(dims)}) = {expected} (sizes from "
+                    f"{', '.join(sources) or name}), got {shape}"
+                )
             if _dtype_kind(value.dtype) != kind:
                 raise ValueError(f"HPPBatch.{name}: expected a {kind} dtype, got {value.dtype}")
         if len(self.scenario_id) != sizes["B"] or not all(isinstance(i, str) for i in self.scenario_id):
-            raise ValueError(f"HPPBatch.scenario_id: expected a list of B = {sizes['B']} str, got "
-                             f"{len(self.scenario_id)} items")
+            raise ValueError(
+                f"HPPBatch.scenario_id: expected a list of B = {sizes['B']} str, got {len(self.scenario_id)} items"
+            )
         if finite:
             with np.errstate(over="ignore", invalid="ignore"):  # numpy's sums; see _sum_is_finite
                 for name in FINITE_FIELDS:
                     value = getattr(self, name)
                     if not _sum_is_finite(value) and not torch.isfinite(value).all():
                         bad = tuple((~torch.isfinite(value)).nonzero()[0].tolist())
-                        raise ValueError(f"HPPBatch.{name}: expected finite values, got {value[bad].item()} "
-                                         f"at index {bad}")
+                        raise ValueError(
+                            f"HPPBatch.{name}: expected finite values, got {value[bad].item()} at index {bad}"
+                        )
         return self
 
     def tensor_fields(self) -> dict[str, torch.Tensor]:
-        return {f.name: getattr(self, f.name) for f in fields(self)
-                if isinstance(getattr(self, f.name), torch.Tensor)}
+        return {f.name: getattr(self, f.name) for f in fields(self) if isinstance(getattr(self, f.name), torch.Tensor)}
 
     def to(self, device: torch.device | str, non_blocking: bool = False) -> "HPPBatch":
         """A copy with every tensor on ``device``."""
@@ -286,6 +337,7 @@ class HPPBatch:
 class HPPSample:
     """One sample: the fields of :class:`HPPBatch` as numpy arrays without the batch axis
     (``scenario_id`` is a str)."""
+
     agent_history: np.ndarray
     agent_history_valid: np.ndarray
     agent_valid: np.ndarray

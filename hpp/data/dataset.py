@@ -11,6 +11,7 @@ Splits (:func:`split_of`): the scenario's ``metadata['split']`` where the source
 100 < 15`` — the rule that produced ``MANIFEST.csv``'s column (it reproduces all of its rows),
 about 15 % val, so TFRecord scenarios split the same way.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -71,8 +72,14 @@ class ScenarioDataset(Dataset):
     of the first half (deterministic, so a resumed run sees the same items).
     """
 
-    def __init__(self, paths: Iterable[str | os.PathLike] | str | os.PathLike, cfg: DataConfig | str,
-                 split: str | None = None, every_agent_ego: bool = False, mirror: bool = False):
+    def __init__(
+        self,
+        paths: Iterable[str | os.PathLike] | str | os.PathLike,
+        cfg: DataConfig | str,
+        split: str | None = None,
+        every_agent_ego: bool = False,
+        mirror: bool = False,
+    ):
         _check_split(split)
         if isinstance(paths, (str, os.PathLike)):
             paths = [paths]
@@ -111,8 +118,14 @@ class ScenarioDataset(Dataset):
                         continue
                     pairs = sample_indices(scenario, self.cfg, self.every_agent_ego)
                     if not pairs:
-                        self.skipped.append({"input": path, "record": record, "scenario_id": scenario.scenario_id,
-                                             "reason": "no sample (no valid ego with a future in the horizon)"})
+                        self.skipped.append(
+                            {
+                                "input": path,
+                                "record": record,
+                                "scenario_id": scenario.scenario_id,
+                                "reason": "no sample (no valid ego with a future in the horizon)",
+                            }
+                        )
                     index.extend((file_id, record, c, e) for c, e in pairs)
             except DataError as error:
                 log.warning("skipping %s: %s", path, error)
@@ -187,9 +200,16 @@ def _make_datamodule_class() -> type:
         raw-file training set only (prepared shards were decided by ``hpp prepare --every-agent-ego``).
         """
 
-        def __init__(self, cfg: DataConfig | str, data: Sequence[str | os.PathLike] | None = None,
-                     shard_dir: str | os.PathLike | None = None, batch_size: int = 8, num_workers: int = 0,
-                     every_agent_ego: bool = False, pin_memory: bool = False):
+        def __init__(
+            self,
+            cfg: DataConfig | str,
+            data: Sequence[str | os.PathLike] | None = None,
+            shard_dir: str | os.PathLike | None = None,
+            batch_size: int = 8,
+            num_workers: int = 0,
+            every_agent_ego: bool = False,
+            pin_memory: bool = False,
+        ):
             super().__init__()
             if (data is None) == (shard_dir is None):
                 raise ValueError("give exactly one of data= (raw files) or shard_dir= (prepared shards)")
@@ -206,8 +226,9 @@ def _make_datamodule_class() -> type:
         def _make(self, split: str) -> Dataset:
             if self.shard_dir is not None:
                 return ShardDataset(self.shard_dir, split=split)
-            return ScenarioDataset(self.data, self.cfg, split=split,
-                                   every_agent_ego=self.every_agent_ego and split == "train")
+            return ScenarioDataset(
+                self.data, self.cfg, split=split, every_agent_ego=self.every_agent_ego and split == "train"
+            )
 
         def setup(self, stage: str | None = None) -> None:
             if stage in (None, "fit") and self.train_set is None:
@@ -216,9 +237,15 @@ def _make_datamodule_class() -> type:
                 self.val_set = self._make("val")
 
         def _loader(self, dataset: Dataset, shuffle: bool) -> DataLoader:
-            return DataLoader(dataset, batch_size=self.batch_size, shuffle=shuffle, num_workers=self.num_workers,
-                              collate_fn=collate, pin_memory=self.pin_memory and torch.cuda.is_available(),
-                              persistent_workers=self.num_workers > 0)
+            return DataLoader(
+                dataset,
+                batch_size=self.batch_size,
+                shuffle=shuffle,
+                num_workers=self.num_workers,
+                collate_fn=collate,
+                pin_memory=self.pin_memory and torch.cuda.is_available(),
+                persistent_workers=self.num_workers > 0,
+            )
 
         def train_dataloader(self) -> DataLoader:
             self.setup("fit")

@@ -29,6 +29,7 @@ splitting/resampling only depends on the scenario and is cached per scenario obj
 
 BEV rasters come from :func:`hpp.data.raster.rasterize_sample`.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -99,7 +100,9 @@ _TYPE_ONE_HOT[ObjectType.UNSET, 3] = 1.0
 assert len(AGENT_FEATURES) == 13
 
 
-def select_agents(scenario: Scenario, current_index: int, ego_row: int, num_agents: int) -> tuple[np.ndarray, np.ndarray]:
+def select_agents(
+    scenario: Scenario, current_index: int, ego_row: int, num_agents: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Agent rows ``(N_A,)`` (-1 = pad; slot 0 = ego) and ``agent_predict`` ``(N_A,)``.
 
     Ordering and ``agent_predict``: see the module docstring.
@@ -117,43 +120,60 @@ def select_agents(scenario: Scenario, current_index: int, ego_row: int, num_agen
     chosen = candidates[order][: num_agents - 1]
     rows = np.full(num_agents, -1, np.int64)
     rows[0] = ego_row
-    rows[1:1 + len(chosen)] = chosen
+    rows[1 : 1 + len(chosen)] = chosen
     predict = np.zeros(num_agents, bool)
     if ttp.any():
         predict[rows >= 0] = ttp[rows[rows >= 0]]
     else:
-        predict[1:1 + len(chosen)] = True
+        predict[1 : 1 + len(chosen)] = True
     return rows, predict
 
 
-def agent_features(scenario: Scenario, current_index: int, rows: np.ndarray, ego_pose: np.ndarray,
-                   cfg: DataConfig, stride: int) -> dict[str, np.ndarray]:
+def agent_features(
+    scenario: Scenario, current_index: int, rows: np.ndarray, ego_pose: np.ndarray, cfg: DataConfig, stride: int
+) -> dict[str, np.ndarray]:
     """History, future and type arrays of the chosen agent rows."""
     hist_steps = history_steps_of(current_index, stride, cfg)
     states, valid = _gather_steps(scenario, rows, hist_steps)
     xy = world_to_ego(states[..., :2], ego_pose)
     heading = states[..., HEADING] - ego_pose[2]
-    vel = rotate_world_to_ego(states[..., VX:VY + 1], ego_pose)
+    vel = rotate_world_to_ego(states[..., VX : VY + 1], ego_pose)
     types = np.where(rows >= 0, scenario.object_types[np.maximum(rows, 0)], 0).astype(np.int64)
-    history = np.concatenate([
-        xy, np.cos(heading)[..., None], np.sin(heading)[..., None], vel,
-        states[..., LENGTH:LENGTH + 1], states[..., WIDTH:WIDTH + 1], states[..., HEIGHT:HEIGHT + 1],
-        np.broadcast_to(_TYPE_ONE_HOT[types][:, None, :], xy.shape[:2] + (4,)),
-    ], axis=-1)
+    history = np.concatenate(
+        [
+            xy,
+            np.cos(heading)[..., None],
+            np.sin(heading)[..., None],
+            vel,
+            states[..., LENGTH : LENGTH + 1],
+            states[..., WIDTH : WIDTH + 1],
+            states[..., HEIGHT : HEIGHT + 1],
+            np.broadcast_to(_TYPE_ONE_HOT[types][:, None, :], xy.shape[:2] + (4,)),
+        ],
+        axis=-1,
+    )
     history = np.where(valid[..., None], history, 0.0).astype(np.float32)
 
     fut_steps = future_steps_of(current_index, stride, cfg.future_steps)
     fstates, fvalid = _gather_steps(scenario, rows, fut_steps)
-    future = np.concatenate([
-        world_to_ego(fstates[..., :2], ego_pose),
-        wrap_angle(fstates[..., HEADING] - ego_pose[2])[..., None],
-        rotate_world_to_ego(fstates[..., VX:VY + 1], ego_pose),
-    ], axis=-1)
+    future = np.concatenate(
+        [
+            world_to_ego(fstates[..., :2], ego_pose),
+            wrap_angle(fstates[..., HEADING] - ego_pose[2])[..., None],
+            rotate_world_to_ego(fstates[..., VX : VY + 1], ego_pose),
+        ],
+        axis=-1,
+    )
     future = np.where(fvalid[..., None], future, 0.0).astype(np.float32)
     agent_valid = valid[:, -1].copy()
-    return {"agent_history": history, "agent_history_valid": valid, "agent_valid": agent_valid,
-            "agent_type": np.where(agent_valid, types, 0).astype(np.int64),
-            "agent_future": future, "agent_future_valid": fvalid}
+    return {
+        "agent_history": history,
+        "agent_history_valid": valid,
+        "agent_valid": agent_valid,
+        "agent_type": np.where(agent_valid, types, 0).astype(np.int64),
+        "agent_future": future,
+        "agent_future_valid": fvalid,
+    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -174,8 +194,15 @@ _ROAD_LINE_TYPES = {
     "UNKNOWN_LINE": "ROAD_LINE_UNKNOWN",
 }
 #: Map kinds that become polylines.
-MAP_POLYLINE_KINDS = (MapKind.LANE, MapKind.ROAD_LINE, MapKind.ROAD_EDGE, MapKind.CROSSWALK,
-                      MapKind.SPEED_BUMP, MapKind.DRIVEWAY, MapKind.UNKNOWN)
+MAP_POLYLINE_KINDS = (
+    MapKind.LANE,
+    MapKind.ROAD_LINE,
+    MapKind.ROAD_EDGE,
+    MapKind.CROSSWALK,
+    MapKind.SPEED_BUMP,
+    MapKind.DRIVEWAY,
+    MapKind.UNKNOWN,
+)
 
 
 def map_type_index(kind: MapKind, type_name: str) -> int:
@@ -187,13 +214,15 @@ def map_type_index(kind: MapKind, type_name: str) -> int:
     elif kind == MapKind.ROAD_EDGE:
         name = type_name if type_name in ("ROAD_EDGE_BOUNDARY", "ROAD_EDGE_MEDIAN") else "ROAD_EDGE_UNKNOWN"
     else:
-        name = {MapKind.CROSSWALK: "CROSSWALK", MapKind.SPEED_BUMP: "SPEED_BUMP",
-                MapKind.DRIVEWAY: "DRIVEWAY"}.get(kind, "UNKNOWN")
+        name = {MapKind.CROSSWALK: "CROSSWALK", MapKind.SPEED_BUMP: "SPEED_BUMP", MapKind.DRIVEWAY: "DRIVEWAY"}.get(
+            kind, "UNKNOWN"
+        )
     return _MAP_TYPE_INDEX[name]
 
 
-def resample_polylines(polylines: list[np.ndarray], segment_m: float, num_points: int
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def resample_polylines(
+    polylines: list[np.ndarray], segment_m: float, num_points: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Split polylines into equal pieces of at most ``segment_m`` and resample each to
     ``num_points`` points evenly by arc length — vectorised over all polylines.
 
@@ -250,13 +279,14 @@ def polyline_tangents(points: np.ndarray, point_valid: np.ndarray) -> np.ndarray
 @dataclass(frozen=True)
 class MapPieces:
     """A scenario's map split and resampled (world frame), see :func:`map_pieces`."""
-    points: np.ndarray        # (M, P, 2) float64
-    point_valid: np.ndarray   # (M, P) bool
-    tangents: np.ndarray      # (M, P, 2) float64 unit
-    types: np.ndarray         # (M,) int64 MAP_TYPES index
-    speed_limit: np.ndarray   # (M,) float32 m/s, 0 unknown
+
+    points: np.ndarray  # (M, P, 2) float64
+    point_valid: np.ndarray  # (M, P) bool
+    tangents: np.ndarray  # (M, P, 2) float64 unit
+    types: np.ndarray  # (M,) int64 MAP_TYPES index
+    speed_limit: np.ndarray  # (M,) float32 m/s, 0 unknown
     light_column: np.ndarray  # (M,) int64 traffic-light column, -1 none
-    feature: np.ndarray       # (M,) int64 index into scenario.map_features
+    feature: np.ndarray  # (M,) int64 index into scenario.map_features
 
 
 def map_pieces(scenario: Scenario, segment_m: float, num_points: int) -> MapPieces:
@@ -281,22 +311,33 @@ def map_pieces(scenario: Scenario, segment_m: float, num_points: int) -> MapPiec
         lights.append(columns.get(feature.id, -1) if feature.kind == MapKind.LANE else -1)
         feature_index.append(index)
     points, point_valid, source = resample_polylines(polylines, segment_m, num_points)
-    pieces = MapPieces(points=points, point_valid=point_valid, tangents=polyline_tangents(points, point_valid),
-                       types=np.asarray(types, np.int64)[source], speed_limit=np.asarray(speeds, np.float32)[source],
-                       light_column=np.asarray(lights, np.int64)[source],
-                       feature=np.asarray(feature_index, np.int64)[source])
+    pieces = MapPieces(
+        points=points,
+        point_valid=point_valid,
+        tangents=polyline_tangents(points, point_valid),
+        types=np.asarray(types, np.int64)[source],
+        speed_limit=np.asarray(speeds, np.float32)[source],
+        light_column=np.asarray(lights, np.int64)[source],
+        feature=np.asarray(feature_index, np.int64)[source],
+    )
     cache[key] = pieces
     return pieces
 
 
-def map_features_of(scenario: Scenario, current_index: int, ego_pose: np.ndarray, cfg: DataConfig
-                    ) -> dict[str, np.ndarray]:
+def map_features_of(
+    scenario: Scenario, current_index: int, ego_pose: np.ndarray, cfg: DataConfig
+) -> dict[str, np.ndarray]:
     """The ``map_*`` fields of a sample."""
     pieces = map_pieces(scenario, cfg.polyline_segment_m, cfg.points_per_polyline)
     n_m, p = cfg.num_map_polylines, cfg.points_per_polyline
-    out = {"map_points": np.zeros((n_m, p, 4), np.float32), "map_point_valid": np.zeros((n_m, p), bool),
-           "map_valid": np.zeros(n_m, bool), "map_type": np.zeros(n_m, np.int64),
-           "map_traffic_light": np.zeros(n_m, np.int64), "map_speed_limit": np.zeros(n_m, np.float32)}
+    out = {
+        "map_points": np.zeros((n_m, p, 4), np.float32),
+        "map_point_valid": np.zeros((n_m, p), bool),
+        "map_valid": np.zeros(n_m, bool),
+        "map_type": np.zeros(n_m, np.int64),
+        "map_traffic_light": np.zeros(n_m, np.int64),
+        "map_speed_limit": np.zeros(n_m, np.float32),
+    }
     if len(pieces.points) == 0:
         return out
     d = np.hypot(pieces.points[..., 0] - ego_pose[0], pieces.points[..., 1] - ego_pose[1])
@@ -325,13 +366,18 @@ def map_features_of(scenario: Scenario, current_index: int, ego_pose: np.ndarray
 # Rasters
 # --------------------------------------------------------------------------------------------
 
+
 def zero_rasters(cfg: DataConfig) -> dict[str, np.ndarray]:
     """All-zero raster fields of the right shapes (``build_sample_with_info(rasters=False)``)."""
     t, h, w, n = cfg.num_occupancy_frames, cfg.grid_height, cfg.grid_width, cfg.num_agents
-    return {"bev_raster": np.zeros((_raster.bev_channels(cfg), h, w), np.float32),
-            "occ_agents": np.zeros((t, h, w, n), bool), "occ_observed": np.zeros((t, h, w), bool),
-            "occ_occluded": np.zeros((t, h, w), bool), "flow": np.zeros((t, h, w, 2), np.float32),
-            "flow_origin_occupancy": np.zeros((t, h, w), bool)}
+    return {
+        "bev_raster": np.zeros((_raster.bev_channels(cfg), h, w), np.float32),
+        "occ_agents": np.zeros((t, h, w, n), bool),
+        "occ_observed": np.zeros((t, h, w), bool),
+        "occ_occluded": np.zeros((t, h, w), bool),
+        "flow": np.zeros((t, h, w, 2), np.float32),
+        "flow_origin_occupancy": np.zeros((t, h, w), bool),
+    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -339,8 +385,9 @@ def zero_rasters(cfg: DataConfig) -> dict[str, np.ndarray]:
 # --------------------------------------------------------------------------------------------
 
 
-def build_sample_with_info(scenario: Scenario, current_index: int, ego_row: int, cfg: DataConfig,
-                           rasters: bool = True) -> tuple[HPPSample, dict[str, Any]]:
+def build_sample_with_info(
+    scenario: Scenario, current_index: int, ego_row: int, cfg: DataConfig, rasters: bool = True
+) -> tuple[HPPSample, dict[str, Any]]:
     """:func:`build_sample` plus bookkeeping (``route_source``, see :mod:`hpp.data.route`).
 
     ``rasters=False`` leaves the raster fields as zeros (for tests/benchmarks of the vector part).
@@ -348,12 +395,14 @@ def build_sample_with_info(scenario: Scenario, current_index: int, ego_row: int,
 
     current_index, ego_row = int(current_index), int(ego_row)
     if not 0 <= current_index < scenario.num_steps:
-        raise ScenarioContentError(f"current index {current_index} outside 0..{scenario.num_steps - 1}",
-                                   path=scenario.source)
+        raise ScenarioContentError(
+            f"current index {current_index} outside 0..{scenario.num_steps - 1}", path=scenario.source
+        )
     if not 0 <= ego_row < scenario.num_tracks or not scenario.valid[ego_row, current_index]:
         raise ScenarioContentError(
             f"ego track row {ego_row} is not valid at step {current_index} (scenario {scenario.scenario_id})",
-            path=scenario.source)
+            path=scenario.source,
+        )
     stride = native_stride(scenario, cfg)
     ego_pose = ego_pose_of(scenario, current_index, ego_row)
     rows, predict = select_agents(scenario, current_index, ego_row, cfg.num_agents)

@@ -7,6 +7,7 @@ left. Time: a scenario logged at another rate than the preset's ``dt`` is subsam
 ``current_index - (T_h-1-k) * stride``, future step ``k`` (1 … T_f) is ``current_index + k * stride``
 (see :mod:`hpp.data.features`).
 """
+
 from __future__ import annotations
 
 import math
@@ -18,9 +19,20 @@ from hpp.config import DataConfig
 from hpp.data.raster import world_to_ego  # the one world→ego transform (re-exported here)
 from hpp.data.scenario import HEADING, Scenario
 
-__all__ = ["wrap_angle", "world_to_ego", "ego_to_world", "rotate_world_to_ego", "rotate_ego_to_world",
-           "heading_world_to_ego", "heading_ego_to_world", "ego_pose_of", "native_stride",
-           "history_steps_of", "future_steps_of"]
+__all__ = [
+    "wrap_angle",
+    "world_to_ego",
+    "ego_to_world",
+    "rotate_world_to_ego",
+    "rotate_ego_to_world",
+    "heading_world_to_ego",
+    "heading_ego_to_world",
+    "ego_pose_of",
+    "native_stride",
+    "history_steps_of",
+    "future_steps_of",
+]
+
 
 def wrap_angle(angle: np.ndarray | float | torch.Tensor) -> np.ndarray | torch.Tensor:
     """Angles wrapped to one turn around 0 (the one implementation in the package).
@@ -45,8 +57,9 @@ def rotate_world_to_ego(vectors: np.ndarray, ego_pose: np.ndarray) -> np.ndarray
     """World ``(..., 2)`` direction/velocity vectors → ego frame (rotation only)."""
     vectors = np.asarray(vectors, np.float64)
     cos, sin = math.cos(ego_pose[2]), math.sin(ego_pose[2])
-    return np.stack([cos * vectors[..., 0] + sin * vectors[..., 1],
-                     -sin * vectors[..., 0] + cos * vectors[..., 1]], axis=-1)
+    return np.stack(
+        [cos * vectors[..., 0] + sin * vectors[..., 1], -sin * vectors[..., 0] + cos * vectors[..., 1]], axis=-1
+    )
 
 
 def rotate_ego_to_world(vectors: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
@@ -66,8 +79,6 @@ def ego_pose_of(scenario: Scenario, current_index: int, ego_row: int) -> np.ndar
     """``(3,)`` float64 world [x, y, heading] of track ``ego_row`` at ``current_index``."""
     state = scenario.states[ego_row, current_index]
     return np.array([state[0], state[1], state[HEADING]], np.float64)
-
-
 
 
 def native_stride(scenario: Scenario, cfg: DataConfig) -> int:

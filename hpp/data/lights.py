@@ -1,5 +1,6 @@
 """Traffic-light states in the coarse groups of :data:`hpp.data.batch.TRAFFIC_LIGHT_STATES`, per
 controlled lane (shared by :mod:`hpp.data.features` and :mod:`hpp.data.route`)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -9,9 +10,16 @@ from hpp.data.scenario import LaneState, Scenario
 
 #: :class:`LaneState` → index into :data:`TRAFFIC_LIGHT_STATES`.
 LIGHT_GROUP = np.zeros(len(LaneState), np.int64)
-for _state, _group in ((LaneState.ARROW_STOP, "STOP"), (LaneState.STOP, "STOP"), (LaneState.FLASHING_STOP, "STOP"),
-                       (LaneState.ARROW_CAUTION, "CAUTION"), (LaneState.CAUTION, "CAUTION"),
-                       (LaneState.FLASHING_CAUTION, "CAUTION"), (LaneState.ARROW_GO, "GO"), (LaneState.GO, "GO")):
+for _state, _group in (
+    (LaneState.ARROW_STOP, "STOP"),
+    (LaneState.STOP, "STOP"),
+    (LaneState.FLASHING_STOP, "STOP"),
+    (LaneState.ARROW_CAUTION, "CAUTION"),
+    (LaneState.CAUTION, "CAUTION"),
+    (LaneState.FLASHING_CAUTION, "CAUTION"),
+    (LaneState.ARROW_GO, "GO"),
+    (LaneState.GO, "GO"),
+):
     LIGHT_GROUP[_state] = TRAFFIC_LIGHT_STATES.index(_group)
 LIGHT_STOP = TRAFFIC_LIGHT_STATES.index("STOP")
 

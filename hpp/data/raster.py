@@ -29,6 +29,7 @@ Ground truth follows Waymo's occupancy-flow renderer (``occupancy_flow_renderer.
 Time indexing: an offset ``o`` (in subsampled steps) is the native step
 ``current_index + o * cfg.native_stride(scenario.dt)``; steps outside the log give empty (all False) frames.
 """
+
 from __future__ import annotations
 
 import weakref
@@ -67,6 +68,7 @@ def bev_channels(cfg: DataConfig) -> int:
 # ------------------------------------------------------------------------------------------
 # Reusable geometry helpers.
 # ------------------------------------------------------------------------------------------
+
 
 def world_to_ego(points: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
     """World-frame points to the ego frame (origin at the ego, +x along its heading, +y left).
@@ -136,8 +138,9 @@ def _unit_box_grid(n_len: int, n_wid: int) -> tuple[np.ndarray, np.ndarray]:
     return np.repeat(u_len, n_wid), np.tile(u_wid, n_len)
 
 
-def box_points(centers: np.ndarray, headings: np.ndarray, lengths: np.ndarray, widths: np.ndarray,
-               n_len: int, n_wid: int) -> np.ndarray:
+def box_points(
+    centers: np.ndarray, headings: np.ndarray, lengths: np.ndarray, widths: np.ndarray, n_len: int, n_wid: int
+) -> np.ndarray:
     """Interior sample points of oriented boxes (Waymo's ``_sample_points_from_agent_boxes``).
 
     A regular ``n_len x n_wid`` lattice over the box, edges and corners included: along the
@@ -171,6 +174,7 @@ def box_points(centers: np.ndarray, headings: np.ndarray, lengths: np.ndarray, w
 # Map geometry, prepared once per scenario.
 # ------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class _MapGeometry:
     """World-frame map segments per roadgraph channel, and the crosswalk polygons.
@@ -180,6 +184,7 @@ class _MapGeometry:
     polygons: ``(G, E + 1, 2)`` float64 closed crosswalk rings, padded by repeating the last
         vertex (zero-length edges never cross a scanline).
     """
+
     segments: tuple[np.ndarray, ...]
     polygons: np.ndarray
 
@@ -221,8 +226,7 @@ def _map_geometry(scenario: Scenario) -> _MapGeometry:
     segments = tuple(_segments_of(per_kind[kind]) for kind in _CHANNEL_KINDS)
     if rings:
         longest = max(len(r) for r in rings)
-        polygons = np.stack([np.concatenate([r, np.repeat(r[-1:], longest - len(r), axis=0)])
-                             for r in rings])
+        polygons = np.stack([np.concatenate([r, np.repeat(r[-1:], longest - len(r), axis=0)]) for r in rings])
     else:
         polygons = np.zeros((0, 2, 2))
     geometry = _MapGeometry(segments, polygons)
@@ -309,24 +313,31 @@ def rasterize_roadgraph(scenario: Scenario, ego_pose: np.ndarray, cfg: DataConfi
 # The sample rasteriser.
 # ------------------------------------------------------------------------------------------
 
-def _check_inputs(scenario: Scenario, current_index: int, ego_pose: np.ndarray,
-                  agent_rows: np.ndarray, cfg: DataConfig) -> tuple[np.ndarray, np.ndarray]:
+
+def _check_inputs(
+    scenario: Scenario, current_index: int, ego_pose: np.ndarray, agent_rows: np.ndarray, cfg: DataConfig
+) -> tuple[np.ndarray, np.ndarray]:
     if not 0 <= int(current_index) < scenario.num_steps:
-        raise ValueError(f"current_index {current_index} is outside the log of scenario "
-                         f"{scenario.scenario_id} ({scenario.num_steps} steps)")
+        raise ValueError(
+            f"current_index {current_index} is outside the log of scenario "
+            f"{scenario.scenario_id} ({scenario.num_steps} steps)"
+        )
     ego_pose = np.asarray(ego_pose, dtype=np.float64)
     if ego_pose.shape != (3,) or not np.all(np.isfinite(ego_pose)):
         raise ValueError(f"ego_pose must be a finite (3,) [x, y, heading], got shape {ego_pose.shape}")
     agent_rows = np.asarray(agent_rows)
     if agent_rows.ndim != 1 or agent_rows.shape[0] != cfg.num_agents:
-        raise ValueError(f"agent_rows must have shape ({cfg.num_agents},) (cfg.num_agents of preset "
-                         f"{cfg.name!r}), got {agent_rows.shape}")
+        raise ValueError(
+            f"agent_rows must have shape ({cfg.num_agents},) (cfg.num_agents of preset "
+            f"{cfg.name!r}), got {agent_rows.shape}"
+        )
     if not np.issubdtype(agent_rows.dtype, np.integer):
         raise ValueError(f"agent_rows must be integer track rows, got dtype {agent_rows.dtype}")
     agent_rows = agent_rows.astype(np.int64)
     if np.any((agent_rows < -1) | (agent_rows >= scenario.num_tracks)):
-        raise ValueError(f"agent_rows must be track rows in [0, {scenario.num_tracks}) or -1 "
-                         f"(padding), got {agent_rows.tolist()}")
+        raise ValueError(
+            f"agent_rows must be track rows in [0, {scenario.num_tracks}) or -1 (padding), got {agent_rows.tolist()}"
+        )
     if agent_rows[0] < 0:
         raise ValueError("agent_rows[0] must be the ego's track row, got -1 (padding)")
     used = agent_rows[agent_rows >= 0]
@@ -335,8 +346,14 @@ def _check_inputs(scenario: Scenario, current_index: int, ego_pose: np.ndarray,
     return ego_pose, agent_rows
 
 
-def _scatter(num_frames: int, cells: int, frame: np.ndarray, lin: np.ndarray, inside: np.ndarray,
-             extra: tuple[int, np.ndarray] | None = None) -> np.ndarray:
+def _scatter(
+    num_frames: int,
+    cells: int,
+    frame: np.ndarray,
+    lin: np.ndarray,
+    inside: np.ndarray,
+    extra: tuple[int, np.ndarray] | None = None,
+) -> np.ndarray:
     """Binary scatter of box points: ``(num_frames, cells[, n_extra])`` bool with True where any
     in-grid point of a box of that frame falls.
 
@@ -363,6 +380,7 @@ class _StepTable:
     flow origins' (frame - ``flow_interval``). states: ``(N, S, 9)`` (steps outside the log
     clipped to it); valid: ``(N, S)`` bool, False outside the log.
     """
+
     current: int
     history: np.ndarray
     occupancy: np.ndarray
@@ -377,15 +395,20 @@ def _step_table(scenario: Scenario, current_index: int, cfg: DataConfig) -> _Ste
     hist_steps = current_index + np.asarray(cfg.raster_history, dtype=np.int64) * stride
     occ_steps = current_index + np.asarray(cfg.occupancy_frames, dtype=np.int64) * stride
     origin_steps = occ_steps - cfg.flow_interval * stride
-    steps, inverse = np.unique(np.concatenate([[current_index], hist_steps, occ_steps, origin_steps]),
-                               return_inverse=True)
+    steps, inverse = np.unique(
+        np.concatenate([[current_index], hist_steps, occ_steps, origin_steps]), return_inverse=True
+    )
     in_log = (steps >= 0) & (steps < num_log_steps)
     clipped = np.clip(steps, 0, num_log_steps - 1)
     n_hist = len(hist_steps)
-    return _StepTable(current=inverse[0], history=inverse[1:1 + n_hist],
-                      occupancy=inverse[1 + n_hist:1 + n_hist + num_frames],
-                      origin=inverse[1 + n_hist + num_frames:],
-                      states=scenario.states[:, clipped], valid=scenario.valid[:, clipped] & in_log[None])
+    return _StepTable(
+        current=inverse[0],
+        history=inverse[1 : 1 + n_hist],
+        occupancy=inverse[1 + n_hist : 1 + n_hist + num_frames],
+        origin=inverse[1 + n_hist + num_frames :],
+        states=scenario.states[:, clipped],
+        valid=scenario.valid[:, clipped] & in_log[None],
+    )
 
 
 @dataclass(frozen=True)
@@ -397,6 +420,7 @@ class _BoxPoses:
     ego's; half_len / half_wid: ``(N, S)`` half the box's length / width in cells; shown:
     ``(N, S)`` bool, valid and near enough to touch the grid.
     """
+
     center: np.ndarray
     rel_heading: np.ndarray
     half_len: np.ndarray
@@ -407,17 +431,26 @@ class _BoxPoses:
 def _box_poses(table: _StepTable, ego_pose: np.ndarray, cfg: DataConfig) -> _BoxPoses:
     ppm = float(cfg.pixels_per_meter)
     states = table.states
-    center = world_to_ego(states[..., [X, Y]], ego_pose) * ppm   # (N, S, 2)
+    center = world_to_ego(states[..., [X, Y]], ego_pose) * ppm  # (N, S, 2)
     half_len = 0.5 * states[..., LENGTH] * ppm
     half_wid = 0.5 * states[..., WIDTH] * ppm
     # A box can touch the grid only if its centre is within half its diagonal (+1 cell) of it.
     reach = np.hypot(half_len, half_wid) + 1.0
     row_c = cfg.ego_row - center[..., 0]
     col_c = cfg.ego_col - center[..., 1]
-    near = ((row_c > -0.5 - reach) & (row_c < cfg.grid_height - 0.5 + reach)
-            & (col_c > -0.5 - reach) & (col_c < cfg.grid_width - 0.5 + reach))
-    return _BoxPoses(center=center, rel_heading=states[..., HEADING] - ego_pose[2], half_len=half_len,
-                     half_wid=half_wid, shown=table.valid & near)
+    near = (
+        (row_c > -0.5 - reach)
+        & (row_c < cfg.grid_height - 0.5 + reach)
+        & (col_c > -0.5 - reach)
+        & (col_c < cfg.grid_width - 0.5 + reach)
+    )
+    return _BoxPoses(
+        center=center,
+        rel_heading=states[..., HEADING] - ego_pose[2],
+        half_len=half_len,
+        half_wid=half_wid,
+        shown=table.valid & near,
+    )
 
 
 @dataclass(frozen=True)
@@ -430,6 +463,7 @@ class _Draws:
     agent slots' occupancy; flow: the flow's boxes (joint ground truth also valid at the
     origin); origin: the flow-origin occupancy.
     """
+
     history: np.ndarray
     occupancy: np.ndarray
     instance: np.ndarray
@@ -438,8 +472,7 @@ class _Draws:
     slot_of_track: np.ndarray
 
 
-def _draws(scenario: Scenario, agent_rows: np.ndarray, table: _StepTable, shown: np.ndarray,
-           cfg: DataConfig) -> _Draws:
+def _draws(scenario: Scenario, agent_rows: np.ndarray, table: _StepTable, shown: np.ndarray, cfg: DataConfig) -> _Draws:
     num_tracks = scenario.num_tracks
     is_ego = np.zeros(num_tracks, dtype=bool)
     is_ego[int(agent_rows[0])] = True
@@ -449,12 +482,14 @@ def _draws(scenario: Scenario, agent_rows: np.ndarray, table: _StepTable, shown:
     slot_of_track = np.full(num_tracks, -1, dtype=np.int64)
     slot_of_track[agent_rows[agent_rows >= 0]] = np.nonzero(agent_rows >= 0)[0]
     occupancy = shown[:, table.occupancy] & gt_track[:, None]
-    return _Draws(history=shown[:, table.history] & ~is_ego[:, None],
-                  occupancy=occupancy,
-                  instance=shown[:, table.occupancy] & (slot_of_track >= 0)[:, None],
-                  flow=occupancy & table.valid[:, table.origin],
-                  origin=shown[:, table.origin] & gt_track[:, None],
-                  slot_of_track=slot_of_track)
+    return _Draws(
+        history=shown[:, table.history] & ~is_ego[:, None],
+        occupancy=occupancy,
+        instance=shown[:, table.occupancy] & (slot_of_track >= 0)[:, None],
+        flow=occupancy & table.valid[:, table.origin],
+        origin=shown[:, table.origin] & gt_track[:, None],
+        slot_of_track=slot_of_track,
+    )
 
 
 @dataclass(frozen=True)
@@ -465,6 +500,7 @@ class _BoxCells:
     int32 cell of each point (unbounded); inside: ``(M, P)`` bool, the cell is in the grid;
     lin: ``(M, P)`` flat cell index ``row * W + col``.
     """
+
     box_id: np.ndarray
     rows: np.ndarray
     cols: np.ndarray
@@ -481,8 +517,11 @@ class _BoxCells:
 def _box_cells(table: _StepTable, poses: _BoxPoses, draws: _Draws, cfg: DataConfig) -> _BoxCells:
     """Sample every box some output draws, once (float32, as Waymo's renderer)."""
     need = np.zeros_like(table.valid)
-    for mask, cols in ((draws.history, table.history), (draws.occupancy | draws.instance, table.occupancy),
-                       (draws.origin | draws.flow, table.origin)):
+    for mask, cols in (
+        (draws.history, table.history),
+        (draws.occupancy | draws.instance, table.occupancy),
+        (draws.origin | draws.flow, table.origin),
+    ):
         track_idx, k = np.nonzero(mask)
         need[track_idx, cols[k]] = True
     box_id = np.full(need.shape, -1, dtype=np.int64)
@@ -501,8 +540,14 @@ def _box_cells(table: _StepTable, poses: _BoxPoses, draws: _Draws, cfg: DataConf
     return _BoxCells(box_id=box_id, rows=rows, cols=cols, inside=inside, lin=rows * cfg.grid_width + cols)
 
 
-def _occupancy(cells: _BoxCells, mask: np.ndarray, frame_columns: np.ndarray, num_cells: int,
-               extra_slots: int | None = None, slot_of_track: np.ndarray | None = None) -> np.ndarray:
+def _occupancy(
+    cells: _BoxCells,
+    mask: np.ndarray,
+    frame_columns: np.ndarray,
+    num_cells: int,
+    extra_slots: int | None = None,
+    slot_of_track: np.ndarray | None = None,
+) -> np.ndarray:
     """``(frames, cells[, extra_slots])`` bool occupancy of the boxes ``mask`` selects (per agent
     slot with ``extra_slots``)."""
     ids, k, track_idx = cells.select(mask, frame_columns)
@@ -510,16 +555,19 @@ def _occupancy(cells: _BoxCells, mask: np.ndarray, frame_columns: np.ndarray, nu
     return _scatter(len(frame_columns), num_cells, k, cells.lin[ids], cells.inside[ids], extra)
 
 
-def _joint_occupancy(cells: _BoxCells, table: _StepTable, draws: _Draws,
-                     num_cells: int) -> tuple[np.ndarray, np.ndarray]:
+def _joint_occupancy(
+    cells: _BoxCells, table: _StepTable, draws: _Draws, num_cells: int
+) -> tuple[np.ndarray, np.ndarray]:
     """``(observed, occluded)``, each ``(T_occ, cells)`` bool: the joint ground truth split by
     validity at the current step."""
     ids, k, track_idx = cells.select(draws.occupancy, table.occupancy)
     obs = table.valid[track_idx, table.current]
     occl = ~obs
     frames = len(table.occupancy)
-    return (_scatter(frames, num_cells, k[obs], cells.lin[ids[obs]], cells.inside[ids[obs]]),
-            _scatter(frames, num_cells, k[occl], cells.lin[ids[occl]], cells.inside[ids[occl]]))
+    return (
+        _scatter(frames, num_cells, k[obs], cells.lin[ids[obs]], cells.inside[ids[obs]]),
+        _scatter(frames, num_cells, k[occl], cells.lin[ids[occl]], cells.inside[ids[occl]]),
+    )
 
 
 def _backward_flow(cells: _BoxCells, table: _StepTable, draws: _Draws, num_cells: int) -> np.ndarray:
@@ -543,8 +591,9 @@ def _backward_flow(cells: _BoxCells, table: _StepTable, draws: _Draws, num_cells
     return flow
 
 
-def rasterize_sample(scenario: Scenario, current_index: int, ego_pose: np.ndarray,
-                     agent_rows: np.ndarray, cfg: DataConfig) -> dict[str, np.ndarray]:
+def rasterize_sample(
+    scenario: Scenario, current_index: int, ego_pose: np.ndarray, agent_rows: np.ndarray, cfg: DataConfig
+) -> dict[str, np.ndarray]:
     """Every BEV raster of one sample (the raster fields of :class:`hpp.data.batch.HPPSample`).
 
     Args:
@@ -583,8 +632,8 @@ def rasterize_sample(scenario: Scenario, current_index: int, ego_pose: np.ndarra
     flow = _backward_flow(boxes, table, draws, cells)
 
     bev = np.empty((bev_channels(cfg), height, width), dtype=np.float32)
-    bev[:len(table.history)] = past.reshape(-1, height, width)
-    bev[len(table.history):] = rasterize_roadgraph(scenario, ego_pose, cfg)
+    bev[: len(table.history)] = past.reshape(-1, height, width)
+    bev[len(table.history) :] = rasterize_roadgraph(scenario, ego_pose, cfg)
     return {
         "bev_raster": bev,
         "occ_agents": occ_agents.reshape(num_frames, height, width, cfg.num_agents),

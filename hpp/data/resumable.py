@@ -8,6 +8,7 @@ exactly the samples the killed run had not seen yet. The sampler also partitions
 DDP ranks itself (like ``DistributedSampler``), so Lightning's automatic sampler replacement must
 be off (``Trainer(use_distributed_sampler=False)``).
 """
+
 from __future__ import annotations
 
 import math
@@ -51,10 +52,10 @@ class ResumableSampler(Sampler[int]):
         per_rank = math.ceil(self.num_samples / self.world_size) if self.num_samples else 0
         total = per_rank * self.world_size
         order = (order * math.ceil(total / max(len(order), 1)))[:total] if order else []
-        return order[self.rank:total:self.world_size]
+        return order[self.rank : total : self.world_size]
 
     def __iter__(self) -> Iterator[int]:
-        order = self._epoch_order()[self.start:]
+        order = self._epoch_order()[self.start :]
         self.start = 0  # a later epoch starts from the beginning
         return iter(order)
 

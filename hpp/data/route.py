@@ -36,6 +36,7 @@ steps), ego frame; zero if there is none. ``ego_status`` = [vx, vy, speed, accel
 at the current step, ego frame: velocity from the log, acceleration and yaw rate by a backward
 finite difference to the nearest valid native step within the history window (0 if none).
 """
+
 from __future__ import annotations
 
 import collections
@@ -75,20 +76,31 @@ def reset_route_source_counts() -> None:
 @dataclass
 class Route:
     """The plan-context fields of one sample (names as in :class:`hpp.data.batch.HPPSample`)."""
-    route: np.ndarray              # (R, 5) float32
-    route_valid: np.ndarray        # (R,) bool
+
+    route: np.ndarray  # (R, 5) float32
+    route_valid: np.ndarray  # (R,) bool
     route_speed_limit: np.ndarray  # (R,) float32
-    route_stop_s: np.ndarray       # () float32
-    route_stop_valid: np.ndarray   # () bool
-    goal: np.ndarray               # (2,) float32
-    ego_status: np.ndarray         # (5,) float32
+    route_stop_s: np.ndarray  # () float32
+    route_stop_valid: np.ndarray  # () bool
+    goal: np.ndarray  # (2,) float32
+    ego_status: np.ndarray  # (5,) float32
     ego_traffic_light: np.ndarray  # () int64
     source: str
 
     def sample_fields(self) -> dict[str, np.ndarray]:
-        return {name: getattr(self, name) for name in (
-            "route", "route_valid", "route_speed_limit", "route_stop_s", "route_stop_valid", "goal",
-            "ego_status", "ego_traffic_light")}
+        return {
+            name: getattr(self, name)
+            for name in (
+                "route",
+                "route_valid",
+                "route_speed_limit",
+                "route_stop_s",
+                "route_stop_valid",
+                "goal",
+                "ego_status",
+                "ego_traffic_light",
+            )
+        }
 
 
 # --------------------------------------------------------------------------------------------
@@ -99,17 +111,17 @@ class Route:
 @dataclass(frozen=True)
 class LaneGraph:
     ids: tuple[str, ...]
-    points: tuple[np.ndarray, ...]   # per lane (n_i, 2), repeated points removed, n_i >= 2
-    cum_s: tuple[np.ndarray, ...]    # per lane (n_i,) arc length
+    points: tuple[np.ndarray, ...]  # per lane (n_i, 2), repeated points removed, n_i >= 2
+    cum_s: tuple[np.ndarray, ...]  # per lane (n_i,) arc length
     exits: tuple[tuple[int, ...], ...]
-    inferred: bool                   # exits were inferred geometrically
-    speed_limit: np.ndarray          # (L,) m/s, 0 unknown
-    light_column: np.ndarray         # (L,) -1 none
-    seg_a: np.ndarray                # (S, 2) all segments of all lanes
+    inferred: bool  # exits were inferred geometrically
+    speed_limit: np.ndarray  # (L,) m/s, 0 unknown
+    light_column: np.ndarray  # (L,) -1 none
+    seg_a: np.ndarray  # (S, 2) all segments of all lanes
     seg_b: np.ndarray
-    seg_lane: np.ndarray             # (S,)
-    seg_index: np.ndarray            # (S,) segment index within its lane
-    seg_heading: np.ndarray          # (S,)
+    seg_lane: np.ndarray  # (S,)
+    seg_index: np.ndarray  # (S,) segment index within its lane
+    seg_heading: np.ndarray  # (S,)
 
 
 def lane_graph(scenario: Scenario) -> LaneGraph:
@@ -138,10 +150,20 @@ def lane_graph(scenario: Scenario) -> LaneGraph:
         owner = remap[owner]
         counts = counts[usable]
     if not lanes:
-        graph = LaneGraph(ids=(), points=(), cum_s=(), exits=(), inferred=False,
-                          speed_limit=np.zeros(0, np.float32), light_column=np.zeros(0, np.int64),
-                          seg_a=np.zeros((0, 2)), seg_b=np.zeros((0, 2)), seg_lane=np.zeros(0, np.int64),
-                          seg_index=np.zeros(0, np.int64), seg_heading=np.zeros(0))
+        graph = LaneGraph(
+            ids=(),
+            points=(),
+            cum_s=(),
+            exits=(),
+            inferred=False,
+            speed_limit=np.zeros(0, np.float32),
+            light_column=np.zeros(0, np.int64),
+            seg_a=np.zeros((0, 2)),
+            seg_b=np.zeros((0, 2)),
+            seg_lane=np.zeros(0, np.int64),
+            seg_index=np.zeros(0, np.int64),
+            seg_heading=np.zeros(0),
+        )
         cache["lane_graph"] = graph
         return graph
     bounds = np.cumsum(counts)[:-1]
@@ -165,11 +187,20 @@ def lane_graph(scenario: Scenario) -> LaneGraph:
     diff = seg_b - seg_a
     speeds = np.array([f.speed_limit_mph for f in lanes], np.float64)
     speeds = np.where(np.isfinite(speeds) & (speeds > 0), speeds * MPH_TO_MPS, 0.0)
-    graph = LaneGraph(ids=ids, points=points, cum_s=cum_s, exits=exits, inferred=not has_links,
-                      speed_limit=speeds.astype(np.float32),
-                      light_column=np.array([columns.get(f.id, -1) for f in lanes], np.int64),
-                      seg_a=seg_a, seg_b=seg_b, seg_lane=seg_lane.astype(np.int64),
-                      seg_index=seg_index.astype(np.int64), seg_heading=np.arctan2(diff[:, 1], diff[:, 0]))
+    graph = LaneGraph(
+        ids=ids,
+        points=points,
+        cum_s=cum_s,
+        exits=exits,
+        inferred=not has_links,
+        speed_limit=speeds.astype(np.float32),
+        light_column=np.array([columns.get(f.id, -1) for f in lanes], np.int64),
+        seg_a=seg_a,
+        seg_b=seg_b,
+        seg_lane=seg_lane.astype(np.int64),
+        seg_index=seg_index.astype(np.int64),
+        seg_heading=np.arctan2(diff[:, 1], diff[:, 0]),
+    )
     cache["lane_graph"] = graph
     return graph
 
@@ -183,8 +214,9 @@ def _infer_exits(points: tuple[np.ndarray, ...]) -> tuple[tuple[int, ...], ...]:
     start_heading = np.arctan2(start_dir[:, 1], start_dir[:, 0])
     end_heading = np.arctan2(end_dir[:, 1], end_dir[:, 0])
     d = np.hypot(starts[None, :, 0] - ends[:, None, 0], starts[None, :, 1] - ends[:, None, 1])
-    ok = (d < _INFER_LINK_DIST_M) & (np.abs(wrap_angle(start_heading[None, :] - end_heading[:, None]))
-                                      < _INFER_LINK_HEADING)
+    ok = (d < _INFER_LINK_DIST_M) & (
+        np.abs(wrap_angle(start_heading[None, :] - end_heading[:, None])) < _INFER_LINK_HEADING
+    )
     np.fill_diagonal(ok, False)
     rows, cols = np.nonzero(ok)
     exits: list[list[int]] = [[] for _ in points]
@@ -207,8 +239,7 @@ def _project_on_segments(point: np.ndarray, a: np.ndarray, b: np.ndarray) -> tup
     return np.hypot(*(point - foot).T), t
 
 
-def _resample_path(points: np.ndarray, start_s: float, num: int, spacing: float
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def _resample_path(points: np.ndarray, start_s: float, num: int, spacing: float) -> tuple[np.ndarray, np.ndarray]:
     """Points at arc lengths ``start_s + i*spacing`` along a polyline (straight extension beyond
     its end); also returns the index of the polyline segment (clipped) of each point."""
     seg = np.hypot(*np.diff(points, axis=0).T)
@@ -284,8 +315,7 @@ def _choose_successor(graph: LaneGraph, lane: int, candidates: list[int], future
     return best
 
 
-def _lane_path(graph: LaneGraph, start: int, start_s: float, needed_m: float, future_xy: np.ndarray
-               ) -> list[int]:
+def _lane_path(graph: LaneGraph, start: int, start_s: float, needed_m: float, future_xy: np.ndarray) -> list[int]:
     path = [start]
     ahead = graph.cum_s[start][-1] - start_s
     visited = {start}
@@ -352,8 +382,9 @@ def build_route(scenario: Scenario, current_index: int, ego_row: int, cfg: DataC
         ego_light = int(groups[col]) if col >= 0 and len(groups) else 0
         path = _lane_path(graph, lane0, s0, needed, future_xy)
         poly = np.concatenate([graph.points[path[0]]] + [graph.points[i][1:] for i in path[1:]])
-        lane_of_vertex = np.concatenate([np.full(len(graph.points[path[0]]), path[0])]
-                                        + [np.full(len(graph.points[i]) - 1, i) for i in path[1:]])
+        lane_of_vertex = np.concatenate(
+            [np.full(len(graph.points[path[0]]), path[0])] + [np.full(len(graph.points[i]) - 1, i) for i in path[1:]]
+        )
         lane_start_s = np.cumsum([0.0] + [graph.cum_s[i][-1] for i in path[:-1]])
         path_len = lane_start_s[-1] + graph.cum_s[path[-1]][-1]
         # The ego's logged future beyond the lane route's end means the graph is broken here.
@@ -374,11 +405,17 @@ def build_route(scenario: Scenario, current_index: int, ego_row: int, cfg: DataC
     route[:, 3] = curvature
     route[:, 4] = np.arange(num) * spacing
     ROUTE_SOURCE_COUNTS[source] += 1
-    return Route(route=route, route_valid=np.ones(num, bool), route_speed_limit=speed,
-                 route_stop_s=np.asarray(stop_s, np.float32), route_stop_valid=np.asarray(stop_valid),
-                 goal=_goal(scenario, current_index, ego_row, ego_pose, cfg),
-                 ego_status=ego_status(scenario, current_index, ego_row, cfg),
-                 ego_traffic_light=np.asarray(ego_light, np.int64), source=source)
+    return Route(
+        route=route,
+        route_valid=np.ones(num, bool),
+        route_speed_limit=speed,
+        route_stop_s=np.asarray(stop_s, np.float32),
+        route_stop_valid=np.asarray(stop_valid),
+        goal=_goal(scenario, current_index, ego_row, ego_pose, cfg),
+        ego_status=ego_status(scenario, current_index, ego_row, cfg),
+        ego_traffic_light=np.asarray(ego_light, np.int64),
+        source=source,
+    )
 
 
 def _travelled_along(future_xy: np.ndarray, ego_pose: np.ndarray) -> float:
@@ -388,8 +425,15 @@ def _travelled_along(future_xy: np.ndarray, ego_pose: np.ndarray) -> float:
     return float(np.hypot(*np.diff(pts, axis=0).T).sum())
 
 
-def _stop_on_route(scenario: Scenario, graph: LaneGraph, path: list[int], lane_start_s: np.ndarray,
-                   groups: np.ndarray, route_pts: np.ndarray, spacing: float) -> tuple[float, bool]:
+def _stop_on_route(
+    scenario: Scenario,
+    graph: LaneGraph,
+    path: list[int],
+    lane_start_s: np.ndarray,
+    groups: np.ndarray,
+    route_pts: np.ndarray,
+    spacing: float,
+) -> tuple[float, bool]:
     """Arc length (from the ego's projection) of the first red-light stop on the route."""
     if not len(groups):
         return 0.0, False
@@ -425,7 +469,7 @@ def ego_status(scenario: Scenario, current_index: int, ego_row: int, cfg: DataCo
     """``(5,)`` float32 [vx, vy, speed, acceleration, yaw_rate] in the ego frame."""
     state = scenario.states[ego_row, current_index]
     pose = np.array([0.0, 0.0, state[HEADING]])
-    vel = rotate_world_to_ego(state[VX:VY + 1], pose)
+    vel = rotate_world_to_ego(state[VX : VY + 1], pose)
     speed = float(np.hypot(*vel))
     accel = yaw_rate = 0.0
     window = (cfg.history_steps - 1) * native_stride(scenario, cfg)
@@ -441,5 +485,6 @@ def ego_status(scenario: Scenario, current_index: int, ego_row: int, cfg: DataCo
 
 def describe_route_sources(counts: dict[str, Any]) -> str:
     total = sum(int(v) for v in counts.values()) or 1
-    return ", ".join(f"{k}: {int(counts.get(k, 0))} ({100.0 * int(counts.get(k, 0)) / total:.1f} %)"
-                     for k in ROUTE_SOURCES)
+    return ", ".join(
+        f"{k}: {int(counts.get(k, 0))} ({100.0 * int(counts.get(k, 0)) / total:.1f} %)" for k in ROUTE_SOURCES
+    )

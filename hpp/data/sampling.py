@@ -17,6 +17,7 @@ With ``s = native_stride(scenario, cfg)`` native steps per subsampled step:
 Scenarios with no sample at all (e.g. the three 11-step, history-only files) return ``[]``;
 :data:`SAMPLING_COUNTS` counts them per process.
 """
+
 from __future__ import annotations
 
 import collections
@@ -31,8 +32,9 @@ from hpp.data.scenario import ObjectType, Scenario
 SAMPLING_COUNTS: collections.Counter[str] = collections.Counter()
 
 
-def _future_valid_count(scenario: Scenario, rows: np.ndarray, current_index: int, stride: int,
-                        horizon: int) -> np.ndarray:
+def _future_valid_count(
+    scenario: Scenario, rows: np.ndarray, current_index: int, stride: int, horizon: int
+) -> np.ndarray:
     steps = future_steps_of(current_index, stride, horizon)
     steps = steps[steps < scenario.num_steps]
     if not len(steps):
@@ -53,14 +55,20 @@ def sample_indices(scenario: Scenario, cfg: DataConfig, every_agent_ego: bool = 
     stride = native_stride(scenario, cfg)
     sdc = int(scenario.sdc_index)
     steps = candidate_steps(scenario, cfg)
-    canonical = (scenario.current_index > 0 and not scenario.metadata.get("current_time_index_inferred")
-                 and scenario.dataset in ("waymo", "womd"))
+    canonical = (
+        scenario.current_index > 0
+        and not scenario.metadata.get("current_time_index_inferred")
+        and scenario.dataset in ("waymo", "womd")
+    )
     if canonical and scenario.current_index not in steps:
         steps = sorted(steps + [int(scenario.current_index)])
     vehicles = np.flatnonzero(scenario.object_types == ObjectType.VEHICLE)
     out: list[tuple[int, int]] = []
     for c in steps:
-        if scenario.valid[sdc, c] and _future_valid_count(scenario, np.array([sdc]), c, stride, cfg.future_steps)[0] > 0:
+        if (
+            scenario.valid[sdc, c]
+            and _future_valid_count(scenario, np.array([sdc]), c, stride, cfg.future_steps)[0] > 0
+        ):
             out.append((c, sdc))
         if every_agent_ego:
             others = vehicles[(vehicles != sdc) & scenario.valid[vehicles, c]]

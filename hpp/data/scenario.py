@@ -4,6 +4,7 @@ Conventions: metres, seconds, radians; positions in the scenario's world frame. 
 follow WOMD's protos (``ObjectType``, ``LaneState``) so that WOMD and ScenarioNet files give
 identical values.
 """
+
 from __future__ import annotations
 
 import enum
@@ -16,6 +17,7 @@ import numpy as np
 
 class ObjectType(enum.IntEnum):
     """WOMD ``Track.ObjectType``."""
+
     UNSET = 0
     VEHICLE = 1
     PEDESTRIAN = 2
@@ -25,6 +27,7 @@ class ObjectType(enum.IntEnum):
 
 class LaneState(enum.IntEnum):
     """WOMD ``TrafficSignalLaneState.State`` (without the ``LANE_STATE_`` prefix)."""
+
     UNKNOWN = 0
     ARROW_STOP = 1
     ARROW_CAUTION = 2
@@ -38,6 +41,7 @@ class LaneState(enum.IntEnum):
 
 class MapKind(str, enum.Enum):
     """Coarse kind of a map feature; the fine type (e.g. ``LANE_SURFACE_STREET``) is in ``MapFeature.type``."""
+
     LANE = "lane"
     ROAD_LINE = "road_line"
     ROAD_EDGE = "road_edge"
@@ -72,6 +76,7 @@ class MapFeature:
         entry_lanes, exit_lanes, left_neighbors, right_neighbors: lane ids (lanes only).
         controlled_lanes: lanes a stop sign controls (stop signs only).
     """
+
     id: str
     kind: MapKind
     type: str
@@ -95,6 +100,7 @@ class TrafficLights:
         observed: ``(T, L)`` bool, whether the signal was observed at that step.
         stop_points: ``(L, 3)`` float64 stop-line point of each lane's signal.
     """
+
     lane_ids: tuple[str, ...]
     states: np.ndarray
     observed: np.ndarray
@@ -102,8 +108,7 @@ class TrafficLights:
 
     @staticmethod
     def empty(num_steps: int) -> "TrafficLights":
-        return TrafficLights((), np.zeros((num_steps, 0), np.int8), np.zeros((num_steps, 0), bool),
-                             np.zeros((0, 3)))
+        return TrafficLights((), np.zeros((num_steps, 0), np.int8), np.zeros((num_steps, 0), bool), np.zeros((0, 3)))
 
     @property
     def num_observed_steps(self) -> int:
@@ -134,6 +139,7 @@ class Scenario:
         traffic_lights: per-step signal states.
         metadata: dataset-specific extras (e.g. ``sdc_is_proxy``, ``split``).
     """
+
     scenario_id: str
     dataset: str
     source: str

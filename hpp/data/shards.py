@@ -25,6 +25,7 @@ next run) and never a half shard; a finished shard is recognised by its ``meta.j
 Size (womd_planning, with rasters): about 2 MB per sample, dominated by ``flow`` (1.3 MB float32)
 and ``bev_raster``; no compression yet.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -47,8 +48,10 @@ SKIPPED = "skipped.jsonl"
 
 
 def config_fingerprint(cfg: DataConfig, every_agent_ego: bool) -> str:
-    return json.dumps({"cfg": dataclasses.asdict(cfg), "every_agent_ego": bool(every_agent_ego),
-                       "format": SHARD_FORMAT_VERSION}, sort_keys=True)
+    return json.dumps(
+        {"cfg": dataclasses.asdict(cfg), "every_agent_ego": bool(every_agent_ego), "format": SHARD_FORMAT_VERSION},
+        sort_keys=True,
+    )
 
 
 def shard_name(input_path: str | os.PathLike, cfg: DataConfig, every_agent_ego: bool = False) -> str:
@@ -107,14 +110,18 @@ class ShardWriter:
         if not self.fields:
             for name, value in arrays.items():
                 value = np.asarray(value)
-                self.fields[name] = {"dtype": value.dtype.str, "shape": list(value.shape),
-                                     "packed": value.dtype == np.bool_}
+                self.fields[name] = {
+                    "dtype": value.dtype.str,
+                    "shape": list(value.shape),
+                    "packed": value.dtype == np.bool_,
+                }
                 self.handles[name] = open(self.tmp / f"{name}.bin", "wb")
         for name, spec in self.fields.items():
             value = np.asarray(arrays[name])
             if list(value.shape) != spec["shape"] or value.dtype.str != spec["dtype"]:
-                raise ValueError(f"field {name}: {value.dtype}{value.shape} differs from the shard's "
-                                 f"{spec['dtype']}{spec['shape']}")
+                raise ValueError(
+                    f"field {name}: {value.dtype}{value.shape} differs from the shard's {spec['dtype']}{spec['shape']}"
+                )
             data = np.packbits(value.reshape(-1)) if spec["packed"] else np.ascontiguousarray(value)
             self.handles[name].write(data.tobytes())
         self.scenario_ids.append(sample.scenario_id)
@@ -125,8 +132,14 @@ class ShardWriter:
     def commit(self, meta: dict[str, Any]) -> Path:
         for handle in self.handles.values():
             handle.close()
-        meta = dict(meta, format_version=SHARD_FORMAT_VERSION, num_samples=self.count, fields=self.fields,
-                    scenario_id=self.scenario_ids, **self.extras)
+        meta = dict(
+            meta,
+            format_version=SHARD_FORMAT_VERSION,
+            num_samples=self.count,
+            fields=self.fields,
+            scenario_id=self.scenario_ids,
+            **self.extras,
+        )
         with open(self.tmp / META, "w") as handle:
             json.dump(meta, handle)
         final = self.out_dir / self.name
@@ -168,8 +181,9 @@ class Shard:
                 record = (int(np.prod(spec["shape"], dtype=np.int64)) + 7) // 8
                 array = np.memmap(self.path / f"{name}.bin", np.uint8, "r", shape=(self.num_samples, record))
             else:
-                array = np.memmap(self.path / f"{name}.bin", np.dtype(spec["dtype"]), "r",
-                                  shape=(self.num_samples, *spec["shape"]))
+                array = np.memmap(
+                    self.path / f"{name}.bin", np.dtype(spec["dtype"]), "r", shape=(self.num_samples, *spec["shape"])
+                )
             self._maps[name] = array
         return array
 
@@ -202,14 +216,27 @@ def write_index(out_dir: str | os.PathLike, extra: dict[str, Any] | None = None)
         with open(path / META) as handle:
             meta = json.load(handle)
         splits = meta.get("split", [])
-        shards.append({"name": path.name, "input": meta.get("input"), "num_samples": meta["num_samples"],
-                       "num_train": sum(s == "train" for s in splits), "num_val": sum(s == "val" for s in splits),
-                       "preset": meta.get("preset")})
+        shards.append(
+            {
+                "name": path.name,
+                "input": meta.get("input"),
+                "num_samples": meta["num_samples"],
+                "num_train": sum(s == "train" for s in splits),
+                "num_val": sum(s == "val" for s in splits),
+                "preset": meta.get("preset"),
+            }
+        )
         totals += meta["num_samples"]
         for source in meta.get("route_source", []):
             routes[source] = routes.get(source, 0) + 1
-    index = {"format_version": SHARD_FORMAT_VERSION, "num_samples": totals, "num_shards": len(shards),
-             "route_sources": routes, "shards": shards, **(extra or {})}
+    index = {
+        "format_version": SHARD_FORMAT_VERSION,
+        "num_samples": totals,
+        "num_shards": len(shards),
+        "route_sources": routes,
+        "shards": shards,
+        **(extra or {}),
+    }
     tmp = Path(out_dir) / f".{INDEX}.tmp-{os.getpid()}"
     with open(tmp, "w") as handle:
         json.dump(index, handle, indent=1)

@@ -6,6 +6,7 @@ this is how padded agents/polylines are kept from influencing valid outputs whil
 code's "un-mask rows that would be fully masked" rule is honoured for learned masks (see
 :func:`unmask_empty_rows`).
 """
+
 from __future__ import annotations
 
 import torch
@@ -18,8 +19,14 @@ def unmask_empty_rows(mask: torch.Tensor) -> torch.Tensor:
     return mask | ~mask.any(dim=-1, keepdim=True)
 
 
-def multihead_sdpa(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, num_heads: int,
-                   mask: torch.Tensor | None = None, dropout_p: float = 0.0) -> torch.Tensor:
+def multihead_sdpa(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    num_heads: int,
+    mask: torch.Tensor | None = None,
+    dropout_p: float = 0.0,
+) -> torch.Tensor:
     """Attention of already-projected ``q (B, Lq, D)``, ``k, v (B, Lk, D)`` split into heads.
 
     ``mask`` boolean broadcastable to ``(B, Lq, Lk)``. Returns ``(out (B, Lq, D), keep)`` where
@@ -66,12 +73,16 @@ class MultiHeadAttention(nn.Module):
         that attend to the same memory many times (project once, pass as ``projected_kv``)."""
         return self.k_proj(k), self.v_proj(k if v is None else v)
 
-    def forward(self, q: torch.Tensor, k: torch.Tensor | None, v: torch.Tensor | None = None,
-                mask: torch.Tensor | None = None,
-                projected_kv: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        q: torch.Tensor,
+        k: torch.Tensor | None,
+        v: torch.Tensor | None = None,
+        mask: torch.Tensor | None = None,
+        projected_kv: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
         kp, vp = self.project_kv(k, v) if projected_kv is None else projected_kv
-        out, keep = multihead_sdpa(self.q_proj(q), kp, vp, self.num_heads,
-                                   mask, self.dropout if self.training else 0.0)
+        out, keep = multihead_sdpa(self.q_proj(q), kp, vp, self.num_heads, mask, self.dropout if self.training else 0.0)
         out = self.out_proj(out)
         if keep is not None:
             out = out * keep.to(out.dtype)
@@ -101,8 +112,13 @@ class AttentionBlock(nn.Module):
         self.drop = nn.Dropout(dropout)
         self.norm = nn.LayerNorm(dim)
 
-    def forward(self, q: torch.Tensor, kv: torch.Tensor | None, mask: torch.Tensor | None = None,
-                projected_kv: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        q: torch.Tensor,
+        kv: torch.Tensor | None,
+        mask: torch.Tensor | None = None,
+        projected_kv: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
         return self.norm(q + self.drop(self.attn(q, kv, mask=mask, projected_kv=projected_kv)))
 
 
@@ -126,8 +142,7 @@ class TransformerDecoderLayer(nn.Module):
     ``memory_kv`` = :meth:`project_memory` of it, when the caller has it already.
     """
 
-    def __init__(self, dim: int, num_heads: int, ffn_dim: int, kdim: int | None = None,
-                 dropout: float = 0.0):
+    def __init__(self, dim: int, num_heads: int, ffn_dim: int, kdim: int | None = None, dropout: float = 0.0):
         super().__init__()
         self.self_attn = AttentionBlock(dim, num_heads, dropout=dropout)
         self.cross_attn = AttentionBlock(dim, num_heads, kdim=kdim, dropout=dropout)
@@ -137,9 +152,13 @@ class TransformerDecoderLayer(nn.Module):
         """Cross-attention keys/values of ``memory (..., Lk, Dk)`` -> two ``(..., Lk, D)``."""
         return self.cross_attn.attn.project_kv(memory)
 
-    def forward(self, q: torch.Tensor, memory: torch.Tensor | None,
-                cross_mask: torch.Tensor | None = None,
-                memory_kv: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        q: torch.Tensor,
+        memory: torch.Tensor | None,
+        cross_mask: torch.Tensor | None = None,
+        memory_kv: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
         q = self.self_attn(q, q)
         q = self.cross_attn(q, memory, cross_mask, projected_kv=memory_kv)
         return self.ffn(q)

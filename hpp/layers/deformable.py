@@ -1,4 +1,5 @@
 """Multi-head deformable cross-attention (BEVFormer/Deformable-DETR style) for Mode2Occ."""
+
 from __future__ import annotations
 
 import math
@@ -18,8 +19,9 @@ class DeformableCrossAttention(nn.Module):
     Offsets are predicted in decode-grid cells (scaled by ``offset_scale``).
     """
 
-    def __init__(self, dim: int, value_dim: int, num_heads: int, num_refs: int, num_points: int,
-                 offset_scale: float = 2.0):
+    def __init__(
+        self, dim: int, value_dim: int, num_heads: int, num_refs: int, num_points: int, offset_scale: float = 2.0
+    ):
         super().__init__()
         self.num_heads = num_heads
         self.num_refs = num_refs
@@ -52,6 +54,6 @@ class DeformableCrossAttention(nn.Module):
         sampled = F.grid_sample(v, loc, mode="bilinear", padding_mode="zeros", align_corners=False)
         attn = self.weights(query).view(b, nq, h, r * p).softmax(-1)
         attn = attn.permute(0, 2, 1, 3).reshape(b * h, 1, nq, r * p)
-        out = (sampled * attn).sum(-1)                       # (B h, Dh, Q)
+        out = (sampled * attn).sum(-1)  # (B h, Dh, Q)
         out = out.view(b, d, nq).transpose(1, 2)
         return self.out_proj(out)

@@ -1,4 +1,5 @@
 """Positional embeddings and MLPs shared by the HPP modules."""
+
 from __future__ import annotations
 
 import math
@@ -7,8 +8,7 @@ import torch
 from torch import nn
 
 
-def sine_embed_2d(xy: torch.Tensor, num_feats: int, max_range: float,
-                  temperature: float = 10000.0) -> torch.Tensor:
+def sine_embed_2d(xy: torch.Tensor, num_feats: int, max_range: float, temperature: float = 10000.0) -> torch.Tensor:
     """Sinusoidal PE of 2-D positions (DETR-style, one half of the features per axis).
 
     Args:
@@ -33,8 +33,15 @@ def sine_embed_2d(xy: torch.Tensor, num_feats: int, max_range: float,
 class MLP(nn.Module):
     """``Linear -> ReLU -> (Dropout) -> ... -> Linear`` (no activation after the last layer)."""
 
-    def __init__(self, in_dim: int, hidden_dim: int, out_dim: int, num_layers: int = 2,
-                 dropout: float = 0.0, final_norm: bool = False):
+    def __init__(
+        self,
+        in_dim: int,
+        hidden_dim: int,
+        out_dim: int,
+        num_layers: int = 2,
+        dropout: float = 0.0,
+        final_norm: bool = False,
+    ):
         super().__init__()
         dims = [in_dim] + [hidden_dim] * (num_layers - 1) + [out_dim]
         layers: list[nn.Module] = []

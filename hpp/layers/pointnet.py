@@ -1,4 +1,5 @@
 """PointNet-style set encoder with masked max-pooling (agent histories, map polylines, routes)."""
+
 from __future__ import annotations
 
 import torch

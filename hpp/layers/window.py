@@ -6,6 +6,7 @@ zero-padded at the bottom/right; padded cells are never attended to as keys. Shi
 (padded) grid by ``-window//2`` before partitioning and back afterwards, with Swin's region mask
 so that no window mixes cells that are not neighbours in the unrolled grid.
 """
+
 from __future__ import annotations
 
 import math
@@ -81,7 +82,7 @@ class _Windowing(nn.Module):
         x = window_reverse(x, self.ws, self.hp, self.wp)
         if shifted and self.shift:
             x = torch.roll(x, shifts=(self.shift, self.shift), dims=(1, 2))
-        return x[:, :self.h, :self.w]
+        return x[:, : self.h, : self.w]
 
     def cell_mask(self, batch: int, shifted: bool) -> torch.Tensor:
         m = self.mask_shift if (shifted and self.shift) else self.mask_plain
@@ -91,8 +92,16 @@ class _Windowing(nn.Module):
 class SwinBlock(nn.Module):
     """Swin transformer block (post-norm): (S)W-MSA + FFN on a ``(B, h, w, C)`` grid."""
 
-    def __init__(self, dim: int, num_heads: int, ffn_dim: int, grid_hw: tuple[int, int],
-                 window: int, shifted: bool, dropout: float = 0.0):
+    def __init__(
+        self,
+        dim: int,
+        num_heads: int,
+        ffn_dim: int,
+        grid_hw: tuple[int, int],
+        window: int,
+        shifted: bool,
+        dropout: float = 0.0,
+    ):
         super().__init__()
         self.win = _Windowing(grid_hw, window)
         self.shifted = shifted
@@ -108,8 +117,9 @@ class SwinBlock(nn.Module):
         b = x.shape[0]
         xw = self.win.to_windows(x, self.shifted)
         q, k, v = self.qkv(xw).chunk(3, dim=-1)
-        out, _ = multihead_sdpa(q, k, v, self.num_heads, self.win.cell_mask(b, self.shifted),
-                                self.dropout if self.training else 0.0)
+        out, _ = multihead_sdpa(
+            q, k, v, self.num_heads, self.win.cell_mask(b, self.shifted), self.dropout if self.training else 0.0
+        )
         out = self.win.from_windows(self.proj(out), self.shifted)
         return self.ffn(self.norm(x + self.drop(out)))
 
@@ -129,8 +139,16 @@ class SWMCABlock(nn.Module):
     it already (MS-OccFormer projects all frames at once).
     """
 
-    def __init__(self, dim: int, agent_dim: int, num_heads: int, ffn_dim: int,
-                 grid_hw: tuple[int, int], window: int, dropout: float = 0.0):
+    def __init__(
+        self,
+        dim: int,
+        agent_dim: int,
+        num_heads: int,
+        ffn_dim: int,
+        grid_hw: tuple[int, int],
+        window: int,
+        dropout: float = 0.0,
+    ):
         super().__init__()
         self.win = _Windowing(grid_hw, window)
         self.num_heads = num_heads
@@ -148,12 +166,18 @@ class SWMCABlock(nn.Module):
         ka, va = self.kv_agent(agents).chunk(2, dim=-1)
         return ka, va
 
-    def forward(self, x: torch.Tensor, agents: torch.Tensor | None, agent_mask: torch.Tensor,
-                shifted: bool, agent_kv: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        x: torch.Tensor,
+        agents: torch.Tensor | None,
+        agent_mask: torch.Tensor,
+        shifted: bool,
+        agent_kv: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
         b = x.shape[0]
         ka, va = self.project_agents(agents) if agent_kv is None else agent_kv  # (B, N, C)
         n = ka.shape[1]
-        xw = self.win.to_windows(x, shifted)                       # (B nW, L, C)
+        xw = self.win.to_windows(x, shifted)  # (B nW, L, C)
         nw = xw.shape[0] // b
         mw = self.win.to_windows(agent_mask.to(x.dtype), shifted) > 0.5  # (B nW, L, N)
         kc, vc = self.kv_cell(xw).chunk(2, dim=-1)
@@ -162,7 +186,6 @@ class SWMCABlock(nn.Module):
         k = torch.cat((kc, ka), dim=1)
         v = torch.cat((vc, va), dim=1)
         mask = torch.cat((self.win.cell_mask(b, shifted), mw), dim=-1)
-        out, _ = multihead_sdpa(self.q(xw), k, v, self.num_heads, mask,
-                                self.dropout if self.training else 0.0)
+        out, _ = multihead_sdpa(self.q(xw), k, v, self.num_heads, mask, self.dropout if self.training else 0.0)
         out = self.win.from_windows(self.proj(out), shifted)
         return self.ffn(self.norm(x + self.drop(out)))

@@ -36,6 +36,7 @@ recorded. A sample without any agent that counts in the joint occupancy has the 
 ``EMPTY_LOGIT`` map (no parameter behind it) and is left out of the observed term
 (``observed_valid``).
 """
+
 from __future__ import annotations
 
 import torch
@@ -58,7 +59,7 @@ def masked_mean_per_frame(values: torch.Tensor, frame_valid: torch.Tensor) -> to
     per_map = values.reshape(b, t, -1)
     cells = per_map.shape[-1]
     weight = frame_valid.to(values.dtype)
-    sums = (per_map.sum(-1) * weight).sum(0)                                   # (T,)
+    sums = (per_map.sum(-1) * weight).sum(0)  # (T,)
     counts = weight.sum(0) * cells
     has = counts > 0
     if not bool(has.any()):
@@ -87,10 +88,10 @@ def flow_l1(pred_flow: torch.Tensor, true_flow: torch.Tensor, frame_valid: torch
         pred_flow, true_flow: ``(B, T, H, W, 2)`` backward flow (d_col, d_row) in cells.
         frame_valid: ``(B, T)`` bool, the maps (frame and its origin recorded) that count.
     """
-    moving = (true_flow != 0).any(-1) & frame_valid[:, :, None, None]           # (B, T, H, W)
+    moving = (true_flow != 0).any(-1) & frame_valid[:, :, None, None]  # (B, T, H, W)
     l1 = (pred_flow - true_flow).abs().sum(-1) * moving
     b, t = frame_valid.shape
-    sums = l1.reshape(b, t, -1).sum(-1).sum(0)                                  # (T,)
+    sums = l1.reshape(b, t, -1).sum(-1).sum(0)  # (T,)
     counts = moving.reshape(b, t, -1).sum(-1).sum(0)
     has = counts > 0
     if not bool(has.any()):
@@ -122,10 +123,15 @@ def warp_by_flow(origin: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
     return out.view(b, t, h, w)
 
 
-def flow_trace_xe(observed_logits: torch.Tensor, occluded_logits: torch.Tensor | None,
-                  pred_flow: torch.Tensor, flow_origin_occupancy: torch.Tensor,
-                  true_observed: torch.Tensor, true_occluded: torch.Tensor,
-                  frame_valid: torch.Tensor) -> torch.Tensor:
+def flow_trace_xe(
+    observed_logits: torch.Tensor,
+    occluded_logits: torch.Tensor | None,
+    pred_flow: torch.Tensor,
+    flow_origin_occupancy: torch.Tensor,
+    true_observed: torch.Tensor,
+    true_occluded: torch.Tensor,
+    frame_valid: torch.Tensor,
+) -> torch.Tensor:
     """STrajNet's ``flow_warp_xe`` on the predictions: BCE of
     ``clip(sigma(O^obs) + sigma(O^occ), 0, 1) * warp(origin, F)`` against the all-agent ground
     truth, mean over cells, averaged over the waypoints that count.

@@ -34,6 +34,7 @@ the heads (every paper preset) train on exactly the terms above. With
 ``ModelConfig.occ_full_resolution`` off the per-agent O^A and its loss live at the decode grid
 (targets max-pooled), and the observed term is what trains the full-grid O.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -86,6 +87,7 @@ class LossConfig:
             reference's 1 on twice this value).
         flow_trace_weight: STrajNet's flow-traced ``flow_warp_xe`` (100; reference 1000).
     """
+
     occupancy_weight: float = 1.0
     mask_weight: float = 1.0
     dice_weight: float = 5.0
@@ -106,8 +108,7 @@ class LossConfig:
 
     def __post_init__(self) -> None:
         if self.mask_supervision not in ("heads", "blended"):
-            raise ValueError(f"mask_supervision must be 'heads' or 'blended', got "
-                             f"{self.mask_supervision!r}")
+            raise ValueError(f"mask_supervision must be 'heads' or 'blended', got {self.mask_supervision!r}")
 
 
 class HPPLoss(nn.Module):
@@ -123,14 +124,16 @@ class HPPLoss(nn.Module):
             frame of a valid agent counts.
     """
 
-    def __init__(self, cfg: LossConfig = LossConfig(),
-                 occupancy_frames: Sequence[int] | None = None):
+    def __init__(self, cfg: LossConfig = LossConfig(), occupancy_frames: Sequence[int] | None = None):
         super().__init__()
         self.cfg = cfg
         self.occupancy_frames = None if occupancy_frames is None else tuple(int(f) for f in occupancy_frames)
         # Their 0-based future-step indices, kept on the module's device (no copy per step).
-        self.register_buffer("occupancy_steps", None if occupancy_frames is None else
-                             torch.tensor(self.occupancy_frames) - 1, persistent=False)
+        self.register_buffer(
+            "occupancy_steps",
+            None if occupancy_frames is None else torch.tensor(self.occupancy_frames) - 1,
+            persistent=False,
+        )
         self.occupancy = OccupancyLoss(cfg.dice_weight, cfg.topk_ratio)
         self.imitation = ImitationLoss(cfg.score_weight, cfg.log_sigma_min, cfg.log_sigma_max)
         self.interaction = InteractionLoss(cfg.collision_distance)
@@ -149,14 +152,23 @@ class HPPLoss(nn.Module):
         imitation = []
         interaction = []
         for level in range(levels):
-            imitation.append(self.imitation(output.trajectories[level], output.log_sigma[level],
-                                            output.scores[level], target, target_valid, agent_mask))
+            imitation.append(
+                self.imitation(
+                    output.trajectories[level],
+                    output.log_sigma[level],
+                    output.scores[level],
+                    target,
+                    target_valid,
+                    agent_mask,
+                )
+            )
             if level > 0 and cfg.collision_weight > 0:
-                interaction.append(self.interaction(output.trajectories[level], output.trajectories[level - 1],
-                                                    agent_mask))
+                interaction.append(
+                    self.interaction(output.trajectories[level], output.trajectories[level - 1], agent_mask)
+                )
         terms["imitation"] = torch.stack(imitation).sum()
         terms["interaction"] = torch.stack(interaction).sum() if interaction else terms["imitation"] * 0.0
-        occ_mask = self._occupancy_mask(batch)                                          # (B, T_occ, N_A)
+        occ_mask = self._occupancy_mask(batch)  # (B, T_occ, N_A)
         # The per-agent targets max-pooled once per resolution (each from the finest pooled one).
         targets = PooledOccupancy(batch.occ_agents)
         if output.occ_agent_logits is not None:
@@ -175,21 +187,31 @@ class HPPLoss(nn.Module):
         terms.update(flow_terms)
         plan_steps = output.plan.shape[1]
         if stage == "end_to_end":
-            terms["plan"] = self.plan(output.plan, batch.agent_future[:, 0, :plan_steps, :3],
-                                      batch.agent_future_valid[:, 0, :plan_steps])
+            terms["plan"] = self.plan(
+                output.plan, batch.agent_future[:, 0, :plan_steps, :3], batch.agent_future_valid[:, 0, :plan_steps]
+            )
         else:
             terms["plan"] = output.plan.sum() * 0.0
-        terms["loss"] = (cfg.imitation_weight * terms["imitation"] + cfg.collision_weight * terms["interaction"]
-                         + cfg.occupancy_weight * terms["occupancy"] + cfg.mask_weight * terms["attention_mask"]
-                         + cfg.plan_weight * terms["plan"])
-        weights = {"observed_xe": cfg.observed_weight, "occluded_xe": cfg.occluded_weight,
-                   "flow": cfg.flow_weight, "flow_trace": cfg.flow_trace_weight}
+        terms["loss"] = (
+            cfg.imitation_weight * terms["imitation"]
+            + cfg.collision_weight * terms["interaction"]
+            + cfg.occupancy_weight * terms["occupancy"]
+            + cfg.mask_weight * terms["attention_mask"]
+            + cfg.plan_weight * terms["plan"]
+        )
+        weights = {
+            "observed_xe": cfg.observed_weight,
+            "occluded_xe": cfg.occluded_weight,
+            "flow": cfg.flow_weight,
+            "flow_trace": cfg.flow_trace_weight,
+        }
         for name, value in flow_terms.items():
             terms["loss"] = terms["loss"] + weights[name] * value
         if stage != "end_to_end":
             # Keep every head in the graph with zero weight, so DDP sees no unused parameters.
-            terms["loss"] = terms["loss"] + 0.0 * (output.trajectories.sum() + output.log_sigma.sum()
-                                                   + output.scores.sum())
+            terms["loss"] = terms["loss"] + 0.0 * (
+                output.trajectories.sum() + output.log_sigma.sum() + output.scores.sum()
+            )
         return terms
 
     def _occupancy_flow_terms(self, output, batch: HPPBatch) -> dict[str, torch.Tensor]:
@@ -200,24 +222,30 @@ class HPPLoss(nn.Module):
         occluded = getattr(output, "occ_occluded_logits", None)
         if flow is None and occluded is None:
             return {}
-        known = self._frame_known(batch)                                                # (B, T_occ)
+        known = self._frame_known(batch)  # (B, T_occ)
         # The flow's origin is the previous frame (the current step, always recorded, for k = 0).
         with_origin = known & torch.cat((torch.ones_like(known[:, :1]), known[:, :-1]), dim=1)
         terms: dict[str, torch.Tensor] = {}
         if cfg.observed_weight:
             # A sample where no agent counts has the constant EMPTY_LOGIT map: nothing to train.
             from hpp.model.ms_occformer import EMPTY_LOGIT
-            predicted = output.occ_joint_logits.flatten(1).amax(1) > EMPTY_LOGIT / 2       # (B,)
-            terms["observed_xe"] = occupancy_xe(output.occ_joint_logits, batch.occ_observed,
-                                                known & predicted[:, None])
+
+            predicted = output.occ_joint_logits.flatten(1).amax(1) > EMPTY_LOGIT / 2  # (B,)
+            terms["observed_xe"] = occupancy_xe(output.occ_joint_logits, batch.occ_observed, known & predicted[:, None])
         if occluded is not None and cfg.occluded_weight:
             terms["occluded_xe"] = occupancy_xe(occluded, batch.occ_occluded, known)
         if flow is not None and cfg.flow_weight:
             terms["flow"] = flow_l1(flow, batch.flow, with_origin)
         if flow is not None and cfg.flow_trace_weight:
-            terms["flow_trace"] = flow_trace_xe(output.occ_joint_logits, occluded, flow,
-                                                batch.flow_origin_occupancy, batch.occ_observed,
-                                                batch.occ_occluded, with_origin)
+            terms["flow_trace"] = flow_trace_xe(
+                output.occ_joint_logits,
+                occluded,
+                flow,
+                batch.flow_origin_occupancy,
+                batch.occ_observed,
+                batch.occ_occluded,
+                with_origin,
+            )
         return terms
 
     def _frame_known(self, batch: HPPBatch) -> torch.Tensor:
@@ -235,10 +263,15 @@ class HPPLoss(nn.Module):
     def _check_frames(self, batch: HPPBatch) -> None:
         frames = batch.occ_agents.shape[1]
         horizon = batch.agent_future_valid.shape[-1]
-        if len(self.occupancy_frames) != frames or max(self.occupancy_frames) > horizon \
-                or min(self.occupancy_frames) < 1:
-            raise ValueError(f"occupancy_frames {self.occupancy_frames} do not fit the batch: "
-                             f"{frames} occupancy frames, future steps 1..{horizon}")
+        if (
+            len(self.occupancy_frames) != frames
+            or max(self.occupancy_frames) > horizon
+            or min(self.occupancy_frames) < 1
+        ):
+            raise ValueError(
+                f"occupancy_frames {self.occupancy_frames} do not fit the batch: "
+                f"{frames} occupancy frames, future steps 1..{horizon}"
+            )
 
     def _occupancy_mask(self, batch: HPPBatch) -> torch.Tensor:
         """``(B, T_occ, N_A)`` which per-agent occupancy frames are supervised."""

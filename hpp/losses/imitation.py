@@ -7,6 +7,7 @@ cross-entropy on the mode scores with m̂ as the label (the paper's ``-log p`` t
 taken at each agent's last valid future step, so agents whose log ends early still get a label.
 log σ is clamped to ``[log_sigma_min, log_sigma_max]`` for stability (GameFormer uses [-2, 2]).
 """
+
 from __future__ import annotations
 
 import torch
@@ -48,8 +49,15 @@ class ImitationLoss(nn.Module):
         self.log_sigma_min = log_sigma_min
         self.log_sigma_max = log_sigma_max
 
-    def forward(self, trajectories: torch.Tensor, log_sigma: torch.Tensor, score_logits: torch.Tensor,
-                target: torch.Tensor, target_valid: torch.Tensor, agent_mask: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self,
+        trajectories: torch.Tensor,
+        log_sigma: torch.Tensor,
+        score_logits: torch.Tensor,
+        target: torch.Tensor,
+        target_valid: torch.Tensor,
+        agent_mask: torch.Tensor,
+    ) -> torch.Tensor:
         """
         Args:
             trajectories: ``(B, N, M, T, 2)`` mode means.

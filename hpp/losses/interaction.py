@@ -8,6 +8,7 @@ over valid agents i, modes and steps. Level k = 0 has no previous level and gets
 The previous level is detached, as in GameFormer: agent i reacts to j's policy, it does not
 move j's policy.
 """
+
 from __future__ import annotations
 
 import torch
@@ -44,12 +45,12 @@ class InteractionLoss(nn.Module):
         with torch.no_grad():
             # (B, N_i, M_i, T, N_j M_j): every mode of i against every mode of every j.
             d2 = (current.detach()[:, :, :, :, None, :] - others[:, None, None]).pow(2).sum(-1)
-            nearest = d2.masked_fill_(~other_modes, float("inf")).argmin(dim=-1)           # (B, N, M, T)
+            nearest = d2.masked_fill_(~other_modes, float("inf")).argmin(dim=-1)  # (B, N, M, T)
         b_index = torch.arange(batch, device=current.device)[:, None, None, None]
         t_index = torch.arange(steps, device=current.device)[None, None, None, :]
-        partner = others[b_index, t_index, nearest]                                    # (B, N, M, T, 2)
+        partner = others[b_index, t_index, nearest]  # (B, N, M, T, 2)
         dist = (current - partner).norm(dim=-1)
         close = (dist < self.collision_distance) & other.any(-1)[:, :, None, None]
-        worst = torch.where(close, 1.0 / (1.0 + dist), torch.zeros_like(dist))         # (B, N, M, T)
+        worst = torch.where(close, 1.0 / (1.0 + dist), torch.zeros_like(dist))  # (B, N, M, T)
         weight = agent_mask[:, :, None, None].expand_as(worst)
         return (worst * weight).sum() / weight.sum().clamp(min=1)

@@ -5,6 +5,7 @@ Following the official code, the BCE keeps only the ``topk_ratio`` (0.25) larges
 losses of each (sample, agent, frame) mask, which focuses the loss on the rare occupied cells
 and the hard negatives around them; the Dice term uses smoothing 1.
 """
+
 from __future__ import annotations
 
 import torch
@@ -72,8 +73,9 @@ class OccupancyLoss(nn.Module):
         if agent_valid.dim() == 2:
             agent_valid = agent_valid[:, None, :].expand(batch, frames, agents)
         valid = agent_valid.permute(0, 2, 1).reshape(-1)
-        return (topk_bce(flat_logits, flat_target, valid, self.topk_ratio)
-                + self.dice_weight * dice_loss(flat_logits, flat_target, valid))
+        return topk_bce(flat_logits, flat_target, valid, self.topk_ratio) + self.dice_weight * dice_loss(
+            flat_logits, flat_target, valid
+        )
 
 
 def downsample_occupancy(target: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:

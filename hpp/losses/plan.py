@@ -4,6 +4,7 @@ Our addition: the Ego Planner also outputs a heading per step (the refinement an
 simulator use it), so an optional term penalises ``1 - cos`` of the heading error; with
 ``heading_weight = 0`` the loss is exactly the paper's.
 """
+
 from __future__ import annotations
 
 import torch

@@ -1,4 +1,5 @@
 """Small helpers shared by the metric modules (tensor conversion, masked means)."""
+
 from __future__ import annotations
 
 import math
@@ -12,8 +13,9 @@ from hpp.data.geometry import wrap_angle  # noqa: F401  (re-exported)
 ArrayLike = Any  # numpy array, torch tensor or nested sequence
 
 
-def as_tensor(x: ArrayLike, dtype: torch.dtype | None = torch.float64,
-              device: torch.device | None = None) -> torch.Tensor:
+def as_tensor(
+    x: ArrayLike, dtype: torch.dtype | None = torch.float64, device: torch.device | None = None
+) -> torch.Tensor:
     """numpy / torch / sequence -> torch tensor (no copy when already right)."""
     if isinstance(x, torch.Tensor):
         t = x.detach()
@@ -43,13 +45,10 @@ def safe_div(num: torch.Tensor, den: torch.Tensor) -> torch.Tensor:
 
 def divide_no_nan(num: torch.Tensor, den: torch.Tensor) -> torch.Tensor:
     """TensorFlow's ``divide_no_nan``: 0 where ``den == 0``."""
-    return torch.where(den != 0, num / torch.where(den != 0, den, torch.ones_like(den)),
-                       torch.zeros_like(num))
+    return torch.where(den != 0, num / torch.where(den != 0, den, torch.ones_like(den)), torch.zeros_like(num))
 
 
 def step_index(seconds: float, dt: float) -> int:
     """Index of the step ``seconds`` after the current one in a future that starts at ``dt``
     (10 Hz: 1 s -> 9, 3 s -> 29, 5 s -> 49)."""
     return int(round(seconds / dt)) - 1
-
-

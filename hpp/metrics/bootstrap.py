@@ -1,5 +1,6 @@
 """Intervals over scenarios: the samples of one scenario (consecutive current steps, every
 agent as ego) are not independent, so intervals resample whole scenarios (cluster bootstrap)."""
+
 from __future__ import annotations
 
 from typing import Sequence
@@ -7,8 +8,13 @@ from typing import Sequence
 import numpy as np
 
 
-def scenario_bootstrap(values: Sequence[float] | np.ndarray, scenarios: Sequence[str],
-                       num_resamples: int = 2000, confidence: float = 0.95, seed: int = 0) -> dict:
+def scenario_bootstrap(
+    values: Sequence[float] | np.ndarray,
+    scenarios: Sequence[str],
+    num_resamples: int = 2000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> dict:
     """Mean of per-sample ``values`` (e.g. paired differences; NaN = not measured) with a
     percentile interval from resampling ``scenarios`` with replacement.
 
@@ -34,5 +40,10 @@ def scenario_bootstrap(values: Sequence[float] | np.ndarray, scenarios: Sequence
     stats = sums[draws].sum(1) / counts[draws].sum(1)
     alpha = (1.0 - confidence) / 2.0
     low, high = np.quantile(stats, [alpha, 1.0 - alpha])
-    return {"mean": float(sums.sum() / counts.sum()), "low": float(low), "high": float(high),
-            "num_samples": int(counts.sum()), "num_scenarios": int(G)}
+    return {
+        "mean": float(sums.sum() / counts.sum()),
+        "low": float(low),
+        "high": float(high),
+        "num_samples": int(counts.sum()),
+        "num_scenarios": int(G),
+    }

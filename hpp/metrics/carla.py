@@ -15,6 +15,7 @@ Infraction models (they differ by version; pick the one the benchmark used):
   vehicle 0.7, static 0.6, red light 0.4, stop 0.25, scenario timeout 0.4, yield 0.4, min speed
   ``0.4 (1 - pct/100)`` each.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -25,17 +26,43 @@ from torchmetrics import Metric
 
 from hpp.metrics._common import safe_div
 
-INFRACTIONS = ("collision_pedestrian", "collision_vehicle", "collision_static", "red_light",
-               "stop_sign", "scenario_timeout", "yield_emergency")
+INFRACTIONS = (
+    "collision_pedestrian",
+    "collision_vehicle",
+    "collision_static",
+    "red_light",
+    "stop_sign",
+    "scenario_timeout",
+    "yield_emergency",
+)
 
 MULTIPLICATIVE = {
-    "1.0": {"collision_pedestrian": 0.50, "collision_vehicle": 0.60, "collision_static": 0.65,
-            "red_light": 0.70, "stop_sign": 0.80},
-    "2.0": {"collision_pedestrian": 0.50, "collision_vehicle": 0.60, "collision_static": 0.65,
-            "red_light": 0.70, "stop_sign": 0.80, "scenario_timeout": 0.70, "yield_emergency": 0.70},
+    "1.0": {
+        "collision_pedestrian": 0.50,
+        "collision_vehicle": 0.60,
+        "collision_static": 0.65,
+        "red_light": 0.70,
+        "stop_sign": 0.80,
+    },
+    "2.0": {
+        "collision_pedestrian": 0.50,
+        "collision_vehicle": 0.60,
+        "collision_static": 0.65,
+        "red_light": 0.70,
+        "stop_sign": 0.80,
+        "scenario_timeout": 0.70,
+        "yield_emergency": 0.70,
+    },
 }
-ADDITIVE_21 = {"collision_pedestrian": 1.0, "collision_vehicle": 0.7, "collision_static": 0.6,
-               "red_light": 0.4, "stop_sign": 0.25, "scenario_timeout": 0.4, "yield_emergency": 0.4}
+ADDITIVE_21 = {
+    "collision_pedestrian": 1.0,
+    "collision_vehicle": 0.7,
+    "collision_static": 0.6,
+    "red_light": 0.4,
+    "stop_sign": 0.25,
+    "scenario_timeout": 0.4,
+    "yield_emergency": 0.4,
+}
 
 
 @dataclass
@@ -49,6 +76,7 @@ class RouteRecord:
         min_speed_pcts: for each min-speed infraction, the percent of the required speed reached
             (leaderboard 2.x only).
     """
+
     route_completion: float
     infractions: Mapping[str, int] = field(default_factory=dict)
     outside_lanes_pct: float = 0.0
@@ -64,7 +92,9 @@ def infraction_score(route: RouteRecord, version: str = "1.0") -> float:
         score = 1.0
         for name, coef in MULTIPLICATIVE[version].items():
             score *= coef ** int(route.infractions.get(name, 0))
-        if version == "1.0" and route.infractions.get("scenario_timeout", 0) + route.infractions.get("yield_emergency", 0):
+        if version == "1.0" and route.infractions.get("scenario_timeout", 0) + route.infractions.get(
+            "yield_emergency", 0
+        ):
             raise ValueError("scenario_timeout / yield_emergency do not exist in leaderboard 1.0")
         if version == "2.0":
             for pct in route.min_speed_pcts:
@@ -91,6 +121,7 @@ def driving_score(routes: Sequence[RouteRecord], version: str = "1.0") -> dict[s
 
 class DrivingScore(Metric):
     """Mean per-route DS / RC / IS over all updated routes (sums, DDP-reducible)."""
+
     full_state_update = False
     higher_is_better = True
 
@@ -109,6 +140,8 @@ class DrivingScore(Metric):
             self.count += 1
 
     def compute(self) -> dict[str, torch.Tensor]:
-        return {"driving_score": safe_div(self.ds, self.count),
-                "route_completion": safe_div(self.rc, self.count),
-                "infraction_score": safe_div(self.is_, self.count)}
+        return {
+            "driving_score": safe_div(self.ds, self.count),
+            "route_completion": safe_div(self.rc, self.count),
+            "infraction_score": safe_div(self.is_, self.count),
+        }

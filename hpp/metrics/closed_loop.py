@@ -8,6 +8,7 @@ heading ``traj[:-1, 2]``; its open-loop ``test_utils`` uses ``traj[1:, 2]``), an
 to the logged expert at 3/5/8 s (steps 29/49/79 at 10 Hz, the executed trajectory padded with its
 last point when the episode ended early). DIPP's code uses 3/5/10 s; HPP reports 3/5/8 s.
 """
+
 from __future__ import annotations
 
 from typing import Sequence
@@ -21,9 +22,15 @@ from hpp.metrics.planning import dynamics
 CLOSED_LOOP_SECONDS = (3.0, 5.0, 8.0)
 
 
-def closed_loop_statistics(executed: ArrayLike, log: ArrayLike, collision: bool, off_route: bool,
-                           dt: float = 0.1, seconds: Sequence[float] = CLOSED_LOOP_SECONDS,
-                           heading_from: str = "previous") -> dict[str, float]:
+def closed_loop_statistics(
+    executed: ArrayLike,
+    log: ArrayLike,
+    collision: bool,
+    off_route: bool,
+    dt: float = 0.1,
+    seconds: Sequence[float] = CLOSED_LOOP_SECONDS,
+    heading_from: str = "previous",
+) -> dict[str, float]:
     """Statistics of one episode.
 
     Args:
@@ -36,9 +43,12 @@ def closed_loop_statistics(executed: ArrayLike, log: ArrayLike, collision: bool,
     """
     ex, lg = as_tensor(executed), as_tensor(log)
     seg = torch.diff(ex[:, :2], dim=0)
-    out = {"progress": to_float(torch.linalg.vector_norm(seg, dim=-1).sum()),
-           "collision": float(bool(collision)), "off_route": float(bool(off_route)),
-           "success": float(not collision and not off_route)}
+    out = {
+        "progress": to_float(torch.linalg.vector_norm(seg, dim=-1).sum()),
+        "collision": float(bool(collision)),
+        "off_route": float(bool(off_route)),
+        "success": float(not collision and not off_route),
+    }
     if ex.shape[0] >= 4:
         out.update({k: to_float(v) for k, v in dynamics(ex, dt, heading_from).items()})
     else:
@@ -54,17 +64,19 @@ def closed_loop_statistics(executed: ArrayLike, log: ArrayLike, collision: bool,
 class ClosedLoopMetrics(Metric):
     """Means over episodes of :func:`closed_loop_statistics` (``update(stats: dict)`` per episode,
     or a list of them). Horizons missing in an episode are not counted for it."""
+
     full_state_update = False
 
     def __init__(self, seconds: Sequence[float] = CLOSED_LOOP_SECONDS, **kwargs):
         super().__init__(**kwargs)
-        self.keys = ["progress", "acc", "jerk", "lat_acc", "success", "collision", "off_route"] + \
-            [f"l2_{s:g}s" for s in seconds]
+        self.keys = ["progress", "acc", "jerk", "lat_acc", "success", "collision", "off_route"] + [
+            f"l2_{s:g}s" for s in seconds
+        ]
         self.add_state("total", torch.zeros(len(self.keys), dtype=torch.float64), dist_reduce_fx="sum")
         self.add_state("count", torch.zeros(len(self.keys), dtype=torch.float64), dist_reduce_fx="sum")
 
     def update(self, stats) -> None:
-        for st in ([stats] if isinstance(stats, dict) else stats):
+        for st in [stats] if isinstance(stats, dict) else stats:
             vals = torch.tensor([st.get(k, float("nan")) for k in self.keys], dtype=torch.float64)
             ok = ~torch.isnan(vals)
             self.total += torch.where(ok, vals, torch.zeros_like(vals))

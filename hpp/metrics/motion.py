@@ -31,6 +31,7 @@ Conventions:
   exact semantics (raw confidences, bucket priorities, overlap rate, per-type breakdowns) are in
   :mod:`hpp.metrics.womd`, which ``hpp eval`` uses and which is cross-checked against the op.
 """
+
 from __future__ import annotations
 
 import math
@@ -49,14 +50,23 @@ WAYMO_SPEED_SCALES = (0.5, 1.0)
 WAYMO_MAX_PREDICTIONS = 6
 
 # ClassifyTrack buckets (motion_metrics_utils.cc after 62b97ad, 2024-03-18).
-TRAJECTORY_TYPES = ("STATIONARY", "STRAIGHT", "STRAIGHT_LEFT", "STRAIGHT_RIGHT", "LEFT_U_TURN",
-                    "LEFT_TURN", "RIGHT_U_TURN", "RIGHT_TURN")
+TRAJECTORY_TYPES = (
+    "STATIONARY",
+    "STRAIGHT",
+    "STRAIGHT_LEFT",
+    "STRAIGHT_RIGHT",
+    "LEFT_U_TURN",
+    "LEFT_TURN",
+    "RIGHT_U_TURN",
+    "RIGHT_TURN",
+)
 _STATIONARY, _STRAIGHT, _STRAIGHT_LEFT, _STRAIGHT_RIGHT, _LEFT_U, _LEFT, _RIGHT_U, _RIGHT = range(8)
 
 
 # ---------------------------------------------------------------------------------------------
 # Core tensor helpers
 # ---------------------------------------------------------------------------------------------
+
 
 def _distances(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     """``pred (..., A, M, T, 2)``, ``gt (..., A, T, 2)`` -> L2 ``(..., A, M, T)``."""
@@ -86,8 +96,7 @@ def final_index(valid: torch.Tensor, final_step: str = "last_valid") -> tuple[to
     return idx.clamp_min(0), idx >= 0
 
 
-def per_mode_fde(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor,
-                 final_step: str = "last_valid"):
+def per_mode_fde(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, final_step: str = "last_valid"):
     """-> (FDE ``(..., A, M)``, agent measurable ``(..., A)``)."""
     d = _distances(pred, gt)  # (..., A, M, T)
     idx, ok = final_index(valid, final_step)
@@ -121,6 +130,7 @@ def _joint(err: torch.Tensor, ok: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
 # Functional forms
 # ---------------------------------------------------------------------------------------------
 
+
 def min_ade(pred: ArrayLike, gt: ArrayLike, valid: ArrayLike | None = None) -> float:
     """Marginal minADE: ``mean_a min_m mean_{t valid} ||pred[a,m,t] - gt[a,t]||``.
 
@@ -134,8 +144,7 @@ def min_ade(pred: ArrayLike, gt: ArrayLike, valid: ArrayLike | None = None) -> f
     return to_float(safe_div(s, n))
 
 
-def min_fde(pred: ArrayLike, gt: ArrayLike, valid: ArrayLike | None = None,
-            final_step: str = "last_valid") -> float:
+def min_fde(pred: ArrayLike, gt: ArrayLike, valid: ArrayLike | None = None, final_step: str = "last_valid") -> float:
     """Marginal minFDE: per agent the best mode's error at its last valid step, mean over agents
     with a valid step (NaN if none). ``final_step="last"``: at step ``T-1`` only (WOMD/ViP3D)."""
     p, g, v = _prep(pred, gt, valid)
@@ -151,16 +160,16 @@ def joint_ade(pred: ArrayLike, gt: ArrayLike, valid: ArrayLike | None = None) ->
     return to_float(val) if bool(ok) else math.nan
 
 
-def joint_fde(pred: ArrayLike, gt: ArrayLike, valid: ArrayLike | None = None,
-              final_step: str = "last_valid") -> float:
+def joint_fde(pred: ArrayLike, gt: ArrayLike, valid: ArrayLike | None = None, final_step: str = "last_valid") -> float:
     """JFDE / joint minFDE: ``min_m mean_a FDE[a, m]`` (shared mode index)."""
     p, g, v = _prep(pred, gt, valid)
     val, ok = _joint(*per_mode_fde(p, g, v, final_step))
     return to_float(val) if bool(ok) else math.nan
 
 
-def top_mode_ade_fde(pred: ArrayLike, scores: ArrayLike, gt: ArrayLike,
-                     valid: ArrayLike | None = None, convention: str = "masked") -> tuple[float, float]:
+def top_mode_ade_fde(
+    pred: ArrayLike, scores: ArrayLike, gt: ArrayLike, valid: ArrayLike | None = None, convention: str = "masked"
+) -> tuple[float, float]:
     """ADE/FDE of each agent's top-scored mode, averaged over agents (GameFormer/DIPP
     ``check_agent_prediction``; they keep only neighbours valid at the first future step).
 
@@ -193,6 +202,7 @@ def top_mode_ade_fde(pred: ArrayLike, scores: ArrayLike, gt: ArrayLike,
 # WOMD motion challenge
 # ---------------------------------------------------------------------------------------------
 
+
 def waymo_speed_scale(speed: torch.Tensor) -> torch.Tensor:
     """Threshold scale from the current speed: 0.5 below 1.4 m/s, 1.0 above 11 m/s, linear
     between (``motion_metrics.cc``)."""
@@ -202,9 +212,14 @@ def waymo_speed_scale(speed: torch.Tensor) -> torch.Tensor:
     return s_lo + (s_hi - s_lo) * frac
 
 
-def waymo_is_match(pred_xy: torch.Tensor, gt_xy: torch.Tensor, gt_heading: torch.Tensor,
-                   speed: torch.Tensor, lateral_threshold: float,
-                   longitudinal_threshold: float) -> torch.Tensor:
+def waymo_is_match(
+    pred_xy: torch.Tensor,
+    gt_xy: torch.Tensor,
+    gt_heading: torch.Tensor,
+    speed: torch.Tensor,
+    lateral_threshold: float,
+    longitudinal_threshold: float,
+) -> torch.Tensor:
     """WOMD ``IsMatch``: displacement rotated into the GT heading, ``|lat| <= s*thr_lat`` and
     ``|lon| <= s*thr_lon`` with ``s`` = :func:`waymo_speed_scale` of ``speed``. All args
     broadcast (positions with a trailing 2)."""
@@ -216,9 +231,15 @@ def waymo_is_match(pred_xy: torch.Tensor, gt_xy: torch.Tensor, gt_heading: torch
     return (lat.abs() <= scale * lateral_threshold) & (lon.abs() <= scale * longitudinal_threshold)
 
 
-def classify_trajectory(start_xy: torch.Tensor, start_heading: torch.Tensor, start_vel: torch.Tensor,
-                        end_xy: torch.Tensor, end_heading: torch.Tensor, end_vel: torch.Tensor,
-                        merge_right_u_turn: bool = True) -> torch.Tensor:
+def classify_trajectory(
+    start_xy: torch.Tensor,
+    start_heading: torch.Tensor,
+    start_vel: torch.Tensor,
+    end_xy: torch.Tensor,
+    end_heading: torch.Tensor,
+    end_vel: torch.Tensor,
+    merge_right_u_turn: bool = True,
+) -> torch.Tensor:
     """WOMD ``ClassifyTrack`` (2024 thresholds), vectorised: start = current state, end = last
     valid future state. Returns indices into :data:`TRAJECTORY_TYPES` (right U-turn mapped to
     right turn when ``merge_right_u_turn``, as the mAP does)."""
@@ -228,17 +249,17 @@ def classify_trajectory(start_xy: torch.Tensor, start_heading: torch.Tensor, sta
     c, s = torch.cos(start_heading), torch.sin(start_heading)
     dx = delta[..., 0] * c + delta[..., 1] * s
     dy = -delta[..., 0] * s + delta[..., 1] * c
-    max_speed = torch.maximum(torch.linalg.vector_norm(start_vel, dim=-1),
-                              torch.linalg.vector_norm(end_vel, dim=-1))
+    max_speed = torch.maximum(torch.linalg.vector_norm(start_vel, dim=-1), torch.linalg.vector_norm(end_vel, dim=-1))
     right_u = _RIGHT if merge_right_u_turn else _RIGHT_U
     out = torch.full(disp.shape, _LEFT, dtype=torch.int64, device=disp.device)
     out = torch.where(dx < 0.0, torch.full_like(out, _LEFT_U), out)
-    out = torch.where(dy < 0, torch.where(dx < 0.0, torch.full_like(out, right_u),
-                                          torch.full_like(out, _RIGHT)), out)
+    out = torch.where(dy < 0, torch.where(dx < 0.0, torch.full_like(out, right_u), torch.full_like(out, _RIGHT)), out)
     straight = dh.abs() < math.pi / 6
-    straight_type = torch.where(dy.abs() < 2.5, torch.full_like(out, _STRAIGHT),
-                                torch.where(dy < 0, torch.full_like(out, _STRAIGHT_RIGHT),
-                                            torch.full_like(out, _STRAIGHT_LEFT)))
+    straight_type = torch.where(
+        dy.abs() < 2.5,
+        torch.full_like(out, _STRAIGHT),
+        torch.where(dy < 0, torch.full_like(out, _STRAIGHT_RIGHT), torch.full_like(out, _STRAIGHT_LEFT)),
+    )
     out = torch.where(straight, straight_type, out)
     return torch.where((max_speed < 2.0) & (disp < 3.0), torch.full_like(out, _STATIONARY), out)
 
@@ -262,11 +283,18 @@ def average_precision(scores: torch.Tensor, is_tp: torch.Tensor, num_gt: int) ->
     return float(((recall - prev) * precision).sum())
 
 
-def waymo_motion_step_stats(pred: torch.Tensor, scores: torch.Tensor, gt_xy: torch.Tensor,
-                            gt_heading: torch.Tensor, gt_valid: torch.Tensor,
-                            current_speed: torch.Tensor, step: int, lateral_threshold: float,
-                            longitudinal_threshold: float,
-                            max_predictions: int = WAYMO_MAX_PREDICTIONS) -> dict[str, torch.Tensor]:
+def waymo_motion_step_stats(
+    pred: torch.Tensor,
+    scores: torch.Tensor,
+    gt_xy: torch.Tensor,
+    gt_heading: torch.Tensor,
+    gt_valid: torch.Tensor,
+    current_speed: torch.Tensor,
+    step: int,
+    lateral_threshold: float,
+    longitudinal_threshold: float,
+    max_predictions: int = WAYMO_MAX_PREDICTIONS,
+) -> dict[str, torch.Tensor]:
     """Per-prediction WOMD statistics at one measurement step.
 
     Args (``N`` joint predictions of ``A`` agents each; ``A = 1`` for marginal prediction):
@@ -278,10 +306,10 @@ def waymo_motion_step_stats(pred: torch.Tensor, scores: torch.Tensor, gt_xy: tor
         (later matches dropped: False and excluded via ``mode_keep_soft``).
     """
     m_keep = min(max_predictions, pred.shape[1])
-    norm = scores / scores.sum(-1, keepdim=True).where(scores.sum(-1, keepdim=True) != 0,
-                                                       torch.ones_like(scores[:, :1]))
-    norm = torch.where(scores.sum(-1, keepdim=True) == 0,
-                       torch.full_like(scores, 1.0 / scores.shape[1]), norm)
+    norm = scores / scores.sum(-1, keepdim=True).where(
+        scores.sum(-1, keepdim=True) != 0, torch.ones_like(scores[:, :1])
+    )
+    norm = torch.where(scores.sum(-1, keepdim=True) == 0, torch.full_like(scores, 1.0 / scores.shape[1]), norm)
     order = torch.argsort(-norm, dim=-1, stable=True)[:, :m_keep]
     sc = torch.gather(norm, 1, order)
     pr = torch.gather(pred, 1, order.view(*order.shape, 1, 1, 1).expand(-1, -1, *pred.shape[2:]))
@@ -294,30 +322,56 @@ def waymo_motion_step_stats(pred: torch.Tensor, scores: torch.Tensor, gt_xy: tor
     ade = ade_nam.mean(1).amin(-1)
     valid_s = gt_valid[..., step].all(-1)  # (N,)
     fde = d[..., step].mean(1).amin(-1)
-    match_am = waymo_is_match(pr[..., step, :].transpose(1, 2), gt_xy[..., step, :].unsqueeze(-2),
-                              gt_heading[..., step].unsqueeze(-1), current_speed.unsqueeze(-1),
-                              lateral_threshold, longitudinal_threshold)  # (N, A, M)
+    match_am = waymo_is_match(
+        pr[..., step, :].transpose(1, 2),
+        gt_xy[..., step, :].unsqueeze(-2),
+        gt_heading[..., step].unsqueeze(-1),
+        current_speed.unsqueeze(-1),
+        lateral_threshold,
+        longitudinal_threshold,
+    )  # (N, A, M)
     match = match_am.all(1)  # (N, M): every agent of the joint prediction matches
     miss = ~match.any(-1)
     first = match & (match.cumsum(-1) == 1)
-    return {"ade": ade, "ade_ok": ade_ok, "fde": fde, "fde_ok": valid_s, "miss": miss,
-            "mode_scores": sc, "mode_tp": first, "mode_keep_soft": ~match | first}
+    return {
+        "ade": ade,
+        "ade_ok": ade_ok,
+        "fde": fde,
+        "fde_ok": valid_s,
+        "miss": miss,
+        "mode_scores": sc,
+        "mode_tp": first,
+        "mode_keep_soft": ~match | first,
+    }
 
 
-def waymo_motion_metrics(pred: ArrayLike, scores: ArrayLike, gt_xy: ArrayLike, gt_heading: ArrayLike,
-                         gt_valid: ArrayLike, current_speed: ArrayLike, trajectory_type: ArrayLike | None,
-                         measure_steps: Sequence[int],
-                         thresholds: Sequence[tuple[float, float]] = tuple(WAYMO_MISS_THRESHOLDS.values()),
-                         max_predictions: int = WAYMO_MAX_PREDICTIONS) -> dict[str, list[float]]:
+def waymo_motion_metrics(
+    pred: ArrayLike,
+    scores: ArrayLike,
+    gt_xy: ArrayLike,
+    gt_heading: ArrayLike,
+    gt_valid: ArrayLike,
+    current_speed: ArrayLike,
+    trajectory_type: ArrayLike | None,
+    measure_steps: Sequence[int],
+    thresholds: Sequence[tuple[float, float]] = tuple(WAYMO_MISS_THRESHOLDS.values()),
+    max_predictions: int = WAYMO_MAX_PREDICTIONS,
+) -> dict[str, list[float]]:
     """WOMD minADE / minFDE / miss rate / mAP / soft mAP at each measurement step, on one set of
     predictions treated as the whole dataset. Arguments as in :func:`waymo_motion_step_stats`;
     ``trajectory_type (N,)`` from :func:`classify_trajectory` (None: no mAP); ``thresholds``
     (lateral, longitudinal) per measurement step. Challenge at 2 Hz: ``measure_steps=(5, 9, 15)``.
     Returns ``{metric: [value per step]}`` (NaN where nothing was measurable)."""
     metric = WaymoMotionMetrics(measure_steps, thresholds, max_predictions)
-    metric.update(as_tensor(pred), as_tensor(scores), as_tensor(gt_xy), as_tensor(gt_heading),
-                  as_bool(gt_valid), as_tensor(current_speed),
-                  None if trajectory_type is None else as_tensor(trajectory_type, torch.int64))
+    metric.update(
+        as_tensor(pred),
+        as_tensor(scores),
+        as_tensor(gt_xy),
+        as_tensor(gt_heading),
+        as_bool(gt_valid),
+        as_tensor(current_speed),
+        None if trajectory_type is None else as_tensor(trajectory_type, torch.int64),
+    )
     return {k: [to_float(x) for x in v.reshape(-1)] for k, v in metric.compute().items()}
 
 
@@ -363,8 +417,9 @@ def heading_from_positions(xy: torch.Tensor) -> torch.Tensor:
     return torch.cat([first, mid, last], -1)
 
 
-def overlap_flags(top_xy: ArrayLike, size: ArrayLike, other_boxes: ArrayLike, other_valid: ArrayLike,
-                  step: int) -> torch.Tensor:
+def overlap_flags(
+    top_xy: ArrayLike, size: ArrayLike, other_boxes: ArrayLike, other_valid: ArrayLike, step: int
+) -> torch.Tensor:
     """WOMD overlap of the highest-confidence mode up to (and including) ``step``.
 
     Args:
@@ -385,6 +440,7 @@ def overlap_flags(top_xy: ArrayLike, size: ArrayLike, other_boxes: ArrayLike, ot
 # ---------------------------------------------------------------------------------------------
 # torchmetrics classes
 # ---------------------------------------------------------------------------------------------
+
 
 class _SumCount(Metric):
     full_state_update = False
@@ -463,11 +519,16 @@ class WaymoMotionMetrics(Metric):
     predictions the bucket is the first agent's trajectory type **[unverified against
     motion_metrics.cc, which was not available]**.
     """
+
     full_state_update = False
 
-    def __init__(self, measure_steps: Sequence[int],
-                 thresholds: Sequence[tuple[float, float]] = tuple(WAYMO_MISS_THRESHOLDS.values()),
-                 max_predictions: int = WAYMO_MAX_PREDICTIONS, **kwargs):
+    def __init__(
+        self,
+        measure_steps: Sequence[int],
+        thresholds: Sequence[tuple[float, float]] = tuple(WAYMO_MISS_THRESHOLDS.values()),
+        max_predictions: int = WAYMO_MAX_PREDICTIONS,
+        **kwargs,
+    ):
         super().__init__(**kwargs)
         if len(measure_steps) != len(thresholds):
             raise ValueError("one (lateral, longitudinal) threshold pair per measurement step")
@@ -477,18 +538,17 @@ class WaymoMotionMetrics(Metric):
         k = len(self.measure_steps)
         for name in ("ade_sum", "ade_count", "fde_sum", "fde_count", "miss_sum"):
             self.add_state(name, torch.zeros(k, dtype=torch.float64), dist_reduce_fx="sum")
-        self.add_state("num_gt", torch.zeros(k, len(TRAJECTORY_TYPES), dtype=torch.float64),
-                       dist_reduce_fx="sum")
+        self.add_state("num_gt", torch.zeros(k, len(TRAJECTORY_TYPES), dtype=torch.float64), dist_reduce_fx="sum")
         for name in ("sample_score", "sample_tp", "sample_keep_soft", "sample_type", "sample_step"):
             self.add_state(name, [], dist_reduce_fx="cat")
 
-    def update(self, pred, scores, gt_xy, gt_heading, gt_valid, current_speed,
-               trajectory_type=None) -> None:
+    def update(self, pred, scores, gt_xy, gt_heading, gt_valid, current_speed, trajectory_type=None) -> None:
         pred, scores, gt_xy = as_tensor(pred), as_tensor(scores), as_tensor(gt_xy)
         gt_heading, gt_valid, speed = as_tensor(gt_heading), as_bool(gt_valid), as_tensor(current_speed)
         for i, (step, (lat, lon)) in enumerate(zip(self.measure_steps, self.thresholds)):
-            st = waymo_motion_step_stats(pred, scores, gt_xy, gt_heading, gt_valid, speed, step,
-                                         lat, lon, self.max_predictions)
+            st = waymo_motion_step_stats(
+                pred, scores, gt_xy, gt_heading, gt_valid, speed, step, lat, lon, self.max_predictions
+            )
             self.ade_sum[i] += st["ade"][st["ade_ok"]].sum()
             self.ade_count[i] += st["ade_ok"].sum()
             ok = st["fde_ok"]
@@ -507,9 +567,11 @@ class WaymoMotionMetrics(Metric):
                 self.sample_step.append(torch.full((int(ok.sum()) * m,), float(i), dtype=torch.float64))
 
     def compute(self) -> dict[str, torch.Tensor]:
-        out = {"minADE": safe_div(self.ade_sum, self.ade_count),
-               "minFDE": safe_div(self.fde_sum, self.fde_count),
-               "miss_rate": safe_div(self.miss_sum, self.fde_count)}
+        out = {
+            "minADE": safe_div(self.ade_sum, self.ade_count),
+            "minFDE": safe_div(self.fde_sum, self.fde_count),
+            "miss_rate": safe_div(self.miss_sum, self.fde_count),
+        }
         if self.num_gt.sum() > 0:
             cat = lambda x: torch.cat(x) if isinstance(x, list) else x  # noqa: E731
             score, tp = cat(self.sample_score), cat(self.sample_tp) > 0.5

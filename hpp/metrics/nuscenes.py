@@ -21,8 +21,8 @@ Planning (UniAD ``planning_metrics.py``, VAD ``metric_stp3.py``):
   sampling here replaces ``skimage.draw.polygon``, so single boundary cells may differ.
 
 Occupancy (FIERY ``metrics.py``, byte-identical in UniAD): IoU with TP/FP/FN summed over all
-pixels, frames and samples; VPQ with IoU > 0.5 matching (the code's IoU is ``(inter + 1e-9) / (union + 1e-9)``, so an IoU of exactly 0.5
-matches), temporal consistency (a GT instance
+pixels, frames and samples; VPQ with IoU > 0.5 matching (the code's IoU is
+``(inter + 1e-9) / (union + 1e-9)``, so an IoU of exactly 0.5 matches), temporal consistency (a GT instance
 matched to a different predicted id than before counts as FN + FP and the mapping is updated),
 FP = unmatched predicted instances with non-zero area in the crop, global sums and
 ``PQ = iou_sum / max(TP + FP/2 + FN/2, 1)``. Ranges: near 30 x 30 m, far 100 x 100 m
@@ -37,6 +37,7 @@ valid at the last step)`` with hits = matched agents that do not miss. **UniAD's
 errors go through nuScenes ``calc_tp`` (interpolated over recall), and
 ``EPA = (N_tp - 0.5 N_det_fp) / N_gt`` without clipping; not implemented here.
 """
+
 from __future__ import annotations
 
 import math
@@ -57,8 +58,7 @@ NEAR_RANGE_M = 30.0
 FAR_RANGE_M = 100.0
 
 
-def _ego_box_offsets(grid: dict, length: float, width: float, offset: float,
-                     device=None) -> torch.Tensor:
+def _ego_box_offsets(grid: dict, length: float, width: float, offset: float, device=None) -> torch.Tensor:
     """Cell offsets ``(P, 2)`` [d_row, d_col] of the axis-aligned ego box relative to the ego's
     cell (cell centres inside the box)."""
     ppm = grid["pixels_per_meter"]
@@ -73,9 +73,14 @@ def _ego_box_offsets(grid: dict, length: float, width: float, offset: float,
     return torch.stack([rr[inside], cc[inside]], -1)
 
 
-def box_collision_steps(traj_xy: torch.Tensor, occupancy: torch.Tensor, grid: dict,
-                        length: float = UNIAD_EGO_LENGTH, width: float = UNIAD_EGO_WIDTH,
-                        offset: float = UNIAD_EGO_OFFSET) -> tuple[torch.Tensor, torch.Tensor]:
+def box_collision_steps(
+    traj_xy: torch.Tensor,
+    occupancy: torch.Tensor,
+    grid: dict,
+    length: float = UNIAD_EGO_LENGTH,
+    width: float = UNIAD_EGO_WIDTH,
+    offset: float = UNIAD_EGO_OFFSET,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """UniAD ``evaluate_single_coll`` on our grid, batched.
 
     Args:
@@ -94,7 +99,7 @@ def box_collision_steps(traj_xy: torch.Tensor, occupancy: torch.Tensor, grid: di
     cc = col.unsqueeze(-1) + off[:, 1]
     inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
     flat = occ.reshape(b, t, h * w)
-    idx = (rr.clamp(0, h - 1) * w + cc.clamp(0, w - 1))
+    idx = rr.clamp(0, h - 1) * w + cc.clamp(0, w - 1)
     box = (torch.gather(flat, -1, idx) & inside).any(-1)
     cidx = row.clamp(0, h - 1) * w + col.clamp(0, w - 1)
     centre = torch.gather(flat, -1, cidx.unsqueeze(-1)).squeeze(-1)
@@ -122,6 +127,7 @@ class NuScenesPlanningMetric(Metric):
     1/3/5 = 1/2/3 s): ``{"uniad": {"l2": [...], "obj_col": [...], "obj_box_col": [...]},
     "stp3": {...}, "per_step": {...}}``. Rates are fractions (UniAD prints x100).
     """
+
     full_state_update = False
 
     def __init__(self, grid: dict, num_steps: int = 6, horizons: Sequence[int] = (1, 3, 5), **kwargs):
@@ -153,9 +159,15 @@ class NuScenesPlanningMetric(Metric):
         return out
 
 
-def nuscenes_planning(pred_xy: ArrayLike, gt_xy: ArrayLike, gt_mask: ArrayLike, occupancy: ArrayLike,
-                      grid: dict, convention: str = "uniad",
-                      horizons: Sequence[int] = (1, 3, 5)) -> dict[str, list[float]]:
+def nuscenes_planning(
+    pred_xy: ArrayLike,
+    gt_xy: ArrayLike,
+    gt_mask: ArrayLike,
+    occupancy: ArrayLike,
+    grid: dict,
+    convention: str = "uniad",
+    horizons: Sequence[int] = (1, 3, 5),
+) -> dict[str, list[float]]:
     """Functional :class:`NuScenesPlanningMetric` over one batch treated as the dataset, in one
     ``convention`` ("uniad" or "stp3")."""
     if convention not in ("uniad", "stp3"):
@@ -170,18 +182,22 @@ def nuscenes_planning(pred_xy: ArrayLike, gt_xy: ArrayLike, gt_mask: ArrayLike, 
 # Occupancy IoU and VPQ (FIERY)
 # ---------------------------------------------------------------------------------------------
 
+
 def crop_slices(grid: dict, range_m: float) -> tuple[slice, slice]:
     """Rows/cols of a ``range_m x range_m`` square centred on the ego cell (UniAD 200 x 200 at
     0.5 m: 30 m -> cells 70:130, 100 m -> 0:200)."""
     half = int(round(range_m / 2 * grid["pixels_per_meter"]))
     r0, c0 = grid["ego_row"] - half, grid["ego_col"] - half
-    return (slice(max(r0, 0), min(r0 + 2 * half, grid["grid_height"])),
-            slice(max(c0, 0), min(c0 + 2 * half, grid["grid_width"])))
+    return (
+        slice(max(r0, 0), min(r0 + 2 * half, grid["grid_height"])),
+        slice(max(c0, 0), min(c0 + 2 * half, grid["grid_width"])),
+    )
 
 
 class OccupancyIoU(Metric):
     """FIERY ``IntersectionOverUnion`` for the vehicle class: ``TP / (TP + FP + FN)`` over all
     pixels, frames and samples. ``update(pred (…, H, W) bool, gt (…, H, W) bool)``."""
+
     full_state_update = False
     higher_is_better = True
 
@@ -223,6 +239,7 @@ class VPQ(Metric):
     reported VPQ, a fraction), ``sq``, ``rq``. Frames are looped (a sample's id mapping carries
     over); matching inside a frame is vectorised. Matches are unique because IoU > 0.5.
     """
+
     full_state_update = False
     higher_is_better = True
 
@@ -278,6 +295,7 @@ def vpq(pred_instance: ArrayLike, gt_instance: ArrayLike) -> float:
 # Motion (ViP3D)
 # ---------------------------------------------------------------------------------------------
 
+
 class ViP3DMotion(Metric):
     """ViP3D ``prediction_eval.py`` minADE / minFDE / MR / EPA, accumulated over samples.
 
@@ -286,14 +304,13 @@ class ViP3DMotion(Metric):
     Global sums; EPA is computed from the global counts **[unverified whether ViP3D averages per
     sample]**.
     """
+
     full_state_update = False
 
-    def __init__(self, match_threshold: float = 2.0, miss_threshold: float = 2.0,
-                 fp_penalty: float = 0.5, **kwargs):
+    def __init__(self, match_threshold: float = 2.0, miss_threshold: float = 2.0, fp_penalty: float = 0.5, **kwargs):
         super().__init__(**kwargs)
         self.match_threshold, self.miss_threshold, self.fp_penalty = match_threshold, miss_threshold, fp_penalty
-        for n in ("ade_sum", "matched", "fde_sum", "fde_count", "miss_sum", "hits", "unmatched_pred",
-                  "gt_final"):
+        for n in ("ade_sum", "matched", "fde_sum", "fde_count", "miss_sum", "hits", "unmatched_pred", "gt_final"):
             self.add_state(n, torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
 
     def update(self, pred_xy, pred_centre, gt_xy, gt_valid, gt_centre) -> None:
@@ -328,8 +345,9 @@ class ViP3DMotion(Metric):
 
     def compute(self) -> dict[str, torch.Tensor]:
         epa = (self.hits - self.fp_penalty * self.unmatched_pred) / self.gt_final
-        return {"minADE": safe_div(self.ade_sum, self.matched),
-                "minFDE": safe_div(self.fde_sum, self.fde_count),
-                "miss_rate": safe_div(self.miss_sum, self.fde_count),
-                "EPA": torch.where(self.gt_final > 0, epa.clamp_min(0.0),
-                                   torch.tensor(math.nan, dtype=torch.float64))}
+        return {
+            "minADE": safe_div(self.ade_sum, self.matched),
+            "minFDE": safe_div(self.fde_sum, self.fde_count),
+            "miss_rate": safe_div(self.miss_sum, self.fde_count),
+            "EPA": torch.where(self.gt_final > 0, epa.clamp_min(0.0), torch.tensor(math.nan, dtype=torch.float64)),
+        }

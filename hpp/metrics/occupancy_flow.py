@@ -28,6 +28,7 @@ Conventions kept on purpose (do not "simplify"):
   has ground truth scores 0 for that metric, as Waymo's ``_mean([])`` does; set
   ``count_empty_scenarios=False`` on :class:`OccupancyFlowMetrics` to leave such scenarios out.
 """
+
 from __future__ import annotations
 
 from typing import Optional
@@ -44,8 +45,10 @@ NUM_THRESHOLDS = 100
 # Keras interpolated PR-AUC
 # ---------------------------------------------------------------------------------------------
 
-def keras_pr_auc_bucket_counts(pred: torch.Tensor, true: torch.Tensor,
-                               num_thresholds: int = NUM_THRESHOLDS) -> tuple[torch.Tensor, torch.Tensor]:
+
+def keras_pr_auc_bucket_counts(
+    pred: torch.Tensor, true: torch.Tensor, num_thresholds: int = NUM_THRESHOLDS
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-threshold-bucket positive/negative counts, grouped over the leading axis.
 
     Args:
@@ -83,11 +86,11 @@ def keras_pr_auc_from_buckets(tp_bucket: torch.Tensor, fp_bucket: torch.Tensor) 
     prec_slope = divide_no_nan(dtp, dp.clamp_min(0))
     intercept = tp[..., 1:] - prec_slope * p[..., 1:]
     both_pos = (p[..., :-1] > 0) & (p[..., 1:] > 0)
-    ratio = torch.where(both_pos, divide_no_nan(p[..., :-1], p[..., 1:].clamp_min(0)),
-                        torch.ones_like(dp))
+    ratio = torch.where(both_pos, divide_no_nan(p[..., :-1], p[..., 1:].clamp_min(0)), torch.ones_like(dp))
     # log(ratio) is finite where both_pos; elsewhere ratio = 1.
-    increment = divide_no_nan(prec_slope * (dtp + intercept * torch.log(ratio)),
-                              (tp[..., 1:] + fn[..., 1:]).clamp_min(0))
+    increment = divide_no_nan(
+        prec_slope * (dtp + intercept * torch.log(ratio)), (tp[..., 1:] + fn[..., 1:]).clamp_min(0)
+    )
     return increment.sum(-1)
 
 
@@ -192,14 +195,25 @@ def flow_warp(origin_occupancy: ArrayLike, flow: ArrayLike) -> torch.Tensor:
 # Whole-scenario metrics
 # ---------------------------------------------------------------------------------------------
 
-OCC_FLOW_KEYS = ("auc_observed", "auc_occluded", "soft_iou_observed", "soft_iou_occluded",
-                 "epe", "flow_grounded_auc", "flow_grounded_soft_iou")
+OCC_FLOW_KEYS = (
+    "auc_observed",
+    "auc_occluded",
+    "soft_iou_observed",
+    "soft_iou_occluded",
+    "epe",
+    "flow_grounded_auc",
+    "flow_grounded_soft_iou",
+)
 
 
 def occupancy_flow_metrics_batched(
-        true_observed: torch.Tensor, true_occluded: torch.Tensor, true_flow: torch.Tensor,
-        flow_origin_occupancy: torch.Tensor, pred_observed: torch.Tensor,
-        pred_occluded: Optional[torch.Tensor] = None, pred_flow: Optional[torch.Tensor] = None,
+    true_observed: torch.Tensor,
+    true_occluded: torch.Tensor,
+    true_flow: torch.Tensor,
+    flow_origin_occupancy: torch.Tensor,
+    pred_observed: torch.Tensor,
+    pred_occluded: Optional[torch.Tensor] = None,
+    pred_flow: Optional[torch.Tensor] = None,
 ) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
     """Per-scenario Waymo metrics for ``S`` scenarios at once.
 
@@ -245,7 +259,7 @@ def occupancy_flow_metrics_batched(
         out["epe"] = reduce(divide_no_nan(esum, ecount), has_flow)
         warped = flow_warp_torch(as_tensor(flow_origin_occupancy), pflow).reshape(s * k, h * w)
         pred_all = (pobs + (pocc if pocc is not None else 0.0)).clamp(0.0, 1.0)
-        true_all = (tobs | tocc)
+        true_all = tobs | tocc
         grounded = pred_all * warped
         # Argument order fixed in waymo ceb7507: (true_all, flow-grounded prediction).
         out["flow_grounded_auc"] = reduce(_grouped_auc(grounded, true_all), has_flow)
@@ -253,11 +267,15 @@ def occupancy_flow_metrics_batched(
     return out
 
 
-def occupancy_flow_metrics(pred_observed: ArrayLike, true_observed: ArrayLike,
-                           true_occluded: ArrayLike, true_flow: ArrayLike,
-                           flow_origin_occupancy: ArrayLike,
-                           pred_occluded: ArrayLike | None = None,
-                           pred_flow: ArrayLike | None = None) -> dict[str, float]:
+def occupancy_flow_metrics(
+    pred_observed: ArrayLike,
+    true_observed: ArrayLike,
+    true_occluded: ArrayLike,
+    true_flow: ArrayLike,
+    flow_origin_occupancy: ArrayLike,
+    pred_occluded: ArrayLike | None = None,
+    pred_flow: ArrayLike | None = None,
+) -> dict[str, float]:
     """Waymo occupancy-flow metrics of one scenario.
 
     Args (``K`` waypoints, ``H x W`` grid):
@@ -274,8 +292,14 @@ def occupancy_flow_metrics(pred_observed: ArrayLike, true_observed: ArrayLike,
     """
     add = lambda x: None if x is None else as_tensor(x).unsqueeze(0)  # noqa: E731
     res = occupancy_flow_metrics_batched(
-        add(true_observed), add(true_occluded), add(true_flow), add(flow_origin_occupancy),
-        add(pred_observed), add(pred_occluded), add(pred_flow))
+        add(true_observed),
+        add(true_occluded),
+        add(true_flow),
+        add(flow_origin_occupancy),
+        add(pred_observed),
+        add(pred_occluded),
+        add(pred_flow),
+    )
     out: dict[str, float] = {}
     for key, (value, count) in res.items():
         out[key] = to_float(value[0])
@@ -287,6 +311,7 @@ def occupancy_flow_metrics(pred_observed: ArrayLike, true_observed: ArrayLike,
 # torchmetrics classes
 # ---------------------------------------------------------------------------------------------
 
+
 class OccupancyAUC(Metric):
     """Streaming Keras PR-AUC (100 thresholds) pooled over every cell of every update.
 
@@ -294,21 +319,22 @@ class OccupancyAUC(Metric):
     summed (so DDP reduction is a plain sum). For the per-scenario challenge aggregation use
     :class:`OccupancyFlowMetrics`.
     """
+
     full_state_update = False
     higher_is_better = True
 
     def __init__(self, num_thresholds: int = NUM_THRESHOLDS, **kwargs):
         super().__init__(**kwargs)
         self.num_thresholds = num_thresholds
-        self.add_state("tp_bucket", torch.zeros(num_thresholds, dtype=torch.float64),
-                       dist_reduce_fx="sum")
-        self.add_state("fp_bucket", torch.zeros(num_thresholds, dtype=torch.float64),
-                       dist_reduce_fx="sum")
+        self.add_state("tp_bucket", torch.zeros(num_thresholds, dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("fp_bucket", torch.zeros(num_thresholds, dtype=torch.float64), dist_reduce_fx="sum")
 
     def update(self, pred: torch.Tensor, true: torch.Tensor) -> None:
-        tp, fp = keras_pr_auc_bucket_counts(as_tensor(pred, torch.float32, self.device).reshape(1, -1),
-                                            as_bool(true, self.device).reshape(1, -1),
-                                            self.num_thresholds)
+        tp, fp = keras_pr_auc_bucket_counts(
+            as_tensor(pred, torch.float32, self.device).reshape(1, -1),
+            as_bool(true, self.device).reshape(1, -1),
+            self.num_thresholds,
+        )
         self.tp_bucket += tp[0]
         self.fp_bucket += fp[0]
 
@@ -318,6 +344,7 @@ class OccupancyAUC(Metric):
 
 class SoftIoU(Metric):
     """Streaming Waymo soft IoU pooled over every cell of every update (sums of p*g, p, g)."""
+
     full_state_update = False
     higher_is_better = True
 
@@ -339,6 +366,7 @@ class SoftIoU(Metric):
 
 class FlowEPE(Metric):
     """Streaming flow EPE pooled over all cells with non-zero true flow."""
+
     full_state_update = False
     higher_is_better = False
 
@@ -348,8 +376,10 @@ class FlowEPE(Metric):
         self.add_state("count", torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
 
     def update(self, pred_flow: torch.Tensor, true_flow: torch.Tensor) -> None:
-        s, n = _epe_sums(as_tensor(pred_flow, device=self.device).reshape(1, -1, 2),
-                         as_tensor(true_flow, device=self.device).reshape(1, -1, 2))
+        s, n = _epe_sums(
+            as_tensor(pred_flow, device=self.device).reshape(1, -1, 2),
+            as_tensor(true_flow, device=self.device).reshape(1, -1, 2),
+        )
         self.epe_sum += s[0]
         self.count += n[0]
 
@@ -365,6 +395,7 @@ class OccupancyFlowMetrics(Metric):
     ``compute`` returns ``{metric: mean over scenarios}`` for the metrics that were updated
     (NaN if no scenario counted).
     """
+
     full_state_update = False
 
     def __init__(self, count_empty_scenarios: bool = True, **kwargs):
@@ -375,20 +406,28 @@ class OccupancyFlowMetrics(Metric):
             self.add_state(f"{key}_count", torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
             self.add_state(f"{key}_seen", torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
 
-    def update(self, true_observed: torch.Tensor, true_occluded: torch.Tensor,
-               true_flow: torch.Tensor, flow_origin_occupancy: torch.Tensor,
-               pred_observed: torch.Tensor, pred_occluded: Optional[torch.Tensor] = None,
-               pred_flow: Optional[torch.Tensor] = None) -> None:
-        res = occupancy_flow_metrics_batched(true_observed, true_occluded, true_flow,
-                                             flow_origin_occupancy, pred_observed, pred_occluded,
-                                             pred_flow)
+    def update(
+        self,
+        true_observed: torch.Tensor,
+        true_occluded: torch.Tensor,
+        true_flow: torch.Tensor,
+        flow_origin_occupancy: torch.Tensor,
+        pred_observed: torch.Tensor,
+        pred_occluded: Optional[torch.Tensor] = None,
+        pred_flow: Optional[torch.Tensor] = None,
+    ) -> None:
+        res = occupancy_flow_metrics_batched(
+            true_observed, true_occluded, true_flow, flow_origin_occupancy, pred_observed, pred_occluded, pred_flow
+        )
         for key, (value, n_wp) in res.items():
-            counted = torch.ones_like(value, dtype=torch.bool) if self.count_empty_scenarios \
-                else n_wp > 0
+            counted = torch.ones_like(value, dtype=torch.bool) if self.count_empty_scenarios else n_wp > 0
             getattr(self, f"{key}_sum").add_(value[counted].sum().to(self.device))
             getattr(self, f"{key}_count").add_(counted.sum().to(self.device, torch.float64))
             getattr(self, f"{key}_seen").add_(float(value.numel()))
 
     def compute(self) -> dict[str, torch.Tensor]:
-        return {key: safe_div(getattr(self, f"{key}_sum"), getattr(self, f"{key}_count"))
-                for key in OCC_FLOW_KEYS if getattr(self, f"{key}_seen") > 0}
+        return {
+            key: safe_div(getattr(self, f"{key}_sum"), getattr(self, f"{key}_count"))
+            for key in OCC_FLOW_KEYS
+            if getattr(self, f"{key}_seen") > 0
+        }

@@ -12,6 +12,7 @@ Conventions are :class:`EvalSuite`'s (see :mod:`hpp.metrics.suite`) with one exc
 the averaging unit: here each *sample* counts once (its agents are averaged first), where
 ``EvalSuite.min_ade`` pools agents over the split.
 """
+
 from __future__ import annotations
 
 import math
@@ -28,9 +29,14 @@ from hpp.metrics.bootstrap import scenario_bootstrap
 L2_SECONDS = (1.0, 3.0, 5.0)
 
 
-def planning_outcomes(batch: HPPBatch, plan: torch.Tensor, dt: float,
-                      l2_seconds: Sequence[float] = L2_SECONDS, collision_seconds: Sequence[float] = (),
-                      ade: bool = False) -> dict[str, np.ndarray]:
+def planning_outcomes(
+    batch: HPPBatch,
+    plan: torch.Tensor,
+    dt: float,
+    l2_seconds: Sequence[float] = L2_SECONDS,
+    collision_seconds: Sequence[float] = (),
+    ade: bool = False,
+) -> dict[str, np.ndarray]:
     """Per-sample planning outcomes of ``plan (B, T_p, 2)`` against the logged futures.
 
     Keys: ``collision`` (1.0 if the plan collides at any step of its horizon, circle model
@@ -45,8 +51,8 @@ def planning_outcomes(batch: HPPBatch, plan: torch.Tensor, dt: float,
     from hpp.metrics.suite import planning_per_sample
 
     outcome = planning_per_sample(batch, plan)
-    steps = outcome["collision_steps"]                                      # (B, t)
-    l2 = outcome["l2"]                                                      # (B, t), NaN invalid
+    steps = outcome["collision_steps"]  # (B, t)
+    l2 = outcome["l2"]  # (B, t), NaN invalid
     t = l2.shape[1]
     out = {"collision": outcome["collision"].double().numpy()}
     for s in collision_seconds:
@@ -82,7 +88,7 @@ def motion_outcomes(batch: HPPBatch, trajectories: torch.Tensor) -> dict[str, np
     valid = batch.agent_future_valid[:, :, :t].to(torch.bool) & motion_targets(batch)[..., None]
     out = {}
     for name, fn in (("min_ade", per_mode_ade), ("min_fde", per_mode_fde)):
-        err, ok = fn(pred, gt, valid)                                       # (B, N_A, M), (B, N_A)
+        err, ok = fn(pred, gt, valid)  # (B, N_A, M), (B, N_A)
         best = err.amin(-1)
         n = ok.sum(-1)
         total = torch.where(ok, best, torch.zeros_like(best)).sum(-1)
@@ -98,8 +104,9 @@ def occupancy_outcomes(batch: HPPBatch, occupancy: torch.Tensor) -> dict[str, np
     as 0, Waymo's ``_mean([])``; a paired comparison has nothing to compare there)."""
     from hpp.metrics.occupancy_flow import occupancy_flow_metrics_batched
 
-    res = occupancy_flow_metrics_batched(batch.occ_observed, batch.occ_occluded, batch.flow,
-                                         batch.flow_origin_occupancy, occupancy.float())
+    res = occupancy_flow_metrics_batched(
+        batch.occ_observed, batch.occ_occluded, batch.flow, batch.flow_origin_occupancy, occupancy.float()
+    )
     out = {}
     for name, key in (("occ_auc", "auc_observed"), ("occ_iou", "soft_iou_observed")):
         value, n = res[key]
@@ -107,8 +114,12 @@ def occupancy_outcomes(batch: HPPBatch, occupancy: torch.Tensor) -> dict[str, np
     return out
 
 
-def paired_difference(values: Sequence[float] | np.ndarray, baseline: Sequence[float] | np.ndarray,
-                      scenarios: Sequence[str], **bootstrap: float) -> dict:
+def paired_difference(
+    values: Sequence[float] | np.ndarray,
+    baseline: Sequence[float] | np.ndarray,
+    scenarios: Sequence[str],
+    **bootstrap: float,
+) -> dict:
     """Mean of the per-sample ``values - baseline`` (the same samples, in the same order) with
     its scenario-bootstrap interval (:func:`scenario_bootstrap`; ``bootstrap``: its keyword
     arguments). Samples where either side is NaN are left out."""

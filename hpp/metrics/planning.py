@@ -23,6 +23,7 @@
   position differences in the heading frame, ``acc = diff(v_lon)/dt``,
   ``jerk = diff(v_lon, 2)/dt^2``, ``lat_acc = diff(v_lat)/dt``, each as mean ``|.|``.
 """
+
 from __future__ import annotations
 
 import math
@@ -51,10 +52,19 @@ def heading_from_plan(xy: torch.Tensor, start_xy: Optional[torch.Tensor] = None)
 def circle_centres(xyh: torch.Tensor, length: torch.Tensor, width: torch.Tensor):
     """``xyh (..., T, 3)``, ``length/width (...)`` -> centres ``(..., T, 5, 2)`` and circle mask
     ``(..., 5)`` (2 circles below 4 m, 3 up to 8 m, else 5)."""
-    off = ((length - width) / 2).unsqueeze(-1) * torch.tensor([0.0, -1.0, 1.0, -0.5, 0.5],
-                                                              dtype=xyh.dtype, device=xyh.device)
-    mask = torch.stack([length >= 4.0, torch.ones_like(length, dtype=torch.bool),
-                        torch.ones_like(length, dtype=torch.bool), length >= 8.0, length >= 8.0], -1)
+    off = ((length - width) / 2).unsqueeze(-1) * torch.tensor(
+        [0.0, -1.0, 1.0, -0.5, 0.5], dtype=xyh.dtype, device=xyh.device
+    )
+    mask = torch.stack(
+        [
+            length >= 4.0,
+            torch.ones_like(length, dtype=torch.bool),
+            torch.ones_like(length, dtype=torch.bool),
+            length >= 8.0,
+            length >= 8.0,
+        ],
+        -1,
+    )
     c, s = torch.cos(xyh[..., 2]), torch.sin(xyh[..., 2])
     off = off.unsqueeze(-2)  # (..., 1, 5)
     cx = xyh[..., 0:1] + off * c.unsqueeze(-1)
@@ -62,8 +72,13 @@ def circle_centres(xyh: torch.Tensor, length: torch.Tensor, width: torch.Tensor)
     return torch.stack([cx, cy], -1), mask
 
 
-def circle_collision_steps(ego_xyh: torch.Tensor, ego_size: torch.Tensor, other_xyh: torch.Tensor,
-                           other_size: torch.Tensor, other_valid: torch.Tensor) -> torch.Tensor:
+def circle_collision_steps(
+    ego_xyh: torch.Tensor,
+    ego_size: torch.Tensor,
+    other_xyh: torch.Tensor,
+    other_size: torch.Tensor,
+    other_valid: torch.Tensor,
+) -> torch.Tensor:
     """Per-step circle-model collision, batched.
 
     Args:
@@ -80,19 +95,26 @@ def circle_collision_steps(ego_xyh: torch.Tensor, ego_size: torch.Tensor, other_
     return hit.any(1)
 
 
-def circle_collision(ego_xyh: ArrayLike, ego_size: ArrayLike, other_xyh: ArrayLike,
-                     other_size: ArrayLike, other_valid: ArrayLike | None = None) -> bool:
+def circle_collision(
+    ego_xyh: ArrayLike,
+    ego_size: ArrayLike,
+    other_xyh: ArrayLike,
+    other_size: ArrayLike,
+    other_valid: ArrayLike | None = None,
+) -> bool:
     """Whether the ego trajectory ``(T, 3)`` [x, y, heading] with size ``(2,)`` collides with any
     of ``other_xyh (N, T, 3)`` (sizes ``(N, 2)``, validity ``(N, T)``) at any step."""
     o = as_tensor(other_xyh)
     v = torch.ones(o.shape[:-1], dtype=torch.bool) if other_valid is None else as_bool(other_valid)
-    hit = circle_collision_steps(as_tensor(ego_xyh)[None], as_tensor(ego_size)[None], o[None],
-                                 as_tensor(other_size)[None], v[None])
+    hit = circle_collision_steps(
+        as_tensor(ego_xyh)[None], as_tensor(ego_size)[None], o[None], as_tensor(other_size)[None], v[None]
+    )
     return bool(hit.any())
 
 
-def plan_miss(plan_xy: ArrayLike, gt_xy: ArrayLike, gt_valid: ArrayLike | None = None,
-              threshold: float = MISS_THRESHOLD_M) -> torch.Tensor:
+def plan_miss(
+    plan_xy: ArrayLike, gt_xy: ArrayLike, gt_valid: ArrayLike | None = None, threshold: float = MISS_THRESHOLD_M
+) -> torch.Tensor:
     """GameFormer miss: any plan point whose nearest valid GT point is farther than ``threshold``.
     ``plan_xy (..., T, 2)``, ``gt_xy (..., T', 2)``, ``gt_valid (..., T')`` -> ``(...)`` bool
     (False where the GT has no valid point)."""
@@ -111,8 +133,13 @@ def plan_l2_steps(plan_xy: torch.Tensor, gt_xy: torch.Tensor) -> torch.Tensor:
     return torch.linalg.vector_norm(plan_xy[..., :t, :2] - gt_xy[..., :t, :2], dim=-1)
 
 
-def plan_l2_at(plan_xy: ArrayLike, gt_xy: ArrayLike, gt_valid: ArrayLike | None = None,
-               seconds: Sequence[float] = (1.0, 3.0, 5.0), dt: float = 0.1) -> dict[float, float]:
+def plan_l2_at(
+    plan_xy: ArrayLike,
+    gt_xy: ArrayLike,
+    gt_valid: ArrayLike | None = None,
+    seconds: Sequence[float] = (1.0, 3.0, 5.0),
+    dt: float = 0.1,
+) -> dict[float, float]:
     """Plan L2 **at** each horizon (step ``round(s/dt) - 1``: 9/29/49 at 10 Hz), averaged over the
     samples whose GT is valid there. ``plan_xy (B, T, 2)``, ``gt_xy (B, T, 2)``. Horizons past the
     plan are left out of the result."""
@@ -131,9 +158,16 @@ def plan_l2_at(plan_xy: ArrayLike, gt_xy: ArrayLike, gt_valid: ArrayLike | None 
     return out
 
 
-def rasterise_box_mask(xyh: torch.Tensor, length: torch.Tensor, width: torch.Tensor,
-                       grid_height: int, grid_width: int, pixels_per_meter: float,
-                       ego_row: int, ego_col: int) -> torch.Tensor:
+def rasterise_box_mask(
+    xyh: torch.Tensor,
+    length: torch.Tensor,
+    width: torch.Tensor,
+    grid_height: int,
+    grid_width: int,
+    pixels_per_meter: float,
+    ego_row: int,
+    ego_col: int,
+) -> torch.Tensor:
     """Cells whose centre lies inside each oriented box (``skimage.draw.polygon2mask``-like), in
     the :mod:`hpp.config` grid. ``xyh (..., 3)``, ``length/width (...)`` -> ``(..., H, W)`` bool."""
     rows = torch.arange(grid_height, dtype=xyh.dtype, device=xyh.device)
@@ -149,9 +183,15 @@ def rasterise_box_mask(xyh: torch.Tensor, length: torch.Tensor, width: torch.Ten
     return (lon.abs() <= length[..., None, None] / 2) & (lat.abs() <= width[..., None, None] / 2)
 
 
-def occupancy_collision(ego_xyh: ArrayLike, ego_size: ArrayLike, occupancy: ArrayLike,
-                        grid: dict, length_margin: float = 1.0, width_margin: float = 0.5,
-                        min_cells: int = 3) -> torch.Tensor:
+def occupancy_collision(
+    ego_xyh: ArrayLike,
+    ego_size: ArrayLike,
+    occupancy: ArrayLike,
+    grid: dict,
+    length_margin: float = 1.0,
+    width_margin: float = 0.5,
+    min_cells: int = 3,
+) -> torch.Tensor:
     """OPGP raster collision: ego box (length + 1 m, width + 0.5 m) at each waypoint vs the GT
     occupancy (observed + occluded, ego excluded) at that waypoint; collision where more than
     ``min_cells`` cells overlap at any waypoint.
@@ -163,10 +203,16 @@ def occupancy_collision(ego_xyh: ArrayLike, ego_size: ArrayLike, occupancy: Arra
     Returns ``(...)`` bool.
     """
     xyh, size, occ = as_tensor(ego_xyh), as_tensor(ego_size), as_bool(occupancy)
-    mask = rasterise_box_mask(xyh, (size[..., 0] + length_margin).unsqueeze(-1).expand(xyh.shape[:-1]),
-                              (size[..., 1] + width_margin).unsqueeze(-1).expand(xyh.shape[:-1]),
-                              grid["grid_height"], grid["grid_width"], grid["pixels_per_meter"],
-                              grid["ego_row"], grid["ego_col"])
+    mask = rasterise_box_mask(
+        xyh,
+        (size[..., 0] + length_margin).unsqueeze(-1).expand(xyh.shape[:-1]),
+        (size[..., 1] + width_margin).unsqueeze(-1).expand(xyh.shape[:-1]),
+        grid["grid_height"],
+        grid["grid_width"],
+        grid["pixels_per_meter"],
+        grid["ego_row"],
+        grid["ego_col"],
+    )
     overlap = (mask & occ).flatten(-2).sum(-1)
     return (overlap > min_cells).any(-1)
 
@@ -180,16 +226,18 @@ def _route_projection(xy: torch.Tensor, route: torch.Tensor, route_valid: torch.
     return dist, s
 
 
-def off_route(plan_xy: ArrayLike, route: ArrayLike, route_valid: ArrayLike,
-              threshold: float = OFF_ROUTE_THRESHOLD_M) -> torch.Tensor:
+def off_route(
+    plan_xy: ArrayLike, route: ArrayLike, route_valid: ArrayLike, threshold: float = OFF_ROUTE_THRESHOLD_M
+) -> torch.Tensor:
     """DIPP off-route: any plan point more than ``threshold`` from the route polyline points.
     ``plan_xy (B, T, 2)``, ``route (B, R, 5)`` [x, y, heading, curvature, s], ``route_valid (B, R)``."""
     dist, _ = _route_projection(as_tensor(plan_xy)[..., :2], as_tensor(route), as_bool(route_valid))
     return (dist > threshold).any(-1) & as_bool(route_valid).any(-1)
 
 
-def red_light_violation(plan_xy: ArrayLike, route: ArrayLike, route_valid: ArrayLike,
-                        stop_s: ArrayLike, stop_valid: ArrayLike) -> torch.Tensor:
+def red_light_violation(
+    plan_xy: ArrayLike, route: ArrayLike, route_valid: ArrayLike, stop_s: ArrayLike, stop_valid: ArrayLike
+) -> torch.Tensor:
     """DIPP red light: the plan's projection on the route passes the first red-light stop line
     (arc length ``stop_s (B,)``, where ``stop_valid (B,)``). Returns ``(B,)`` bool."""
     _, s = _route_projection(as_tensor(plan_xy)[..., :2], as_tensor(route), as_bool(route_valid))
@@ -212,7 +260,7 @@ def dynamics(traj: ArrayLike, dt: float = 0.1, heading_from: str = "next") -> di
     v_lon = v[..., 0] * c + v[..., 1] * s
     v_lat = v[..., 1] * c - v[..., 0] * s
     acc = torch.diff(v_lon, dim=-1) / dt
-    jerk = torch.diff(v_lon, n=2, dim=-1) / dt ** 2
+    jerk = torch.diff(v_lon, n=2, dim=-1) / dt**2
     lat = torch.diff(v_lat, dim=-1) / dt
     return {"acc": acc.abs().mean(-1), "jerk": jerk.abs().mean(-1), "lat_acc": lat.abs().mean(-1)}
 
@@ -220,6 +268,7 @@ def dynamics(traj: ArrayLike, dt: float = 0.1, heading_from: str = "next") -> di
 # ---------------------------------------------------------------------------------------------
 # torchmetrics classes
 # ---------------------------------------------------------------------------------------------
+
 
 class _Rate(Metric):
     full_state_update = False
@@ -245,8 +294,9 @@ class CollisionRate(_Rate):
     other_xyh (B,N,T,3), other_size (B,N,2), other_valid (B,N,T))``."""
 
     def update(self, ego_xyh, ego_size, other_xyh, other_size, other_valid) -> None:
-        hit = circle_collision_steps(as_tensor(ego_xyh), as_tensor(ego_size), as_tensor(other_xyh),
-                                     as_tensor(other_size), as_bool(other_valid)).any(-1)
+        hit = circle_collision_steps(
+            as_tensor(ego_xyh), as_tensor(ego_size), as_tensor(other_xyh), as_tensor(other_size), as_bool(other_valid)
+        ).any(-1)
         self._add(hit)
 
 
@@ -283,6 +333,7 @@ class FlagRate(_Rate):
 class PlanL2At(Metric):
     """Plan L2 at the given horizons (steps ``round(s/dt) - 1``), averaged over samples whose GT
     is valid at that step. Horizons beyond the plan are NaN (never updated)."""
+
     full_state_update = False
     higher_is_better = False
 
@@ -307,6 +358,7 @@ class PlanL2At(Metric):
 
 class Dynamics(Metric):
     """Mean over samples of DIPP's mean |acc|, |jerk|, |lat acc| (``update(traj (B, T, 3))``)."""
+
     full_state_update = False
 
     def __init__(self, dt: float = 0.1, heading_from: str = "next", **kwargs):

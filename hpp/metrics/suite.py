@@ -28,6 +28,7 @@ Choices (documented here because they decide the numbers):
 Every accumulator is a torchmetrics ``Metric`` with summed states, so ``compute()`` is
 DDP-correct when the suite is updated on every rank.
 """
+
 from __future__ import annotations
 
 import math
@@ -80,8 +81,9 @@ class EvalSuite:
             ``_mean([])``) when True, are skipped when False.
     """
 
-    def __init__(self, data_cfg: DataConfig, miss_threshold: float = MISS_THRESHOLD_M,
-                 count_empty_scenarios: bool = True):
+    def __init__(
+        self, data_cfg: DataConfig, miss_threshold: float = MISS_THRESHOLD_M, count_empty_scenarios: bool = True
+    ):
         self.data_cfg = data_cfg
         self.dt = data_cfg.dt
         self.collision = CollisionRate()
@@ -97,8 +99,16 @@ class EvalSuite:
         self._occ_seen = False
 
     def metrics(self) -> list:
-        return [self.collision, self.plan_miss, self.plan_l2, self.min_ade, self.min_fde, self.jade,
-                self.jfde, self.occupancy] + ([self.womd] if self.womd is not None else [])
+        return [
+            self.collision,
+            self.plan_miss,
+            self.plan_l2,
+            self.min_ade,
+            self.min_fde,
+            self.jade,
+            self.jfde,
+            self.occupancy,
+        ] + ([self.womd] if self.womd is not None else [])
 
     def reset(self) -> None:
         for m in self.metrics():
@@ -106,10 +116,16 @@ class EvalSuite:
         self.num_samples, self._plan_len, self._motion_seen, self._occ_seen = 0, None, False, False
 
     @torch.no_grad()
-    def update(self, batch: HPPBatch, predictions: Optional[torch.Tensor], scores: Optional[torch.Tensor],
-               plan: Optional[torch.Tensor], occupancy_observed: Optional[torch.Tensor] = None,
-               occupancy_occluded: Optional[torch.Tensor] = None,
-               flow: Optional[torch.Tensor] = None) -> None:
+    def update(
+        self,
+        batch: HPPBatch,
+        predictions: Optional[torch.Tensor],
+        scores: Optional[torch.Tensor],
+        plan: Optional[torch.Tensor],
+        occupancy_observed: Optional[torch.Tensor] = None,
+        occupancy_occluded: Optional[torch.Tensor] = None,
+        flow: Optional[torch.Tensor] = None,
+    ) -> None:
         """Add one batch.
 
         Args:
@@ -125,13 +141,24 @@ class EvalSuite:
         if plan is not None:
             self._update_planning(batch, plan.to(torch.float64), fut, fut_valid)
         if predictions is not None:
-            self._update_motion(batch, predictions.to(torch.float64),
-                                None if scores is None else scores.to(torch.float64), fut, fut_valid)
+            self._update_motion(
+                batch,
+                predictions.to(torch.float64),
+                None if scores is None else scores.to(torch.float64),
+                fut,
+                fut_valid,
+            )
         if occupancy_observed is not None:
             self._occ_seen = True
-            self.occupancy.update(batch.occ_observed, batch.occ_occluded, batch.flow,
-                                  batch.flow_origin_occupancy, occupancy_observed, occupancy_occluded,
-                                  flow)
+            self.occupancy.update(
+                batch.occ_observed,
+                batch.occ_occluded,
+                batch.flow,
+                batch.flow_origin_occupancy,
+                occupancy_observed,
+                occupancy_occluded,
+                flow,
+            )
 
     def _update_planning(self, batch, plan, fut, fut_valid) -> None:
         t = min(plan.shape[1], fut.shape[2])
@@ -157,8 +184,9 @@ class EvalSuite:
             config = WaymoMotionConfig.for_horizon(self.dt, batch.agent_history.shape[2], t)
             self.womd = WaymoMotionChallengeMetrics(config)
         elif self.womd.config.track_future_samples != t:
-            raise ValueError(f"motion horizon changed from {self.womd.config.track_future_samples} "
-                             f"to {t} steps between updates")
+            raise ValueError(
+                f"motion horizon changed from {self.womd.config.track_future_samples} to {t} steps between updates"
+            )
         self.womd.update(womd_inputs_from_batch(batch, pred, scores, target, self.womd.config))
 
     def compute(self) -> dict:
@@ -167,8 +195,7 @@ class EvalSuite:
         out: dict = {"num_samples": self.num_samples}
         if self._plan_len is not None:
             l2 = self.plan_l2.compute()
-            plan = {"collision_rate": float(self.collision.compute()),
-                    "miss_rate": float(self.plan_miss.compute())}
+            plan = {"collision_rate": float(self.collision.compute()), "miss_rate": float(self.plan_miss.compute())}
             for i, s in enumerate(PLAN_SECONDS):
                 if step_index(s, self.dt) < self._plan_len:
                     plan[f"l2_{s:g}s"] = float(l2[i])
@@ -178,9 +205,14 @@ class EvalSuite:
             motion = {flat_key(*key): value for key, value in table.items()}
             last = self.womd.config.measure_seconds[-1]
             motion.update({m: table[("ALL", last, m)] for m in WOMD_METRICS})
-            motion.update({"minFDE_last_valid": float(self.min_fde.compute()),
-                           "minADE_all_steps": float(self.min_ade.compute()),
-                           "JADE": float(self.jade.compute()), "JFDE_last_valid": float(self.jfde.compute())})
+            motion.update(
+                {
+                    "minFDE_last_valid": float(self.min_fde.compute()),
+                    "minADE_all_steps": float(self.min_ade.compute()),
+                    "JADE": float(self.jade.compute()),
+                    "JFDE_last_valid": float(self.jfde.compute()),
+                }
+            )
             out["motion"] = motion
         if self._occ_seen:
             out["occupancy"] = {k: float(v) for k, v in self.occupancy.compute().items()}
@@ -203,8 +235,10 @@ def _get(res: Optional[dict], group: str, key: str) -> float:
 
 def _render(title: str, header: list[str], rows: list[list[str]]) -> str:
     widths = [max(len(r[i]) for r in [header] + rows) for i in range(len(header))]
-    line = lambda r: " | ".join(c.ljust(w) if i == 0 else c.rjust(w)  # noqa: E731
-                                for i, (c, w) in enumerate(zip(r, widths)))
+
+    def line(r: list[str]) -> str:
+        return " | ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
+
     sep = "-+-".join("-" * w for w in widths)
     return "\n".join([title, line(header), sep] + [line(r) for r in rows])
 
@@ -235,46 +269,84 @@ def planning_per_sample(batch: HPPBatch, plan: torch.Tensor) -> dict[str, torch.
     plan = plan[:, :t].to(torch.float64)
     steps = circle_collision_steps(*_collision_inputs(batch, plan, fut, fut_valid))
     l2 = (plan - fut[:, 0, :t, :2]).norm(dim=-1)
-    return {"collision": steps.any(-1), "collision_steps": steps,
-            "l2": torch.where(fut_valid[:, 0, :t], l2, torch.full_like(l2, math.nan))}
+    return {
+        "collision": steps.any(-1),
+        "collision_steps": steps,
+        "l2": torch.where(fut_valid[:, 0, :t], l2, torch.full_like(l2, math.nan)),
+    }
 
 
 def format_planning_rows(methods: list[tuple[str, dict]], title: str) -> str:
     """One planning table (collision %, miss %, L2 @1/3/5 s), a row per ``(name, results)``,
     with the sample count."""
-    header = ["Method", "Samples", "Collision rate (%)", "Miss rate (%)", "L2 @1 s", "L2 @3 s",
-              "L2 @5 s"]
-    rows = [[name, str(r.get("num_samples", 0)), _fmt(_get(r, "planning", "collision_rate"), 100, 2),
-             _fmt(_get(r, "planning", "miss_rate"), 100, 2), _fmt(_get(r, "planning", "l2_1s")),
-             _fmt(_get(r, "planning", "l2_3s")), _fmt(_get(r, "planning", "l2_5s"))]
-            for name, r in methods]
+    header = ["Method", "Samples", "Collision rate (%)", "Miss rate (%)", "L2 @1 s", "L2 @3 s", "L2 @5 s"]
+    rows = [
+        [
+            name,
+            str(r.get("num_samples", 0)),
+            _fmt(_get(r, "planning", "collision_rate"), 100, 2),
+            _fmt(_get(r, "planning", "miss_rate"), 100, 2),
+            _fmt(_get(r, "planning", "l2_1s")),
+            _fmt(_get(r, "planning", "l2_3s")),
+            _fmt(_get(r, "planning", "l2_5s")),
+        ]
+        for name, r in methods
+    ]
     return _render(title, header, rows)
 
 
-def format_table(results: dict, baseline: Optional[dict] = None, model_name: str = "HPP",
-                 baseline_name: str = "Constant velocity") -> str:
+def format_table(
+    results: dict, baseline: Optional[dict] = None, model_name: str = "HPP", baseline_name: str = "Constant velocity"
+) -> str:
     """Tables in the layout of the paper's Table 6 (open-loop planning: collision %, miss %,
     planning L2 @1/3/5 s, JADE/JFDE), Table 5 (occupancy flow: AUC-obs., AUC-occ., EPE-f., AUC-FT
     in percent; soft-IoU columns appended) and the WOMD motion table (minADE, minFDE, MR %, OR %,
-    mAP per measurement step and object type), one row per method (``baseline`` as an extra row beside the model's). Groups absent from both results are
-    skipped; missing values print as ``-``."""
+    mAP per measurement step and object type), one row per method (``baseline`` as an extra row
+    beside the model's). Groups absent from both results are skipped; missing values print as ``-``."""
     methods = [(model_name, results)] + ([(baseline_name, baseline)] if baseline is not None else [])
     has = lambda g: any(r is not None and g in r for _, r in methods)  # noqa: E731
-    parts = [f"Samples: {results.get('num_samples', 0)}"
-             + (f" (baseline: {baseline.get('num_samples', 0)})" if baseline is not None else "")]
+    parts = [
+        f"Samples: {results.get('num_samples', 0)}"
+        + (f" (baseline: {baseline.get('num_samples', 0)})" if baseline is not None else "")
+    ]
     if has("planning") or has("motion"):
-        header = ["Method", "Collision rate (%)", "Miss rate (%)", "L2 @1 s", "L2 @3 s", "L2 @5 s",
-                  "JADE", "JFDE (last valid)"]
-        rows = [[name, _fmt(_get(r, "planning", "collision_rate"), 100, 2),
-                 _fmt(_get(r, "planning", "miss_rate"), 100, 2),
-                 _fmt(_get(r, "planning", "l2_1s")), _fmt(_get(r, "planning", "l2_3s")),
-                 _fmt(_get(r, "planning", "l2_5s")), _fmt(_get(r, "motion", "JADE")),
-                 _fmt(_get(r, "motion", "JFDE_last_valid"))] for name, r in methods]
-        parts.append(_render("Open-loop planning (Table 6 layout; planning error and prediction "
-                             "error in m)", header, rows))
+        header = [
+            "Method",
+            "Collision rate (%)",
+            "Miss rate (%)",
+            "L2 @1 s",
+            "L2 @3 s",
+            "L2 @5 s",
+            "JADE",
+            "JFDE (last valid)",
+        ]
+        rows = [
+            [
+                name,
+                _fmt(_get(r, "planning", "collision_rate"), 100, 2),
+                _fmt(_get(r, "planning", "miss_rate"), 100, 2),
+                _fmt(_get(r, "planning", "l2_1s")),
+                _fmt(_get(r, "planning", "l2_3s")),
+                _fmt(_get(r, "planning", "l2_5s")),
+                _fmt(_get(r, "motion", "JADE")),
+                _fmt(_get(r, "motion", "JFDE_last_valid")),
+            ]
+            for name, r in methods
+        ]
+        parts.append(
+            _render("Open-loop planning (Table 6 layout; planning error and prediction error in m)", header, rows)
+        )
     if has("motion"):
-        seconds = sorted({float(m.group(1)) for _, r in methods if r is not None
-                          for k in r.get("motion", {}) for m in [_WOMD_KEY.match(k)] if m})
+        seconds = sorted(
+            {
+                float(m.group(1))
+                for _, r in methods
+                if r is not None
+                for k in r.get("motion", {})
+                for m in [_WOMD_KEY.match(k)]
+                if m
+            }
+        )
         header = ["Method", "Step", "Type", "minADE", "minFDE", "MR (%)", "OR (%)", "mAP", "minFDE (last valid)"]
         rows = []
         for name, r in methods:
@@ -282,23 +354,41 @@ def format_table(results: dict, baseline: Optional[dict] = None, model_name: str
                 for breakdown in BREAKDOWN_TYPES:
                     key = lambda m: flat_key(breakdown, sec, m)  # noqa: E731
                     last_valid = _fmt(_get(r, "motion", "minFDE_last_valid")) if breakdown == "ALL" else ""
-                    rows.append([name, f"{sec:g} s", breakdown, _fmt(_get(r, "motion", key("minADE"))),
-                                 _fmt(_get(r, "motion", key("minFDE"))),
-                                 _fmt(_get(r, "motion", key("miss_rate")), 100, 1),
-                                 _fmt(_get(r, "motion", key("overlap_rate")), 100, 1),
-                                 _fmt(_get(r, "motion", key("mAP"))), last_valid])
-        parts.append(_render("Motion prediction (WOMD official conventions: 2 Hz, measured at the step, "
-                             "targets invalid there left out of minFDE / MR / mAP; m)", header, rows))
+                    rows.append(
+                        [
+                            name,
+                            f"{sec:g} s",
+                            breakdown,
+                            _fmt(_get(r, "motion", key("minADE"))),
+                            _fmt(_get(r, "motion", key("minFDE"))),
+                            _fmt(_get(r, "motion", key("miss_rate")), 100, 1),
+                            _fmt(_get(r, "motion", key("overlap_rate")), 100, 1),
+                            _fmt(_get(r, "motion", key("mAP"))),
+                            last_valid,
+                        ]
+                    )
+        parts.append(
+            _render(
+                "Motion prediction (WOMD official conventions: 2 Hz, measured at the step, "
+                "targets invalid there left out of minFDE / MR / mAP; m)",
+                header,
+                rows,
+            )
+        )
     if has("occupancy"):
-        header = ["Method", "AUC-obs.", "AUC-occ.", "EPE-f.", "AUC-FT", "sIoU-obs.", "sIoU-occ.",
-                  "sIoU-FT"]
-        rows = [[name, _fmt(_get(r, "occupancy", "auc_observed"), 100, 1),
-                 _fmt(_get(r, "occupancy", "auc_occluded"), 100, 1),
-                 _fmt(_get(r, "occupancy", "epe"), 1, 2),
-                 _fmt(_get(r, "occupancy", "flow_grounded_auc"), 100, 1),
-                 _fmt(_get(r, "occupancy", "soft_iou_observed"), 100, 1),
-                 _fmt(_get(r, "occupancy", "soft_iou_occluded"), 100, 1),
-                 _fmt(_get(r, "occupancy", "flow_grounded_soft_iou"), 100, 1)] for name, r in methods]
-        parts.append(_render("Occupancy flow (Table 5 layout; AUC / soft-IoU in %, EPE in grid cells)",
-                             header, rows))
+        header = ["Method", "AUC-obs.", "AUC-occ.", "EPE-f.", "AUC-FT", "sIoU-obs.", "sIoU-occ.", "sIoU-FT"]
+        rows = [
+            [
+                name,
+                _fmt(_get(r, "occupancy", "auc_observed"), 100, 1),
+                _fmt(_get(r, "occupancy", "auc_occluded"), 100, 1),
+                _fmt(_get(r, "occupancy", "epe"), 1, 2),
+                _fmt(_get(r, "occupancy", "flow_grounded_auc"), 100, 1),
+                _fmt(_get(r, "occupancy", "soft_iou_observed"), 100, 1),
+                _fmt(_get(r, "occupancy", "soft_iou_occluded"), 100, 1),
+                _fmt(_get(r, "occupancy", "flow_grounded_soft_iou"), 100, 1),
+            ]
+            for name, r in methods
+        ]
+        parts.append(_render("Occupancy flow (Table 5 layout; AUC / soft-IoU in %, EPE in grid cells)", header, rows))
     return "\n\n".join(parts)

@@ -1,5 +1,6 @@
 """Hand-built :class:`~hpp.data.batch.HPPBatch` objects for unit tests of metrics and baselines
 (zero-filled, shapes from a :class:`DataConfig`; tests fill in what they need)."""
+
 from __future__ import annotations
 
 import torch
@@ -8,8 +9,9 @@ from hpp.config import DataConfig
 from hpp.data.batch import HPPBatch
 
 
-def empty_batch(cfg: DataConfig, batch_size: int = 1, num_map_polylines: int = 1,
-                points_per_polyline: int = 2) -> HPPBatch:
+def empty_batch(
+    cfg: DataConfig, batch_size: int = 1, num_map_polylines: int = 1, points_per_polyline: int = 2
+) -> HPPBatch:
     """All-padding batch with the preset's agent/time/grid sizes (map kept tiny)."""
     b, n, th, tf = batch_size, cfg.num_agents, cfg.history_steps, cfg.future_steps
     k, h, w = cfg.num_occupancy_frames, cfg.grid_height, cfg.grid_width
@@ -17,7 +19,8 @@ def empty_batch(cfg: DataConfig, batch_size: int = 1, num_map_polylines: int = 1
     return HPPBatch(
         agent_history=torch.zeros(b, n, th, 13, dtype=f32),
         agent_history_valid=torch.zeros(b, n, th, dtype=bl),
-        agent_valid=torch.zeros(b, n, dtype=bl), agent_type=torch.zeros(b, n, dtype=i64),
+        agent_valid=torch.zeros(b, n, dtype=bl),
+        agent_type=torch.zeros(b, n, dtype=i64),
         agent_predict=torch.zeros(b, n, dtype=bl),
         agent_track_index=torch.full((b, n), -1, dtype=i64),
         agent_future=torch.zeros(b, n, tf, 5, dtype=f32),
@@ -31,22 +34,38 @@ def empty_batch(cfg: DataConfig, batch_size: int = 1, num_map_polylines: int = 1
         route=torch.zeros(b, cfg.route_points, 5, dtype=f32),
         route_valid=torch.zeros(b, cfg.route_points, dtype=bl),
         route_speed_limit=torch.zeros(b, cfg.route_points, dtype=f32),
-        route_stop_s=torch.zeros(b, dtype=f32), route_stop_valid=torch.zeros(b, dtype=bl),
-        goal=torch.zeros(b, 2, dtype=f32), ego_status=torch.zeros(b, 5, dtype=f32),
+        route_stop_s=torch.zeros(b, dtype=f32),
+        route_stop_valid=torch.zeros(b, dtype=bl),
+        goal=torch.zeros(b, 2, dtype=f32),
+        ego_status=torch.zeros(b, 5, dtype=f32),
         ego_traffic_light=torch.zeros(b, dtype=i64),
         bev_raster=torch.zeros(b, 1, h, w, dtype=f32),
         occ_agents=torch.zeros(b, k, h, w, n, dtype=bl),
-        occ_observed=torch.zeros(b, k, h, w, dtype=bl), occ_occluded=torch.zeros(b, k, h, w, dtype=bl),
+        occ_observed=torch.zeros(b, k, h, w, dtype=bl),
+        occ_occluded=torch.zeros(b, k, h, w, dtype=bl),
         flow=torch.zeros(b, k, h, w, 2, dtype=f32),
         flow_origin_occupancy=torch.zeros(b, k, h, w, dtype=bl),
-        ego_pose=torch.zeros(b, 3, dtype=torch.float64), current_index=torch.zeros(b, dtype=i64),
+        ego_pose=torch.zeros(b, 3, dtype=torch.float64),
+        current_index=torch.zeros(b, dtype=i64),
         scenario_id=[f"synthetic-{i}" for i in range(b)],
     ).validate()
 
 
-def set_agent(batch: HPPBatch, b: int, slot: int, x: float, y: float, vx: float, vy: float,
-              heading: float = 0.0, length: float = 4.5, width: float = 2.0, agent_type: int = 1,
-              dt: float = 0.1, future: bool = True) -> None:
+def set_agent(
+    batch: HPPBatch,
+    b: int,
+    slot: int,
+    x: float,
+    y: float,
+    vx: float,
+    vy: float,
+    heading: float = 0.0,
+    length: float = 4.5,
+    width: float = 2.0,
+    agent_type: int = 1,
+    dt: float = 0.1,
+    future: bool = True,
+) -> None:
     """Put a valid agent moving at constant velocity in ``(b, slot)``: history ending at (x, y),
     and (if ``future``) a logged constant-velocity future with validity."""
     th = batch.agent_history.shape[2]

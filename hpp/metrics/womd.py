@@ -33,6 +33,7 @@ Rules of the official op reproduced here (each decides numbers):
   every prediction pooled (the op's ``AccumulateAcrossTypes``; equal to the op run with every
   type set to vehicle).
 """
+
 from __future__ import annotations
 
 import math
@@ -68,6 +69,7 @@ class WaymoMotionConfig:
     """``MotionMetricsConfig`` (defaults: ``GetChallengeConfig``). ``step_configurations`` holds
     ``(measurement_step, lateral_miss_threshold, longitudinal_miss_threshold)`` with the step in
     prediction steps."""
+
     track_steps_per_second: int = 10
     prediction_steps_per_second: int = 2
     track_history_samples: int = 10
@@ -76,8 +78,7 @@ class WaymoMotionConfig:
     speed_upper_bound: float = 11.0
     speed_scale_lower: float = 0.5
     speed_scale_upper: float = 1.0
-    step_configurations: tuple[tuple[int, float, float], ...] = ((5, 1.0, 2.0), (9, 1.8, 3.6),
-                                                                 (15, 3.0, 6.0))
+    step_configurations: tuple[tuple[int, float, float], ...] = ((5, 1.0, 2.0), (9, 1.8, 3.6), (15, 3.0, 6.0))
     max_predictions: int = 6
 
     def __post_init__(self):
@@ -85,8 +86,7 @@ class WaymoMotionConfig:
             raise ValueError("track_steps_per_second must be a multiple of prediction_steps_per_second")
         for step, _, _ in self.step_configurations:
             if not 0 <= step < self.num_prediction_steps:
-                raise ValueError(f"measurement step {step} outside the {self.num_prediction_steps} "
-                                 "prediction steps")
+                raise ValueError(f"measurement step {step} outside the {self.num_prediction_steps} prediction steps")
 
     @property
     def ratio(self) -> int:
@@ -115,23 +115,28 @@ class WaymoMotionConfig:
 
     def to_text(self) -> str:
         """The config as protobuf text (for ``MotionMetricsConfig`` in the reference env)."""
-        lines = [f"track_steps_per_second: {self.track_steps_per_second}",
-                 f"prediction_steps_per_second: {self.prediction_steps_per_second}",
-                 f"track_history_samples: {self.track_history_samples}",
-                 f"track_future_samples: {self.track_future_samples}",
-                 f"speed_lower_bound: {self.speed_lower_bound!r}",
-                 f"speed_upper_bound: {self.speed_upper_bound!r}",
-                 f"speed_scale_lower: {self.speed_scale_lower!r}",
-                 f"speed_scale_upper: {self.speed_scale_upper!r}"]
+        lines = [
+            f"track_steps_per_second: {self.track_steps_per_second}",
+            f"prediction_steps_per_second: {self.prediction_steps_per_second}",
+            f"track_history_samples: {self.track_history_samples}",
+            f"track_future_samples: {self.track_future_samples}",
+            f"speed_lower_bound: {self.speed_lower_bound!r}",
+            f"speed_upper_bound: {self.speed_upper_bound!r}",
+            f"speed_scale_lower: {self.speed_scale_lower!r}",
+            f"speed_scale_upper: {self.speed_scale_upper!r}",
+        ]
         for step, lat, lon in self.step_configurations:
-            lines.append(f"step_configurations {{ measurement_step: {step} lateral_miss_threshold: "
-                         f"{lat!r} longitudinal_miss_threshold: {lon!r} }}")
+            lines.append(
+                f"step_configurations {{ measurement_step: {step} lateral_miss_threshold: "
+                f"{lat!r} longitudinal_miss_threshold: {lon!r} }}"
+            )
         lines.append(f"max_predictions: {self.max_predictions}")
         return "\n".join(lines)
 
     @classmethod
-    def for_horizon(cls, dt: float, history_steps: int, future_steps: int,
-                    prediction_steps_per_second: int = 2) -> "WaymoMotionConfig":
+    def for_horizon(
+        cls, dt: float, history_steps: int, future_steps: int, prediction_steps_per_second: int = 2
+    ) -> "WaymoMotionConfig":
         """Challenge config for a track of ``history_steps`` (current included) and
         ``future_steps`` steps of ``dt`` seconds: the 3 / 5 / 8 s measurement steps that fit.
         A horizon shorter than 3 s is measured at its last prediction step with the 3 s
@@ -142,14 +147,21 @@ class WaymoMotionConfig:
         num_pred = future_steps * pred_hz // track_hz
         if num_pred < 1:
             raise ValueError(f"a {future_steps}-step future at {track_hz} Hz has no {pred_hz} Hz step")
-        steps = tuple((int(round(s * pred_hz)) - 1, lat, lon) for s, lat, lon in _CHALLENGE_SECONDS
-                      if int(round(s * pred_hz)) <= num_pred)
+        steps = tuple(
+            (int(round(s * pred_hz)) - 1, lat, lon)
+            for s, lat, lon in _CHALLENGE_SECONDS
+            if int(round(s * pred_hz)) <= num_pred
+        )
         if not steps:
             _, lat, lon = _CHALLENGE_SECONDS[0]
             steps = ((num_pred - 1, lat, lon),)
-        return cls(track_steps_per_second=track_hz, prediction_steps_per_second=pred_hz,
-                   track_history_samples=history_steps - 1, track_future_samples=future_steps,
-                   step_configurations=steps)
+        return cls(
+            track_steps_per_second=track_hz,
+            prediction_steps_per_second=pred_hz,
+            track_history_samples=history_steps - 1,
+            track_future_samples=future_steps,
+            step_configurations=steps,
+        )
 
 
 @dataclass
@@ -166,6 +178,7 @@ class WaymoMotionInputs:
         prediction_ground_truth_indices_mask: ``(B, M, N)`` bool.
         object_type: ``(B, A)`` int64 WOMD ObjectType.
     """
+
     prediction_trajectory: torch.Tensor
     prediction_score: torch.Tensor
     ground_truth_trajectory: torch.Tensor
@@ -176,10 +189,15 @@ class WaymoMotionInputs:
 
     def numpy(self) -> dict[str, np.ndarray]:
         """The arrays with the dtypes the op takes (keyword names of ``motion_metrics``)."""
-        dtypes = {"prediction_trajectory": np.float32, "prediction_score": np.float32,
-                  "ground_truth_trajectory": np.float32, "ground_truth_is_valid": np.bool_,
-                  "prediction_ground_truth_indices": np.int64,
-                  "prediction_ground_truth_indices_mask": np.bool_, "object_type": np.int64}
+        dtypes = {
+            "prediction_trajectory": np.float32,
+            "prediction_score": np.float32,
+            "ground_truth_trajectory": np.float32,
+            "ground_truth_is_valid": np.bool_,
+            "prediction_ground_truth_indices": np.int64,
+            "prediction_ground_truth_indices_mask": np.bool_,
+            "object_type": np.int64,
+        }
         return {k: getattr(self, k).detach().cpu().numpy().astype(t) for k, t in dtypes.items()}
 
     @classmethod
@@ -191,6 +209,7 @@ class WaymoMotionInputs:
 # From HPP batches
 # ---------------------------------------------------------------------------------------------
 
+
 def womd_ground_truth(batch, future_steps: int) -> tuple[torch.Tensor, torch.Tensor]:
     """``(B, N_A, T_h + T, 7)`` float32 track and ``(B, N_A, T_h + T)`` validity of a batch, in
     the op's column order. Future steps take the box size of the current step (the data keeps
@@ -200,17 +219,32 @@ def womd_ground_truth(batch, future_steps: int) -> tuple[torch.Tensor, torch.Ten
     hv = batch.agent_history_valid.to(torch.bool)
     fut = batch.agent_future[:, :, :future_steps].to(torch.float32)
     fv = batch.agent_future_valid[:, :, :future_steps].to(torch.bool)
-    h_track = torch.stack([hist[..., 0], hist[..., 1], hist[..., 6], hist[..., 7],
-                           torch.atan2(hist[..., 3], hist[..., 2]), hist[..., 4], hist[..., 5]], -1)
+    h_track = torch.stack(
+        [
+            hist[..., 0],
+            hist[..., 1],
+            hist[..., 6],
+            hist[..., 7],
+            torch.atan2(hist[..., 3], hist[..., 2]),
+            hist[..., 4],
+            hist[..., 5],
+        ],
+        -1,
+    )
     size = hist[:, :, -1:, 6:8].expand(-1, -1, fut.shape[2], -1)
     f_track = torch.cat([fut[..., :2], size, fut[..., 2:5]], -1)
     track = torch.cat([h_track * hv.unsqueeze(-1), f_track * fv.unsqueeze(-1)], 2)
     return track, torch.cat([hv, fv], 2)
 
 
-def womd_inputs_from_batch(batch, predictions: torch.Tensor, scores: Optional[torch.Tensor],
-                           targets: torch.Tensor, config: WaymoMotionConfig,
-                           joint: bool = False) -> WaymoMotionInputs:
+def womd_inputs_from_batch(
+    batch,
+    predictions: torch.Tensor,
+    scores: Optional[torch.Tensor],
+    targets: torch.Tensor,
+    config: WaymoMotionConfig,
+    joint: bool = False,
+) -> WaymoMotionInputs:
     """Op inputs for the targets of an :class:`~hpp.data.batch.HPPBatch`.
 
     Args:
@@ -246,10 +280,12 @@ def womd_inputs_from_batch(batch, predictions: torch.Tensor, scores: Optional[to
         return WaymoMotionInputs(
             prediction_trajectory=pred[bi, ai][:, None, :, None],
             prediction_score=score[bi, ai][:, None],
-            ground_truth_trajectory=track[bi], ground_truth_is_valid=valid[bi],
+            ground_truth_trajectory=track[bi],
+            ground_truth_is_valid=valid[bi],
             prediction_ground_truth_indices=inv[bi, ai].view(-1, 1, 1),
             prediction_ground_truth_indices_mask=torch.ones(len(bi), 1, 1, dtype=torch.bool),
-            object_type=obj_type[bi])
+            object_type=obj_type[bi],
+        )
     keep = targets.any(-1)
     tgt = targets[keep]
     slot = torch.argsort((~tgt).to(torch.int8), dim=1, stable=True)  # targets first
@@ -262,15 +298,18 @@ def womd_inputs_from_batch(batch, predictions: torch.Tensor, scores: Optional[to
     return WaymoMotionInputs(
         prediction_trajectory=p.permute(0, 2, 1, 3, 4)[:, None],
         prediction_score=joint_score[:, None],
-        ground_truth_trajectory=track[kb], ground_truth_is_valid=valid[kb],
+        ground_truth_trajectory=track[kb],
+        ground_truth_is_valid=valid[kb],
         prediction_ground_truth_indices=torch.gather(inv[kb], 1, slot)[:, None],
         prediction_ground_truth_indices_mask=mask[:, None],
-        object_type=obj_type[kb])
+        object_type=obj_type[kb],
+    )
 
 
 # ---------------------------------------------------------------------------------------------
 # Per-prediction statistics
 # ---------------------------------------------------------------------------------------------
+
 
 def womd_prediction_stats(inputs: WaymoMotionInputs, config: WaymoMotionConfig) -> dict[str, torch.Tensor]:
     """Statistics of every joint prediction (``G = B * M`` rows, ``S`` measurement steps).
@@ -294,8 +333,10 @@ def womd_prediction_stats(inputs: WaymoMotionInputs, config: WaymoMotionConfig) 
     mask = inputs.prediction_ground_truth_indices_mask.to(torch.bool)
     b, m, _, n, tp, _ = pred.shape
     if tp != cfg.num_prediction_steps or gt.shape[2] != cfg.num_track_steps:
-        raise ValueError(f"inputs have {tp} prediction / {gt.shape[2]} track steps; the config "
-                         f"wants {cfg.num_prediction_steps} / {cfg.num_track_steps}")
+        raise ValueError(
+            f"inputs have {tp} prediction / {gt.shape[2]} track steps; the config "
+            f"wants {cfg.num_prediction_steps} / {cfg.num_track_steps}"
+        )
     h = cfg.track_history_samples
     ts = torch.tensor(cfg.prediction_track_steps())
     rows = torch.arange(b).view(b, 1, 1)
@@ -317,7 +358,7 @@ def womd_prediction_stats(inputs: WaymoMotionInputs, config: WaymoMotionConfig) 
     ptop = torch.gather(pred, 2, top.view(b, m, 1, 1, 1, 1).expand(b, m, 1, n, tp, 2))[:, :, 0]
     pbox = torch.cat([ptop, heading_from_positions(ptop).unsqueeze(-1), gp[..., 2:4]], -1)
     other = gt[:, :, ts][..., [0, 1, 4, 2, 3]]  # (B, A, TP, 5)
-    other_ok = valid[:, :, ts] & valid[:, :, h:h + 1]
+    other_ok = valid[:, :, ts] & valid[:, :, h : h + 1]
     hit = boxes_overlap(pbox.unsqueeze(3), other.view(b, 1, 1, *other.shape[1:]))  # (B, M, N, A, TP)
     nonzero = lambda box: (box[..., 3] > 0) & (box[..., 4] > 0)  # noqa: E731
     hit = hit & nonzero(pbox).unsqueeze(3) & nonzero(other).view(b, 1, 1, *other.shape[1:3])
@@ -332,8 +373,15 @@ def womd_prediction_stats(inputs: WaymoMotionInputs, config: WaymoMotionConfig) 
     has_type = (last >= 0) & av[..., h]
     end = torch.gather(ag, 3, last.clamp_min(0).view(b, m, n, 1, 1).expand(b, m, n, 1, 7))[..., 0, :]
     start = ag[..., h, :]
-    tt = classify_trajectory(start[..., :2], start[..., 4], start[..., 5:7], end[..., :2], end[..., 4],
-                             end[..., 5:7], merge_right_u_turn=False)
+    tt = classify_trajectory(
+        start[..., :2],
+        start[..., 4],
+        start[..., 5:7],
+        end[..., :2],
+        end[..., 4],
+        end[..., 5:7],
+        merge_right_u_turn=False,
+    )
     prio = torch.tensor(_TRAJECTORY_PRIORITY)[tt]
     best = torch.where(has_type, prio, torch.full_like(prio, -1)).amax(-1)  # (B, M)
     type_ok = best >= 0
@@ -371,15 +419,20 @@ def womd_prediction_stats(inputs: WaymoMotionInputs, config: WaymoMotionConfig) 
         sorted_match = torch.gather(match, -1, map_order)
         out["is_tp"].append(sorted_match & (sorted_match.cumsum(-1) == 1))
     res = {k: torch.stack(v, 2).flatten(0, 1) for k, v in out.items()}  # (G, S[, K'])
-    res.update(object_type=obj_type.flatten(), present=present.flatten(),
-               trajectory_type=traj_type.flatten(), type_ok=type_ok.flatten(),
-               score=torch.gather(raw_score[:, :, :kk], -1, map_order).flatten(0, 1).to(torch.float64))
+    res.update(
+        object_type=obj_type.flatten(),
+        present=present.flatten(),
+        trajectory_type=traj_type.flatten(),
+        type_ok=type_ok.flatten(),
+        score=torch.gather(raw_score[:, :, :kk], -1, map_order).flatten(0, 1).to(torch.float64),
+    )
     return res
 
 
 # ---------------------------------------------------------------------------------------------
 # Dataset accumulation
 # ---------------------------------------------------------------------------------------------
+
 
 class WaymoMotionChallengeMetrics(Metric):
     """WOMD minADE / minFDE / miss rate / overlap rate / mAP per object type and measurement
@@ -390,17 +443,16 @@ class WaymoMotionChallengeMetrics(Metric):
     value}`` with breakdown in :data:`BREAKDOWN_TYPES` (NaN where nothing was measured; the op
     prints -1 for a type without predictions).
     """
+
     full_state_update = False
 
     def __init__(self, config: WaymoMotionConfig = WaymoMotionConfig(), **kwargs):
         super().__init__(**kwargs)
         self.config = config
         shape = (_NUM_OBJECT_TYPES, len(config.step_configurations))
-        for name in ("ade_sum", "ade_count", "fde_sum", "fde_count", "miss_sum", "overlap_sum",
-                     "overlap_count"):
+        for name in ("ade_sum", "ade_count", "fde_sum", "fde_count", "miss_sum", "overlap_sum", "overlap_count"):
             self.add_state(name, torch.zeros(shape, dtype=torch.float64), dist_reduce_fx="sum")
-        self.add_state("num_gt", torch.zeros(*shape, len(TRAJECTORY_TYPES), dtype=torch.float64),
-                       dist_reduce_fx="sum")
+        self.add_state("num_gt", torch.zeros(*shape, len(TRAJECTORY_TYPES), dtype=torch.float64), dist_reduce_fx="sum")
         for name in ("sample_score", "sample_tp", "sample_key"):
             self.add_state(name, [], dist_reduce_fx="cat")
 
@@ -412,8 +464,11 @@ class WaymoMotionChallengeMetrics(Metric):
 
         def add(state: torch.Tensor, values: torch.Tensor) -> None:  # values (G', S)
             flat = (ot.unsqueeze(1) * s_count + torch.arange(s_count)).reshape(-1)
-            state += torch.bincount(flat, values.reshape(-1).to(torch.float64),
-                                    minlength=state.numel()).reshape(state.shape).to(state)
+            state += (
+                torch.bincount(flat, values.reshape(-1).to(torch.float64), minlength=state.numel())
+                .reshape(state.shape)
+                .to(state)
+            )
 
         sel = lambda k: st[k][present]  # noqa: E731
         ade_ok, fde_ok = sel("ade_ok"), sel("fde_ok")
@@ -436,8 +491,11 @@ class WaymoMotionChallengeMetrics(Metric):
         self.sample_key.append(key.repeat_interleave(kk).to(torch.float64))
 
     def compute(self) -> dict[tuple[str, float, str], float]:
-        cat = lambda x: torch.cat(x) if isinstance(x, list) and x else (  # noqa: E731
-            x if isinstance(x, torch.Tensor) else torch.zeros(0, dtype=torch.float64))
+        def cat(x):
+            if isinstance(x, list) and x:
+                return torch.cat(x)
+            return x if isinstance(x, torch.Tensor) else torch.zeros(0, dtype=torch.float64)
+
         score, tp, key = cat(self.sample_score), cat(self.sample_tp) > 0.5, cat(self.sample_key).to(torch.int64)
         nt = len(TRAJECTORY_TYPES)
         out: dict[tuple[str, float, str], float] = {}
@@ -453,8 +511,7 @@ class WaymoMotionChallengeMetrics(Metric):
                 out[(name, sec, "overlap_rate")] = div(pick(self.overlap_sum)[j], ov_n)
                 aps = []
                 for bucket in range(nt):
-                    keys = torch.tensor([(t * len(self.config.step_configurations) + j) * nt + bucket
-                                         for t in types])
+                    keys = torch.tensor([(t * len(self.config.step_configurations) + j) * nt + bucket for t in types])
                     in_bucket = torch.isin(key, keys)
                     if in_bucket.any():
                         num_gt = int(self.num_gt.reshape(-1)[keys].sum())
@@ -463,8 +520,9 @@ class WaymoMotionChallengeMetrics(Metric):
         return out
 
 
-def womd_motion_metrics(inputs: WaymoMotionInputs, config: WaymoMotionConfig = WaymoMotionConfig()
-                        ) -> dict[tuple[str, float, str], float]:
+def womd_motion_metrics(
+    inputs: WaymoMotionInputs, config: WaymoMotionConfig = WaymoMotionConfig()
+) -> dict[tuple[str, float, str], float]:
     """:class:`WaymoMotionChallengeMetrics` on one set of inputs treated as the whole dataset."""
     metric = WaymoMotionChallengeMetrics(config)
     metric.update(inputs)

@@ -10,6 +10,7 @@ alternating W-MSA and SW-MSA. For nuScenes a camera backbone (BEVFormer-style) w
 backbone reads them from extra entries of the inputs dict) and resample its BEV to
 ``decode_hw``; :class:`CameraBEVBackbone` marks that slot.
 """
+
 from __future__ import annotations
 
 import torch
@@ -40,14 +41,19 @@ class RasterBEVEncoder(BEVBackbone):
         self.stem = nn.Conv2d(cfg.in_channels, d, kernel_size=s, stride=s)
         self.norm = nn.LayerNorm(d)
         self.blocks = nn.ModuleList(
-            SwinBlock(d, cfg.num_heads, cfg.ffn_dim, cfg.decode_hw, cfg.window, shifted=bool(i % 2),
-                      dropout=cfg.dropout) for i in range(cfg.bev_blocks))
+            SwinBlock(
+                d, cfg.num_heads, cfg.ffn_dim, cfg.decode_hw, cfg.window, shifted=bool(i % 2), dropout=cfg.dropout
+            )
+            for i in range(cfg.bev_blocks)
+        )
 
     def forward(self, inputs: dict[str, torch.Tensor]) -> torch.Tensor:
         raster = inputs["bev_raster"]
         if raster.shape[1] != self.in_channels:
-            raise ValueError(f"bev_raster has {raster.shape[1]} channels, the model expects "
-                             f"{self.in_channels} (ModelConfig.in_channels)")
+            raise ValueError(
+                f"bev_raster has {raster.shape[1]} channels, the model expects "
+                f"{self.in_channels} (ModelConfig.in_channels)"
+            )
         if any(self.pad):
             raster = nn.functional.pad(raster, self.pad)
         x = self.norm(self.stem(raster).permute(0, 2, 3, 1))
@@ -65,5 +71,7 @@ class CameraBEVBackbone(BEVBackbone):
         self.decode_hw = cfg.decode_hw
 
     def forward(self, inputs: dict[str, torch.Tensor]) -> torch.Tensor:
-        raise NotImplementedError("camera BEV backbones are not part of this repository; "
-                                  "supply one implementing hpp.model.bev_encoder.BEVBackbone")
+        raise NotImplementedError(
+            "camera BEV backbones are not part of this repository; "
+            "supply one implementing hpp.model.bev_encoder.BEVBackbone"
+        )

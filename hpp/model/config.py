@@ -9,7 +9,8 @@ Table 9 (nuScenes, "wo." = the design is removed):
     ========  =====================================================================
     T9-1      MS-OccFormer w/o score scaling           ``occ_score_scaling=False``
     T9-2      MS-OccFormer w/o motion fusion           ``occ_motion_fusion=False`` (+ our priors off)
-    T9-3      ... w/o motion fusion and AC-Occ.        ``occ_motion_fusion=False, occ_agent_conditioned=False`` (+ priors off)
+    T9-3      ... w/o motion fusion and AC-Occ.        ``occ_motion_fusion=False,
+                                                       occ_agent_conditioned=False`` (+ priors off)
     T9-4      GTFormer w/o score (scaling in eq. 2)    ``gt_score_scaling=False``
     T9-5      GTFormer w/o motion (GT-reasoning)       ``gt_reasoning=False``
     T9-6      GTFormer w/o motion and Occ. (Mode2Occ)  ``gt_reasoning=False, gt_mode2occ=False``
@@ -28,6 +29,7 @@ refinement (``guide_occupancy``, ``guide_motion`` -> :meth:`hpp.refine.config.Re
 ``T11-4`` L_col + full motion, ``T11-5`` L_col + Occ., ``T11-6`` L_col + Occ. + most-likely;
 the default (row 0) is L_col + Occ. + full motion.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
@@ -168,6 +170,7 @@ class ModelConfig:
             (as the occupancy priors), the displacements are not: the flow loss also trains
             the modes' motion between frames.
     """
+
     name: str
     num_agents: int
     num_map_polylines: int
@@ -238,18 +241,22 @@ class ModelConfig:
         if self.h_occ_source not in ("joint", "decode"):
             raise ValueError(f"h_occ_source must be joint|decode, got {self.h_occ_source!r}")
         from hpp.data.batch import EGO_STATUS_FEATURES
+
         unknown = set(self.ego_status_features) - set(EGO_STATUS_FEATURES) - {"heading"}
         if unknown or not self.ego_status_features:
-            raise ValueError(f"ego_status_features {self.ego_status_features!r}: choose from "
-                             f"{EGO_STATUS_FEATURES + ('heading',)}")
+            raise ValueError(
+                f"ego_status_features {self.ego_status_features!r}: choose from {EGO_STATUS_FEATURES + ('heading',)}"
+            )
         if self.plan_steps > self.future_steps:
             raise ValueError("plan_steps must be <= future_steps")
         if max(self.occupancy_frames) > self.future_steps:
             raise ValueError("occupancy frames beyond the motion horizon")
         if self.occ_flow_head and min(self.occupancy_frames) < self.flow_interval:
-            raise ValueError(f"occ_flow_head: the first occupancy frame {min(self.occupancy_frames)} "
-                             f"has its flow origin before the current step (flow_interval "
-                             f"{self.flow_interval})")
+            raise ValueError(
+                f"occ_flow_head: the first occupancy frame {min(self.occupancy_frames)} "
+                f"has its flow origin before the current step (flow_interval "
+                f"{self.flow_interval})"
+            )
 
     @property
     def num_occ_frames(self) -> int:
@@ -276,10 +283,19 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "T9-1": {"occ_score_scaling": False},
     # Without motion fusion no trajectory reaches the occupancy: our priors splat the
     # trajectories, so they go too.
-    "T9-2": {"occ_motion_fusion": False, "occ_trajectory_prior": False, "occ_mask_prior": False,
-             "occ_flow_prior": False},
-    "T9-3": {"occ_motion_fusion": False, "occ_agent_conditioned": False,
-             "occ_trajectory_prior": False, "occ_mask_prior": False, "occ_flow_prior": False},
+    "T9-2": {
+        "occ_motion_fusion": False,
+        "occ_trajectory_prior": False,
+        "occ_mask_prior": False,
+        "occ_flow_prior": False,
+    },
+    "T9-3": {
+        "occ_motion_fusion": False,
+        "occ_agent_conditioned": False,
+        "occ_trajectory_prior": False,
+        "occ_mask_prior": False,
+        "occ_flow_prior": False,
+    },
     "T9-4": {"gt_score_scaling": False},
     "T9-5": {"gt_reasoning": False},
     "T9-6": {"gt_reasoning": False, "gt_mode2occ": False},
@@ -300,11 +316,24 @@ ABLATIONS: dict[str, dict[str, Any]] = {
 }
 
 #: Switches that change the network (Tables 9 and 10); Table 11's are read by losses/refine.
-NETWORK_SWITCHES = ("occ_score_scaling", "occ_motion_fusion", "occ_agent_conditioned",
-                    "gt_score_scaling", "gt_reasoning", "gt_mode2occ", "planner_motion",
-                    "planner_occ", "occ_global_integration", "occ_local_integration",
-                    "occ_attention_mask", "planner_ego_status", "occ_trajectory_prior",
-                    "occ_mask_prior", "h_occ_source", "occ_full_resolution")
+NETWORK_SWITCHES = (
+    "occ_score_scaling",
+    "occ_motion_fusion",
+    "occ_agent_conditioned",
+    "gt_score_scaling",
+    "gt_reasoning",
+    "gt_mode2occ",
+    "planner_motion",
+    "planner_occ",
+    "occ_global_integration",
+    "occ_local_integration",
+    "occ_attention_mask",
+    "planner_ego_status",
+    "occ_trajectory_prior",
+    "occ_mask_prior",
+    "h_occ_source",
+    "occ_full_resolution",
+)
 
 #: Network version of a checkpoint / run config -> the defaults that version was built with
 #: (read by :func:`hpp.train.network_overrides`; runs saved before the version was recorded
@@ -312,9 +341,11 @@ NETWORK_SWITCHES = ("occ_score_scaling", "occ_motion_fusion", "occ_agent_conditi
 #: occupancy.
 NETWORK_VERSION = 2
 NETWORK_VERSION_DEFAULTS: dict[int, dict[str, Any]] = {
-    1: {"planner_ego_status": True,
+    1: {
+        "planner_ego_status": True,
         "ego_status_features": ("vx", "vy", "speed", "acceleration", "yaw_rate"),
-        "h_occ_source": "decode"},
+        "h_occ_source": "decode",
+    },
     2: {},
 }
 
@@ -324,9 +355,9 @@ def network_overrides(version: int | None, overrides: dict[str, Any]) -> dict[st
     saved before versions were recorded, i.e. version 1)."""
     version = 1 if version is None else int(version)
     if version not in NETWORK_VERSION_DEFAULTS:
-        raise ValueError(f"unknown network version {version}; this code knows "
-                         f"{sorted(NETWORK_VERSION_DEFAULTS)}")
+        raise ValueError(f"unknown network version {version}; this code knows {sorted(NETWORK_VERSION_DEFAULTS)}")
     return {**NETWORK_VERSION_DEFAULTS[version], **overrides}
+
 
 #: Per-preset overrides of the Table 12 defaults.
 MODEL_PRESETS: dict[str, dict[str, Any]] = {
@@ -335,8 +366,16 @@ MODEL_PRESETS: dict[str, dict[str, Any]] = {
     "nuscenes": {},
     "carla": {},
     # Table 12 geometry, narrow network (see docs/model_card_womd_small.md for every difference).
-    "womd_small": {"d_model": 64, "num_heads": 4, "ffn_dim": 128, "encoder_layers": 1, "bev_blocks": 1,
-                   "occ_dims": (64, 32, 16), "window": 4, "mode2occ_points": 2},
+    "womd_small": {
+        "d_model": 64,
+        "num_heads": 4,
+        "ffn_dim": 128,
+        "encoder_layers": 1,
+        "bev_blocks": 1,
+        "occ_dims": (64, 32, 16),
+        "window": 4,
+        "mode2occ_points": 2,
+    },
     # Waymo occupancy-flow benchmark (Table 5) on its own grid and horizon (data preset
     # womd_occflow_small = womd_occflow), trainable on a 2-core CPU. Differences from Table 12
     # (WOMD column: D 256, h 8, L 3, K 3, L_p 3, M 6, dropout 0.1, N_A 33, 256x256, 8 s at 1 Hz):
@@ -347,32 +386,63 @@ MODEL_PRESETS: dict[str, dict[str, Any]] = {
     # (occ_full_resolution off: no (B, 8, 256, 256, 33) tensor); the occupancy-flow heads
     # (observed / occluded occupancy and backward flow) are on. L, K, L_p, M, dropout, the
     # grid, N_A and the horizon are Table 12's.
-    "womd_occflow_small": {"d_model": 64, "num_heads": 4, "ffn_dim": 128, "encoder_layers": 1,
-                           "bev_blocks": 1, "occ_dims": (64, 32, 32), "window": 4, "mode2occ_points": 2,
-                           "bev_stride": 8, "occ_full_resolution": False, "occ_flow_head": True,
-                           "occ_occluded_head": True},
-    "tiny": {"d_model": 64, "num_heads": 4, "ffn_dim": 128, "encoder_layers": 1, "bev_blocks": 1,
-             "occ_dims": (64, 32, 16), "window": 4, "mode2occ_points": 2, "pe_range_m": 100.0},
+    "womd_occflow_small": {
+        "d_model": 64,
+        "num_heads": 4,
+        "ffn_dim": 128,
+        "encoder_layers": 1,
+        "bev_blocks": 1,
+        "occ_dims": (64, 32, 32),
+        "window": 4,
+        "mode2occ_points": 2,
+        "bev_stride": 8,
+        "occ_full_resolution": False,
+        "occ_flow_head": True,
+        "occ_occluded_head": True,
+    },
+    "tiny": {
+        "d_model": 64,
+        "num_heads": 4,
+        "ffn_dim": 128,
+        "encoder_layers": 1,
+        "bev_blocks": 1,
+        "occ_dims": (64, 32, 16),
+        "window": 4,
+        "mode2occ_points": 2,
+        "pe_range_m": 100.0,
+    },
 }
 
 
-def get_model_config(name: str, data_cfg: DataConfig | None = None, ablation: str | None = None,
-                     **overrides: Any) -> ModelConfig:
+def get_model_config(
+    name: str, data_cfg: DataConfig | None = None, ablation: str | None = None, **overrides: Any
+) -> ModelConfig:
     """The model config of preset ``name`` sized by ``data_cfg`` (default: the data preset of
     the same name), with an optional ablation row of :data:`ABLATIONS` and field overrides."""
     if name not in MODEL_PRESETS:
         raise KeyError(f"unknown model preset {name!r}; choose one of {sorted(MODEL_PRESETS)}")
     data_cfg = get_data_config(name) if data_cfg is None else data_cfg
     values: dict[str, Any] = dict(
-        name=name, num_agents=data_cfg.num_agents, num_map_polylines=data_cfg.num_map_polylines,
-        points_per_polyline=data_cfg.points_per_polyline, history_steps=data_cfg.history_steps,
-        future_steps=data_cfg.future_steps, plan_steps=data_cfg.plan_steps,
-        occupancy_frames=tuple(data_cfg.occupancy_frames), grid_height=data_cfg.grid_height,
-        grid_width=data_cfg.grid_width, pixels_per_meter=data_cfg.pixels_per_meter,
-        ego_row=data_cfg.ego_row, ego_col=data_cfg.ego_col, route_points=data_cfg.route_points,
-        dt=data_cfg.dt, in_channels=bev_in_channels(data_cfg), flow_interval=data_cfg.flow_interval,
+        name=name,
+        num_agents=data_cfg.num_agents,
+        num_map_polylines=data_cfg.num_map_polylines,
+        points_per_polyline=data_cfg.points_per_polyline,
+        history_steps=data_cfg.history_steps,
+        future_steps=data_cfg.future_steps,
+        plan_steps=data_cfg.plan_steps,
+        occupancy_frames=tuple(data_cfg.occupancy_frames),
+        grid_height=data_cfg.grid_height,
+        grid_width=data_cfg.grid_width,
+        pixels_per_meter=data_cfg.pixels_per_meter,
+        ego_row=data_cfg.ego_row,
+        ego_col=data_cfg.ego_col,
+        route_points=data_cfg.route_points,
+        dt=data_cfg.dt,
+        in_channels=bev_in_channels(data_cfg),
+        flow_interval=data_cfg.flow_interval,
         occ_include_ego=data_cfg.occupancy_include_ego,
-        occ_agent_types=tuple(int(t) for t in data_cfg.occupancy_types))
+        occ_agent_types=tuple(int(t) for t in data_cfg.occupancy_types),
+    )
     values.update(MODEL_PRESETS[name])
     if ablation is not None:
         if ablation not in ABLATIONS:

@@ -12,6 +12,7 @@
   trajectory (``planner_occ``).
 * Decoder: MLP -> ``(T_p, 3)`` [x, y, heading] in the ego frame.
 """
+
 from __future__ import annotations
 
 import torch
@@ -36,23 +37,21 @@ class EgoPlanner(nn.Module):
         d = cfg.d_model
         self.cfg = cfg
         self.register_buffer("route_scale", torch.tensor(_ROUTE_SCALE), persistent=False)
-        self.register_buffer("occ_index", torch.tensor([f - 1 for f in cfg.occupancy_frames]),
-                             persistent=False)
+        self.register_buffer("occ_index", torch.tensor([f - 1 for f in cfg.occupancy_frames]), persistent=False)
         self.goal = MLP(d, d, d)
         self.route = PointNetEncoder(len(_ROUTE_SCALE), d)
         self.light = nn.Embedding(len(TRAFFIC_LIGHT_STATES), d)
         self.stop = MLP(2, d, d)
         if cfg.planner_ego_status:
             self.status = MLP(len(cfg.ego_status_features), d, d)
-            columns = [EGO_STATUS_FEATURES.index(f) if f != "heading" else -1
-                       for f in cfg.ego_status_features]
+            columns = [EGO_STATUS_FEATURES.index(f) if f != "heading" else -1 for f in cfg.ego_status_features]
             self.register_buffer("status_columns", torch.tensor(columns), persistent=False)
         self.query = MLP(2 * d, d, d)
         if cfg.planner_motion:
-            self.gt_fusion = MarginalFusion(cfg, cfg.num_occ_frames, per_step=False,
-                                            score_scaling=cfg.gt_score_scaling)
-        self.layers = nn.ModuleList(GTLayer(cfg, mode2mode=False, gt=cfg.planner_motion, occ=cfg.planner_occ)
-                                    for _ in range(cfg.planner_layers))
+            self.gt_fusion = MarginalFusion(cfg, cfg.num_occ_frames, per_step=False, score_scaling=cfg.gt_score_scaling)
+        self.layers = nn.ModuleList(
+            GTLayer(cfg, mode2mode=False, gt=cfg.planner_motion, occ=cfg.planner_occ) for _ in range(cfg.planner_layers)
+        )
         # The decoder is linear and also sees the plan context H_E directly (a skip past the L_p
         # layers): our choice. With a ReLU hidden layer here, training on every-agent-ego samples
         # drove all hidden units dead within ~100 steps and the plan froze at its base.
@@ -66,8 +65,11 @@ class EgoPlanner(nn.Module):
         h = self.goal(sine_embed_2d(inputs["goal"], d, self.cfg.pe_range_m))
         h = h + self.route(route * self.route_scale, inputs["route_valid"])
         sv = inputs["route_stop_valid"].to(route.dtype)
-        h = h + self.light(inputs["ego_traffic_light"]) + self.stop(
-            torch.stack((inputs["route_stop_s"] * sv * 0.02, sv), dim=-1))
+        h = (
+            h
+            + self.light(inputs["ego_traffic_light"])
+            + self.stop(torch.stack((inputs["route_stop_s"] * sv * 0.02, sv), dim=-1))
+        )
         if self.cfg.planner_ego_status:
             h = h + self.status(self.status_features(inputs["ego_status"]) * 0.1)
         return h
@@ -77,11 +79,12 @@ class EgoPlanner(nn.Module):
         ``heading`` = direction of the ego-frame velocity (0 below 0.5 m/s)."""
         vx, vy, speed = ego_status[:, 0], ego_status[:, 1], ego_status[:, 2]
         heading = torch.where(speed > 0.5, torch.atan2(vy, vx), torch.zeros_like(speed))
-        extended = torch.cat((ego_status, heading[:, None]), dim=-1)        # column -1 = heading
+        extended = torch.cat((ego_status, heading[:, None]), dim=-1)  # column -1 = heading
         return extended[:, self.status_columns]
 
-    def forward(self, inputs: dict[str, torch.Tensor], ctx: SceneContext, policy: LevelOutput,
-                base: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, inputs: dict[str, torch.Tensor], ctx: SceneContext, policy: LevelOutput, base: torch.Tensor
+    ) -> torch.Tensor:
         """``base (B, T_p, 2)``: the ego's constant-velocity extrapolation; the decoder outputs
         offsets from it (and the heading directly), like the GTFormer decoders."""
         query, traj, scores = policy.query, policy.traj, policy.scores
@@ -97,8 +100,8 @@ class EgoPlanner(nn.Module):
             not_ego[0] = False
             gt_mask = (ctx.agent_valid & not_ego)[:, None, :]
         if self.cfg.planner_occ:
-            best = scores[:, 0].argmax(dim=-1)                                        # (B,)
-            ego_traj = traj[:, 0].detach()[torch.arange(b, device=traj.device), best]   # (B, T, 2)
+            best = scores[:, 0].argmax(dim=-1)  # (B,)
+            ego_traj = traj[:, 0].detach()[torch.arange(b, device=traj.device), best]  # (B, T, 2)
             ref = to_grid_coords(ego_traj.index_select(1, self.occ_index), self.cfg).view(b, 1, 1, -1, 2)
         for layer in self.layers:
             q_e = layer(q_e, ctx, gt_tokens, gt_mask, ref)

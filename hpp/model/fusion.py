@@ -1,5 +1,6 @@
 """Shared pieces of the HPP modules: BEV grid geometry and the agent-wise marginal fusion of
 eq. 2 (used by MS-OccFormer, GT-reasoning in GTFormer and the Ego Planner)."""
+
 from __future__ import annotations
 
 import torch
@@ -47,8 +48,7 @@ class MarginalFusion(nn.Module):
     fusion). ``motion_fusion`` off: the ``MLP(PE(y^))`` term is dropped.
     """
 
-    def __init__(self, cfg: ModelConfig, steps: int, per_step: bool, score_scaling: bool,
-                 motion_fusion: bool = True):
+    def __init__(self, cfg: ModelConfig, steps: int, per_step: bool, score_scaling: bool, motion_fusion: bool = True):
         super().__init__()
         d = cfg.d_model
         self.steps = steps
@@ -64,22 +64,23 @@ class MarginalFusion(nn.Module):
         else:
             self.out = MLP(d, d, d)
 
-    def forward(self, q_modes: torch.Tensor, traj: torch.Tensor, score_logits: torch.Tensor,
-                q_agent: torch.Tensor) -> torch.Tensor:
-        x = q_modes.unsqueeze(3)                                         # (B, N, M, 1, D)
+    def forward(
+        self, q_modes: torch.Tensor, traj: torch.Tensor, score_logits: torch.Tensor, q_agent: torch.Tensor
+    ) -> torch.Tensor:
+        x = q_modes.unsqueeze(3)  # (B, N, M, 1, D)
         if self.motion_fusion:
             h = self.traj_mlp(sine_embed_2d(traj, q_modes.shape[-1], self.pe_range))
             if not self.per_step:
                 h = h.amax(dim=3, keepdim=True)
-            x = x + h                                                     # (B, N, M, T', D)
+            x = x + h  # (B, N, M, T', D)
         if self.score_scaling:
             p = score_logits.softmax(dim=-1)[..., None, None]
             x = (p * x).sum(dim=2)
         else:
-            x = x.amax(dim=2)                                             # (B, N, T', D)
+            x = x.amax(dim=2)  # (B, N, T', D)
         x = x + q_agent.unsqueeze(2)
         if self.per_step:
             b, n, t, d = x.shape
-            x = x.expand(b, n, self.steps, d).transpose(1, 2)             # (B, T, N, D)
+            x = x.expand(b, n, self.steps, d).transpose(1, 2)  # (B, T, N, D)
             return self.out(torch.relu(self.step_mlp(x)))
         return self.out(x[:, :, 0])

@@ -20,6 +20,7 @@
   ``Conv`` is 1x1, so ``Conv(PE . O_t) = O_t (W PE) + b`` is computed that way (identical, and
   T times cheaper).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -57,7 +58,7 @@ def gt_key_mask(agent_valid: torch.Tensor, num_modes: int) -> torch.Tensor:
     """``(B, N*M, N)`` GT-reasoning mask: query (agent i, mode m) sees valid agents j != i."""
     b, n = agent_valid.shape
     eye = torch.eye(n, dtype=torch.bool, device=agent_valid.device)
-    m = agent_valid[:, None, :] & ~eye[None]                               # (B, N, N)
+    m = agent_valid[:, None, :] & ~eye[None]  # (B, N, N)
     return m[:, :, None, :].expand(b, n, num_modes, n).reshape(b, n * num_modes, n)
 
 
@@ -86,8 +87,7 @@ class GTLayer(nn.Module):
         self.norm = nn.LayerNorm(d)
         self.ffn = FFN(d, cfg.ffn_dim, p)
 
-    def forward(self, q: torch.Tensor, ctx: SceneContext, gt_tokens=None, gt_mask=None,
-                ref=None) -> torch.Tensor:
+    def forward(self, q: torch.Tensor, ctx: SceneContext, gt_tokens=None, gt_mask=None, ref=None) -> torch.Tensor:
         b, n, m, d = q.shape
         if self.has_mode2mode:
             x = self.mode2mode(q.reshape(b * n, m, d), q.reshape(b * n, m, d)).reshape(b, n * m, d)
@@ -150,11 +150,11 @@ class OccupancyFusion(nn.Module):
         self.conv2 = nn.Conv2d(d, d, 3, padding=1)
 
     def forward(self, occ_prob: torch.Tensor, grid_pe: torch.Tensor, q_occ: torch.Tensor) -> torch.Tensor:
-        c = F.linear(grid_pe, self.proj.weight)                                   # (h, w, D)
+        c = F.linear(grid_pe, self.proj.weight)  # (h, w, D)
         # max_t (O_t c) = c max_t O_t where c >= 0 and c min_t O_t where c < 0 (exactly, as
         # rounding is monotonic), without the (B, T, h, w, D) product.
         peak = torch.where(c >= 0, occ_prob.amax(dim=1).unsqueeze(-1) * c, occ_prob.amin(dim=1).unsqueeze(-1) * c)
-        x = peak + self.proj.bias + q_occ                                         # (B, h, w, D)
+        x = peak + self.proj.bias + q_occ  # (B, h, w, D)
         x = x.permute(0, 3, 1, 2)
         return F.relu(x + self.conv2(F.relu(self.conv1(x))))
 
@@ -169,18 +169,20 @@ class GTFormer(nn.Module):
         self.cfg = cfg
         self.num_modes = cfg.num_modes
         self.register_buffer("anchors", default_anchors(cfg.num_modes, cfg.future_steps * cfg.dt))
-        self.register_buffer("occ_index", torch.tensor([f - 1 for f in cfg.occupancy_frames]),
-                             persistent=False)
+        self.register_buffer("occ_index", torch.tensor([f - 1 for f in cfg.occupancy_frames]), persistent=False)
         self.query_mlp = MLP(2 * d, d, d)
         self.layers = nn.ModuleList(
             GTLayer(cfg, mode2mode=True, gt=(k > 0 and cfg.gt_reasoning), occ=(k > 0 and cfg.gt_mode2occ))
-            for k in range(cfg.num_levels))
-        self.decoders = nn.ModuleList(GMMDecoder(d, cfg.future_steps, cfg.offset_scale_m)
-                                      for _ in range(cfg.num_levels))
+            for k in range(cfg.num_levels)
+        )
+        self.decoders = nn.ModuleList(
+            GMMDecoder(d, cfg.future_steps, cfg.offset_scale_m) for _ in range(cfg.num_levels)
+        )
         if cfg.gt_reasoning:
             self.gt_fusion = nn.ModuleList(
                 MarginalFusion(cfg, cfg.num_occ_frames, per_step=False, score_scaling=cfg.gt_score_scaling)
-                for _ in range(cfg.num_levels - 1))
+                for _ in range(cfg.num_levels - 1)
+            )
 
     @torch.no_grad()
     def set_anchors_from_endpoints(self, endpoints, types, seed: int = 0) -> None:
@@ -188,6 +190,7 @@ class GTFormer(nn.Module):
         of training endpoints ``(N, 2)`` in the agents' own frames, per type ``(N,)``. Types with
         fewer than M endpoints keep their current anchors. Clusters are ordered by angle."""
         from scipy.cluster.vq import kmeans2
+
         endpoints = np.asarray(endpoints, dtype=np.float64).reshape(-1, 2)
         types = np.asarray(types).reshape(-1)
         for t in range(NUM_AGENT_TYPES):
@@ -195,13 +198,12 @@ class GTFormer(nn.Module):
             if len(pts) < self.num_modes:
                 continue
             centres, _ = kmeans2(pts, self.num_modes, minit="++", seed=seed)
-            order = np.lexsort((np.hypot(centres[:, 0], centres[:, 1]),
-                                np.arctan2(centres[:, 1], centres[:, 0])))
+            order = np.lexsort((np.hypot(centres[:, 0], centres[:, 1]), np.arctan2(centres[:, 1], centres[:, 0])))
             self.anchors[t] = torch.as_tensor(centres[order], dtype=self.anchors.dtype)
 
     def intention_points(self, agent_type: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
         """I_A ``(B, N, M, 2)`` in the ego frame; ``pose (B, N, 4)`` = [x, y, cos, sin]."""
-        a = self.anchors[agent_type]                                         # (B, N, M, 2)
+        a = self.anchors[agent_type]  # (B, N, M, 2)
         c, s = pose[..., 2:3], pose[..., 3:4]
         x = c * a[..., 0] - s * a[..., 1] + pose[..., 0:1]
         y = s * a[..., 0] + c * a[..., 1] + pose[..., 1:2]
@@ -218,8 +220,9 @@ class GTFormer(nn.Module):
         grid coordinates and detached: ``(B, N, M, T_occ, 2)``."""
         return to_grid_coords(traj.detach().index_select(3, self.occ_index), self.cfg)
 
-    def level(self, k: int, q: torch.Tensor, ctx: SceneContext, base: torch.Tensor,
-              prev: LevelOutput | None = None) -> LevelOutput:
+    def level(
+        self, k: int, q: torch.Tensor, ctx: SceneContext, base: torch.Tensor, prev: LevelOutput | None = None
+    ) -> LevelOutput:
         """Run reasoning level ``k`` on queries ``q (B, N, M, D)`` (level k-1's queries, or the
         initial ones at k = 0); ``prev``: level k-1's output (``None`` at k = 0)."""
         layer = self.layers[k]

@@ -15,6 +15,7 @@ marginal predictions, so level 0 has to come first):
 5. GTFormer levels 1..K-1: GT-reasoning on level k-1 and Mode2Occ into ``H_occ``.
 6. Ego Planner on level K-1 (GT-reasoning + Mode2Occ + agent/map attention) -> plan.
 """
+
 from __future__ import annotations
 
 from dataclasses import replace
@@ -34,10 +35,27 @@ from hpp.model.outputs import HPPOutput, OccFormerOutput, SceneContext
 from hpp.model.scene_encoder import SceneEncoder
 
 #: ``HPPBatch`` fields the network reads (in this order for :class:`HPPExportable`).
-MODEL_INPUTS = ("agent_history", "agent_history_valid", "agent_valid", "agent_type",
-                "map_points", "map_point_valid", "map_valid", "map_type", "map_traffic_light",
-                "map_speed_limit", "route", "route_valid", "route_speed_limit", "route_stop_s",
-                "route_stop_valid", "goal", "ego_status", "ego_traffic_light", "bev_raster")
+MODEL_INPUTS = (
+    "agent_history",
+    "agent_history_valid",
+    "agent_valid",
+    "agent_type",
+    "map_points",
+    "map_point_valid",
+    "map_valid",
+    "map_type",
+    "map_traffic_light",
+    "map_speed_limit",
+    "route",
+    "route_valid",
+    "route_speed_limit",
+    "route_stop_s",
+    "route_stop_valid",
+    "goal",
+    "ego_status",
+    "ego_traffic_light",
+    "bev_raster",
+)
 
 
 class HPP(nn.Module):
@@ -55,11 +73,13 @@ class HPP(nn.Module):
         table = torch.zeros(NUM_AGENT_TYPES, dtype=torch.bool)
         table[list(cfg.occ_agent_types)] = True
         self.register_buffer("occ_type_table", table, persistent=False)
-        self.register_buffer("occ_index", torch.tensor([f - 1 for f in cfg.occupancy_frames]),
-                             persistent=False)
+        self.register_buffer("occ_index", torch.tensor([f - 1 for f in cfg.occupancy_frames]), persistent=False)
         # Each frame's flow origin as an index into [current position, future steps...].
-        self.register_buffer("flow_origin_index", torch.tensor(
-            [max(0, f - cfg.flow_interval) for f in cfg.occupancy_frames]), persistent=False)
+        self.register_buffer(
+            "flow_origin_index",
+            torch.tensor([max(0, f - cfg.flow_interval) for f in cfg.occupancy_frames]),
+            persistent=False,
+        )
 
     # Anchors are part of GTFormer's state dict; this is a convenience.
     def set_anchors_from_endpoints(self, endpoints, types, seed: int = 0) -> None:
@@ -70,7 +90,7 @@ class HPP(nn.Module):
         ``ModelConfig.h_occ_source``)."""
         if self.cfg.h_occ_source == "decode":
             return torch.sigmoid(occ.joint_logits_decode)
-        joint = torch.sigmoid(occ.joint_logits)                                # (B, T, H, W)
+        joint = torch.sigmoid(occ.joint_logits)  # (B, T, H, W)
         hw = self.cfg.decode_hw
         if tuple(joint.shape[-2:]) == tuple(hw):
             return joint
@@ -90,8 +110,7 @@ class HPP(nn.Module):
         agent_valid = inputs["agent_valid"]
         q_agent, q_map = self.scene_encoder(inputs)
         q_b = self.bev_encoder(inputs)
-        ctx = SceneContext(q_agent=q_agent, agent_valid=agent_valid, q_map=q_map,
-                           map_valid=inputs["map_valid"])
+        ctx = SceneContext(q_agent=q_agent, agent_valid=agent_valid, q_map=q_map, map_valid=inputs["map_valid"])
         last = inputs["agent_history"][:, :, -1]
         pose = last[..., AGENT_POSE]
         # Constant-velocity extrapolation (B, N, T, 2): the base the trajectory and plan decoders
@@ -110,22 +129,35 @@ class HPP(nn.Module):
         if cfg.occ_flow_head and cfg.occ_flow_prior:
             now = last[..., None, None, AGENT_XY].expand(-1, -1, first.traj.shape[2], 1, -1)
             traj_origin = torch.cat((now, first.traj), dim=3).index_select(3, self.flow_origin_index)
-        occ = self.occformer(q_b, q_agent, agent_valid, joint_valid, first.query,
-                             first.traj.index_select(3, self.occ_index), first.scores, last[..., AGENT_SIZE],
-                             traj_origin)
+        occ = self.occformer(
+            q_b,
+            q_agent,
+            agent_valid,
+            joint_valid,
+            first.query,
+            first.traj.index_select(3, self.occ_index),
+            first.scores,
+            last[..., AGENT_SIZE],
+            traj_origin,
+        )
         ctx = replace(ctx, h_occ=self.occ_fusion(self.h_occ_probability(occ), self.occformer.grid_pe, occ.q_occ))
         for k in range(1, cfg.num_levels):
             levels.append(gt.level(k, levels[-1].query, ctx, base, levels[-1]))
-        plan = self.planner(inputs, ctx, levels[-1], base[:, 0, :cfg.plan_steps])
-        return HPPOutput(trajectories=torch.stack([lv.traj for lv in levels]),
-                         log_sigma=torch.stack([lv.log_sigma for lv in levels]),
-                         scores=torch.stack([lv.scores for lv in levels]), occ_agent_logits=occ.agent_logits,
-                         occ_joint_logits=occ.joint_logits,
-                         attention_mask_logits=occ.mask_logits, plan=plan,
-                         occ_agent_logits_decode=occ.agent_logits_decode,
-                         occ_joint_logits_decode=occ.joint_logits_decode,
-                         mask_head_logits=occ.mask_head_logits,
-                         occ_occluded_logits=occ.occluded_logits, occ_flow=occ.flow)
+        plan = self.planner(inputs, ctx, levels[-1], base[:, 0, : cfg.plan_steps])
+        return HPPOutput(
+            trajectories=torch.stack([lv.traj for lv in levels]),
+            log_sigma=torch.stack([lv.log_sigma for lv in levels]),
+            scores=torch.stack([lv.scores for lv in levels]),
+            occ_agent_logits=occ.agent_logits,
+            occ_joint_logits=occ.joint_logits,
+            attention_mask_logits=occ.mask_logits,
+            plan=plan,
+            occ_agent_logits_decode=occ.agent_logits_decode,
+            occ_joint_logits_decode=occ.joint_logits_decode,
+            mask_head_logits=occ.mask_head_logits,
+            occ_occluded_logits=occ.occluded_logits,
+            occ_flow=occ.flow,
+        )
 
 
 class HPPExportable(nn.Module):

@@ -59,6 +59,7 @@ gives no head for them:
   Gaussian factors separate as the prior's do, so the field is one ``(H x N M) @ (N M x W)``
   product per frame, with no per-agent tensor at full resolution.
 """
+
 from __future__ import annotations
 
 import torch
@@ -128,19 +129,32 @@ class MSOccFormer(nn.Module):
         self.scale_proj = nn.ModuleList(nn.Linear(d, dims[l]) for l in range(L))
         self.up_proj = nn.ModuleList(nn.Linear(dims[l - 1], dims[l]) for l in range(1, L))
         self.up_norm = nn.ModuleList(nn.LayerNorm(dims[l]) for l in range(1, L))
-        self.fusion = MarginalFusion(cfg, cfg.num_occ_frames, per_step=True,
-                                     score_scaling=cfg.occ_score_scaling,
-                                     motion_fusion=cfg.occ_motion_fusion)
+        self.fusion = MarginalFusion(
+            cfg,
+            cfg.num_occ_frames,
+            per_step=True,
+            score_scaling=cfg.occ_score_scaling,
+            motion_fusion=cfg.occ_motion_fusion,
+        )
         if cfg.occ_attention_mask:
             self.mask_mlps = nn.ModuleList(MLP(d, d, dims[l]) for l in range(L))
         if cfg.occ_global_integration:
-            self.global_layer = TransformerDecoderLayer(dims[0], _heads(dims[0], cfg.num_heads),
-                                                        dims[0] * cfg.occ_ffn_ratio, kdim=d,
-                                                        dropout=cfg.dropout)
+            self.global_layer = TransformerDecoderLayer(
+                dims[0], _heads(dims[0], cfg.num_heads), dims[0] * cfg.occ_ffn_ratio, kdim=d, dropout=cfg.dropout
+            )
         if cfg.occ_local_integration:
             self.local_layers = nn.ModuleList(
-                SWMCABlock(dims[l], d, _heads(dims[l], cfg.num_heads), dims[l] * cfg.occ_ffn_ratio,
-                           self.hw[l], cfg.window, cfg.dropout) for l in range(1, L))
+                SWMCABlock(
+                    dims[l],
+                    d,
+                    _heads(dims[l], cfg.num_heads),
+                    dims[l] * cfg.occ_ffn_ratio,
+                    self.hw[l],
+                    cfg.window,
+                    cfg.dropout,
+                )
+                for l in range(1, L)
+            )
         if cfg.occ_agent_conditioned:
             self.occ_mlp = MLP(d, d, dims[-1])
         else:
@@ -174,13 +188,15 @@ class MSOccFormer(nn.Module):
             self.occluded_head = nn.Linear(dims[-1], 1)
             nn.init.constant_(self.occluded_head.bias, OCCLUDED_BIAS_INIT)
         if cfg.occ_flow_head:
-            self.flow_unit = cfg.offset_scale_m * cfg.pixels_per_meter                 # cells
+            self.flow_unit = cfg.offset_scale_m * cfg.pixels_per_meter  # cells
             self.flow_head = MLP(dims[-1], dims[-1], 2)
             # The residual on the modes' flow starts at zero.
             nn.init.zeros_(self.flow_head.net[-1].weight)
             nn.init.zeros_(self.flow_head.net[-1].bias)
 
-    def trajectory_mixture(self, traj_occ: torch.Tensor, scores: torch.Tensor, agent_size: torch.Tensor) -> torch.Tensor:
+    def trajectory_mixture(
+        self, traj_occ: torch.Tensor, scores: torch.Tensor, agent_size: torch.Tensor
+    ) -> torch.Tensor:
         """``sum_m p_m exp(-|c - y_m,t|^2 / (2 s^2))`` per cell ``c`` of the full grid:
         ``(B, T_occ, N, H, W)`` (agents before the grid), in [0, 1]; ``s`` = half the geometric
         mean of the agent's length and width (at least 0.5 m), so the bump covers about the
@@ -191,19 +207,20 @@ class MSOccFormer(nn.Module):
         one batched ``(H x M) @ (M x W)`` product per agent and frame instead of an
         ``(N, M, T, H, W)`` tensor of squared distances (about 30x fewer element-wise ops)."""
         row_term, col_term = self.mixture_factors(traj_occ, scores, agent_size)
-        return torch.einsum("bntmh,bntmw->btnhw", row_term, col_term)               # (B, T, N, H, W)
+        return torch.einsum("bntmh,bntmw->btnhw", row_term, col_term)  # (B, T, N, H, W)
 
-    def mixture_factors(self, traj_occ: torch.Tensor, scores: torch.Tensor,
-                        agent_size: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def mixture_factors(
+        self, traj_occ: torch.Tensor, scores: torch.Tensor, agent_size: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The separable factors of :meth:`trajectory_mixture`: ``row (B, N, T_occ, M, H)``
         ``p_m exp(-(x_row - x_m,t)^2 / 2 s^2)`` and ``col (B, N, T_occ, M, W)``
         ``exp(-(y_col - y_m,t)^2 / 2 s^2)`` over the full grid's rows and columns (detached)."""
-        prob = scores.detach().softmax(-1)                                           # (B, N, M)
+        prob = scores.detach().softmax(-1)  # (B, N, M)
         spread = (0.5 * (agent_size[..., 0] * agent_size[..., 1]).clamp(min=0).sqrt()).clamp(min=0.5)
-        inv_two_var = (0.5 / spread.pow(2))[:, :, None, None, None]                  # (B, N, 1, 1, 1)
-        traj = traj_occ.detach().transpose(2, 3)                                     # (B, N, T, M, 2)
-        row_term = torch.exp(-(self.row_x - traj[..., 0:1]).pow(2) * inv_two_var)    # (B, N, T, M, H)
-        col_term = torch.exp(-(self.col_y - traj[..., 1:2]).pow(2) * inv_two_var)    # (B, N, T, M, W)
+        inv_two_var = (0.5 / spread.pow(2))[:, :, None, None, None]  # (B, N, 1, 1, 1)
+        traj = traj_occ.detach().transpose(2, 3)  # (B, N, T, M, 2)
+        row_term = torch.exp(-(self.row_x - traj[..., 0:1]).pow(2) * inv_two_var)  # (B, N, T, M, H)
+        col_term = torch.exp(-(self.col_y - traj[..., 1:2]).pow(2) * inv_two_var)  # (B, N, T, M, W)
         row_term = row_term * prob[:, :, None, :, None]
         return row_term, col_term
 
@@ -220,13 +237,14 @@ class MSOccFormer(nn.Module):
         return torch.einsum("bntmh,bntmw->btnhw", r, c)
 
     @staticmethod
-    def joint_fields(row: torch.Tensor, col: torch.Tensor, joint_valid: torch.Tensor,
-                     displacement: torch.Tensor | None = None) -> torch.Tensor:
+    def joint_fields(
+        row: torch.Tensor, col: torch.Tensor, joint_valid: torch.Tensor, displacement: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Sums over the agents that count and their modes, at every full-grid cell, without a
         per-agent tensor: ``(B, T_occ, H, W, C)``, channel 0 the summed mixture
         ``sum_{a,m} w_{a,m}(c)`` and, with ``displacement (B, N, T_occ, M, 2)``, channels 1-2
         ``sum_{a,m} w_{a,m}(c) d_{a,m}`` (the flow prior's numerator)."""
-        w = row * joint_valid[:, :, None, None, None].to(row.dtype)                  # (B, N, T, M, H)
+        w = row * joint_valid[:, :, None, None, None].to(row.dtype)  # (B, N, T, M, H)
         parts = [w]
         if displacement is not None:
             parts += [w * displacement[..., 0:1], w * displacement[..., 1:2]]
@@ -257,7 +275,7 @@ class MSOccFormer(nn.Module):
         ``womd_occflow_small`` 15 steps on the flow loss alone *raised* it (9.97 -> 10.6 cells),
         with the gradient they lower it (9.97 -> 8.3, 13.5 -> 9.9)."""
         ppm = self.cfg.pixels_per_meter
-        move = (traj_occ - traj_origin) * ppm                                        # (B, N, M, T, 2)
+        move = (traj_occ - traj_origin) * ppm  # (B, N, M, T, 2)
         # row = ego_row - x ppm, col = ego_col - y ppm: origin minus now in cells.
         return torch.stack((move[..., 1], move[..., 0]), dim=-1).transpose(2, 3)
 
@@ -266,44 +284,48 @@ class MSOccFormer(nn.Module):
         m = (prob.detach() > self.thr) & valid
         return m | (~m.any(dim=-1, keepdim=True) & valid)
 
-    def forward(self, q_b, q_agent, agent_valid, joint_valid, q_modes, traj_occ, scores,
-                agent_size=None, traj_origin=None) -> OccFormerOutput:
+    def forward(
+        self, q_b, q_agent, agent_valid, joint_valid, q_modes, traj_occ, scores, agent_size=None, traj_origin=None
+    ) -> OccFormerOutput:
         cfg = self.cfg
         b = q_b.shape[0]
         L = cfg.occ_scales
-        q_occ = self.query_mlp(torch.cat((self.grid_pe.expand_as(q_b), q_b), dim=-1))   # (B, h, w, D)
+        q_occ = self.query_mlp(torch.cat((self.grid_pe.expand_as(q_b), q_b), dim=-1))  # (B, h, w, D)
         q_cf = q_occ.permute(0, 3, 1, 2)
         states = []
         for l in range(L):
             pooled = q_cf if self.hw[l] == cfg.decode_hw else F.adaptive_avg_pool2d(q_cf, self.hw[l])
             states.append(self.scale_proj[l](pooled.permute(0, 2, 3, 1)))
-        h_traj = self.fusion(q_modes, traj_occ, scores, q_agent)                      # (B, T, N, D)
+        h_traj = self.fusion(q_modes, traj_occ, scores, q_agent)  # (B, T, N, D)
         mask_keys = [mlp(h_traj) for mlp in self.mask_mlps] if cfg.occ_attention_mask else None
         occ_keys = self.occ_mlp(h_traj) if cfg.occ_agent_conditioned else None
         # Agent-side keys/values of every stage, for all frames in one projection each.
         global_kv = self.global_layer.project_memory(h_traj) if cfg.occ_global_integration else None
-        local_kv = [layer.project_agents(h_traj) for layer in self.local_layers] \
-            if cfg.occ_local_integration else None
+        local_kv = [layer.project_agents(h_traj) for layer in self.local_layers] if cfg.occ_local_integration else None
         if (self.use_trajectory_prior or self.use_mask_prior or self.use_flow_prior) and agent_size is None:
-            raise ValueError("the occupancy priors (occ_trajectory_prior, occ_mask_prior, "
-                             "occ_flow_prior) need agent_size (B, N, 2)")
+            raise ValueError(
+                "the occupancy priors (occ_trajectory_prior, occ_mask_prior, occ_flow_prior) need agent_size (B, N, 2)"
+            )
         if self.use_flow_prior and traj_origin is None:
-            raise ValueError("occ_flow_prior needs traj_origin (B, N, M, T_occ, 2), the modes' "
-                             "positions at each frame's flow origin")
+            raise ValueError(
+                "occ_flow_prior needs traj_origin (B, N, M, T_occ, 2), the modes' positions at each frame's flow origin"
+            )
         mixture = mask_prior = factors = None
         if self.use_flow_prior or (not self.full_res and (self.use_trajectory_prior or self.use_mask_prior)):
             # The separable factors (B, N, T, M, H|W): the decode-grid priors and the full-grid
             # joint fields are built from them, never from a per-agent full-grid tensor.
             factors = self.mixture_factors(traj_occ, scores, agent_size)
         if self.use_mask_prior and self.full_res:
-            mixture = self.trajectory_mixture(traj_occ, scores, agent_size)      # (B, T, N, H, W)
+            mixture = self.trajectory_mixture(traj_occ, scores, agent_size)  # (B, T, N, H, W)
             # Weighted once per scale; the offset is added per frame (same order as w * p + b).
             mask_prior = [w * p for w, p in zip(self.mask_prior_weight, self.mask_priors(mixture))]
             if not self.use_trajectory_prior:
                 mixture = None
         elif self.use_mask_prior:
-            mask_prior = [w * log_prior(self.pooled_mixture(*factors, hw)).permute(0, 1, 3, 4, 2)
-                          for w, hw in zip(self.mask_prior_weight, self.hw)]
+            mask_prior = [
+                w * log_prior(self.pooled_mixture(*factors, hw)).permute(0, 1, 3, 4, 2)
+                for w, hw in zip(self.mask_prior_weight, self.hw)
+            ]
         plain_mask = agent_valid[:, None, None, :].expand(b, 1, 1, agent_valid.shape[1])
         # Per scale and frame: the coarsest scale's mask logits, the finer scales' blended mask
         # probabilities (turned into logits once, after the loop), every scale's own head logits
@@ -335,36 +357,42 @@ class MSOccFormer(nn.Module):
                 if l == 0:
                     if cfg.occ_global_integration:
                         hh, ww = self.hw[0]
-                        q = self.global_layer(q.reshape(b, hh * ww, -1), None,
-                                              attn_mask.reshape(b, hh * ww, -1),
-                                              memory_kv=tuple(x[:, t] for x in global_kv)).view(b, hh, ww, -1)
+                        q = self.global_layer(
+                            q.reshape(b, hh * ww, -1),
+                            None,
+                            attn_mask.reshape(b, hh * ww, -1),
+                            memory_kv=tuple(x[:, t] for x in global_kv),
+                        ).view(b, hh, ww, -1)
                 elif cfg.occ_local_integration:
-                    q = self.local_layers[l - 1](q, None, attn_mask, shifted=bool(t % 2),
-                                                 agent_kv=tuple(x[:, t] for x in local_kv[l - 1]))
+                    q = self.local_layers[l - 1](
+                        q, None, attn_mask, shifted=bool(t % 2), agent_kv=tuple(x[:, t] for x in local_kv[l - 1])
+                    )
                 states[l] = q
             finest.append(states[-1])
         mask_logits, head_logits = [], []
         if cfg.occ_attention_mask:
-            mask_logits = [torch.stack(m, dim=1) for m in mask_terms]              # (B, T, h_l, w_l, N)
+            mask_logits = [torch.stack(m, dim=1) for m in mask_terms]  # (B, T, h_l, w_l, N)
             mask_logits[1:] = [torch.logit(p, eps=1e-6) for p in mask_logits[1:]]
             head_logits = [mask_logits[0]] + [torch.stack(m, dim=1) for m in head_terms[1:]]
         full = (cfg.grid_height, cfg.grid_width)
-        finest = torch.stack(finest, dim=1)                                        # (B, T, h, w, C)
+        finest = torch.stack(finest, dim=1)  # (B, T, h, w, C)
         fields = None
-        if factors is not None and (self.use_flow_prior or (not self.full_res and self.use_trajectory_prior
-                                                            and cfg.occ_agent_conditioned)):
+        if factors is not None and (
+            self.use_flow_prior or (not self.full_res and self.use_trajectory_prior and cfg.occ_agent_conditioned)
+        ):
             displacement = self.flow_displacement(traj_occ, traj_origin) if self.use_flow_prior else None
-            fields = self.joint_fields(*factors, joint_valid, displacement)         # (B, T, H, W, 1|3)
+            fields = self.joint_fields(*factors, joint_valid, displacement)  # (B, T, H, W, 1|3)
         if cfg.occ_agent_conditioned and self.full_res:
             # Eq. 3 for all frames at once. The tail works in (B, T, N, h|H, w|W) so that the
             # upsampling, the prior and the max over agents run on contiguous memory; the
             # (B, T, h|H, w|W, N) outputs are views.
-            logits = torch.einsum("bthwc,btnc->btnhw", finest, occ_keys)            # (B, T, N, h, w)
+            logits = torch.einsum("bthwc,btnc->btnhw", finest, occ_keys)  # (B, T, N, h, w)
             t_occ, n, h, w = logits.shape[1:]
             # The prior's bias goes in before the upsampling (bilinear weights sum to one).
             src = logits + self.prior_bias if self.use_trajectory_prior else logits
-            up = F.interpolate(src.view(b, t_occ * n, h, w), size=full,
-                               mode="bilinear", align_corners=False).view(b, t_occ, n, *full)
+            up = F.interpolate(src.view(b, t_occ * n, h, w), size=full, mode="bilinear", align_corners=False).view(
+                b, t_occ, n, *full
+            )
             if self.use_trajectory_prior:
                 if mixture is None:  # built here, not held through the frame loop
                     mixture = self.trajectory_mixture(traj_occ, scores, agent_size)
@@ -379,45 +407,55 @@ class MSOccFormer(nn.Module):
             # occ_full_resolution off: O^A (eq. 3 + the prior max-pooled to the decode grid) at
             # the decode grid only; the full-grid O swaps the max over agents and the prior's
             # sum: Up(max_A e_A + b) + w log(eps + min(1, sum_A mixture_A)).
-            logits = torch.einsum("bthwc,btnc->btnhw", finest, occ_keys)            # (B, T, N, h, w)
+            logits = torch.einsum("bthwc,btnc->btnhw", finest, occ_keys)  # (B, T, N, h, w)
             h, w = logits.shape[-2:]
             empty = torch.full((), EMPTY_LOGIT, dtype=logits.dtype, device=logits.device)
             count = joint_valid[:, None, :, None, None]
             if self.use_trajectory_prior:
-                agent_dec = torch.addcmul(logits + self.prior_bias,
-                                          log_prior(self.pooled_mixture(*factors, (h, w))), self.prior_weight)
-                base = torch.where(count, logits, empty).amax(dim=2) + self.prior_bias   # (B, T, h, w)
+                agent_dec = torch.addcmul(
+                    logits + self.prior_bias, log_prior(self.pooled_mixture(*factors, (h, w))), self.prior_weight
+                )
+                base = torch.where(count, logits, empty).amax(dim=2) + self.prior_bias  # (B, T, h, w)
                 up = F.interpolate(base, size=full, mode="bilinear", align_corners=False)
                 joint = torch.addcmul(up, log_prior(fields[..., 0].clamp(max=1.0)), self.prior_weight)
                 joint_logits = torch.where(joint_valid.any(dim=1)[:, None, None, None], joint, empty)
             else:
                 agent_dec = logits
-                joint_logits = F.interpolate(torch.where(count, logits, empty).amax(dim=2), size=full,
-                                             mode="bilinear", align_corners=False)
+                joint_logits = F.interpolate(
+                    torch.where(count, logits, empty).amax(dim=2), size=full, mode="bilinear", align_corners=False
+                )
             agent_logits_decode = agent_dec.permute(0, 1, 3, 4, 2)
             agent_logits = None
             joint_logits_decode = torch.where(count, agent_dec, empty).amax(dim=2)
         else:
-            logits = self.joint_head(finest)[..., 0]                               # (B, T, h, w)
+            logits = self.joint_head(finest)[..., 0]  # (B, T, h, w)
             agent_logits_decode = agent_logits = None
             joint_logits_decode = logits
             joint_logits = F.interpolate(logits, size=full, mode="bilinear", align_corners=False)
         occluded_logits = flow = None
         if cfg.occ_occluded_head:
-            occluded_logits = F.interpolate(self.occluded_head(finest)[..., 0], size=full,
-                                            mode="bilinear", align_corners=False)   # (B, T, H, W)
+            occluded_logits = F.interpolate(
+                self.occluded_head(finest)[..., 0], size=full, mode="bilinear", align_corners=False
+            )  # (B, T, H, W)
         if cfg.occ_flow_head:
-            head = self.flow_head(finest)                                           # (B, T, h, w, 2)
+            head = self.flow_head(finest)  # (B, T, h, w, 2)
             t_occ, h, w = head.shape[1:4]
-            up = F.interpolate(head.permute(0, 1, 4, 2, 3).reshape(b, t_occ * 2, h, w), size=full,
-                               mode="bilinear", align_corners=False)
+            up = F.interpolate(
+                head.permute(0, 1, 4, 2, 3).reshape(b, t_occ * 2, h, w), size=full, mode="bilinear", align_corners=False
+            )
             # In units of offset_scale_m (as the trajectory decoders' offsets): with Adam this
             # sets how fast flows of several cells are learned.
             flow = up.view(b, t_occ, 2, *full).permute(0, 1, 3, 4, 2) * self.flow_unit  # (B, T, H, W, 2)
             if self.use_flow_prior:
                 flow = flow + fields[..., 1:3] / (fields[..., 0:1] + FLOW_PRIOR_EPS)
-        return OccFormerOutput(q_occ=q_occ, joint_logits_decode=joint_logits_decode,
-                               joint_logits=joint_logits, agent_logits_decode=agent_logits_decode,
-                               agent_logits=agent_logits, mask_logits=mask_logits,
-                               mask_head_logits=head_logits, occluded_logits=occluded_logits,
-                               flow=flow)
+        return OccFormerOutput(
+            q_occ=q_occ,
+            joint_logits_decode=joint_logits_decode,
+            joint_logits=joint_logits,
+            agent_logits_decode=agent_logits_decode,
+            agent_logits=agent_logits,
+            mask_logits=mask_logits,
+            mask_head_logits=head_logits,
+            occluded_logits=occluded_logits,
+            flow=flow,
+        )

@@ -6,6 +6,7 @@ Shapes use B samples, N_A agent slots, N_M map polylines, M modes, D = d_model,
 T = future_steps, T_occ occupancy frames, H x W the data grid, h x w the decode grid
 (``ModelConfig.decode_hw``) and h_l x w_l the grid of occupancy scale l (coarsest first).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -26,6 +27,7 @@ class SceneContext:
         h_occ: ``(B, D, h, w)`` the joint occupancy features H_occ (Mode2Occ); ``None`` until
             MS-OccFormer has run (level 0 needs none), set with ``dataclasses.replace``.
     """
+
     q_agent: torch.Tensor
     agent_valid: torch.Tensor
     q_map: torch.Tensor
@@ -44,6 +46,7 @@ class LevelOutput:
         log_sigma: ``(B, N_A, M, T, 2)`` log standard deviations.
         scores: ``(B, N_A, M)`` mode logits.
     """
+
     query: torch.Tensor
     traj: torch.Tensor
     log_sigma: torch.Tensor
@@ -74,6 +77,7 @@ class OccFormerOutput:
             cell's occupant was ``flow_interval`` steps earlier, Waymo's convention); ``None``
             unless ``occ_flow_head``.
     """
+
     q_occ: torch.Tensor
     joint_logits_decode: torch.Tensor
     joint_logits: torch.Tensor
@@ -122,6 +126,7 @@ class HPPOutput:
         occ_flow: ``(B, T_occ, H, W, 2)`` backward flow (d_col, d_row) in grid cells; ``None``
             unless ``occ_flow_head``.
     """
+
     trajectories: torch.Tensor
     log_sigma: torch.Tensor
     scores: torch.Tensor

@@ -12,6 +12,7 @@ encoder is permutation-equivariant over agents and polylines.
 The paper obtains Q_A / Q_Map from DETR-like perception decoders on nuScenes; with WOMD/CARLA's
 privileged perception the vectorised inputs take their place (the official WOMD/CARLA code path).
 """
+
 from __future__ import annotations
 
 import torch
@@ -42,8 +43,9 @@ class SceneEncoder(nn.Module):
         self.map_type = nn.Embedding(len(MAP_TYPES), d)
         self.map_light = nn.Embedding(len(TRAFFIC_LIGHT_STATES), d)
         self.map_speed = nn.Linear(1, d)
-        self.layers = nn.ModuleList(TransformerEncoderLayer(d, cfg.num_heads, cfg.ffn_dim, cfg.dropout)
-                                    for _ in range(cfg.encoder_layers))
+        self.layers = nn.ModuleList(
+            TransformerEncoderLayer(d, cfg.num_heads, cfg.ffn_dim, cfg.dropout) for _ in range(cfg.encoder_layers)
+        )
 
     def forward(self, inputs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         hist = inputs["agent_history"]
@@ -55,9 +57,12 @@ class SceneEncoder(nn.Module):
         q_a = self.agent_encoder(x, hist_valid) + self.agent_type(inputs["agent_type"])
         q_a = q_a * agent_valid.unsqueeze(-1).to(q_a.dtype)
         pts_valid = inputs["map_point_valid"] & map_valid.unsqueeze(-1)
-        q_m = (self.map_encoder(inputs["map_points"] * self.map_scale, pts_valid)
-               + self.map_type(inputs["map_type"]) + self.map_light(inputs["map_traffic_light"])
-               + self.map_speed(inputs["map_speed_limit"].unsqueeze(-1) / 30.0))
+        q_m = (
+            self.map_encoder(inputs["map_points"] * self.map_scale, pts_valid)
+            + self.map_type(inputs["map_type"])
+            + self.map_light(inputs["map_traffic_light"])
+            + self.map_speed(inputs["map_speed_limit"].unsqueeze(-1) / 30.0)
+        )
         q_m = q_m * map_valid.unsqueeze(-1).to(q_m.dtype)
         tokens = torch.cat((q_m, q_a), dim=1)
         valid = torch.cat((map_valid, agent_valid), dim=1)

@@ -15,6 +15,7 @@ clamp of the recursion is computed in closed form (Lindley/Skorokhod reflection:
 Shapes: ``B`` batch, ``T`` steps; states ``(B, T, 4)`` are steps 1..T, controls ``(B, T, 2)``
 are u_1..u_T, the initial state ``(B, 4)`` is step 0.
 """
+
 from __future__ import annotations
 
 import torch
@@ -22,8 +23,7 @@ import torch
 from hpp.data.geometry import wrap_angle
 
 
-def clamp_controls(controls: torch.Tensor, min_accel: float, max_accel: float,
-                   max_steer: float) -> torch.Tensor:
+def clamp_controls(controls: torch.Tensor, min_accel: float, max_accel: float, max_steer: float) -> torch.Tensor:
     """Project ``controls (B, T, 2)`` onto the box limits."""
     a = controls[..., 0].clamp(min_accel, max_accel)
     delta = controls[..., 1].clamp(-max_steer, max_steer)
@@ -39,8 +39,7 @@ def _reflected_speed(initial_speed: torch.Tensor, accel: torch.Tensor, dt: float
     return speed, reflect, run_argmin
 
 
-def rollout(initial_state: torch.Tensor, controls: torch.Tensor, dt: float,
-            wheelbase: float) -> torch.Tensor:
+def rollout(initial_state: torch.Tensor, controls: torch.Tensor, dt: float, wheelbase: float) -> torch.Tensor:
     """Forward dynamics ``tau_{t+1} = T(tau_t, u_t)`` for all steps.
 
     Args:
@@ -57,8 +56,9 @@ def rollout(initial_state: torch.Tensor, controls: torch.Tensor, dt: float,
     return torch.stack((x, y, psi, speed), -1)
 
 
-def rollout_jacobian(initial_state: torch.Tensor, controls: torch.Tensor, states: torch.Tensor,
-                     dt: float, wheelbase: float) -> torch.Tensor:
+def rollout_jacobian(
+    initial_state: torch.Tensor, controls: torch.Tensor, states: torch.Tensor, dt: float, wheelbase: float
+) -> torch.Tensor:
     """Analytic ``d states / d controls``: ``(B, T, 4, T, 2)`` (state t, component, control j,
     channel); lower triangular in (t, j). ``states`` must be ``rollout(initial_state, controls)``.
     """
@@ -66,11 +66,11 @@ def rollout_jacobian(initial_state: torch.Tensor, controls: torch.Tensor, states
     dtype, device = controls.dtype, controls.device
     _, _, _, v0 = initial_state.unbind(-1)
     _, reflect, run_argmin = _reflected_speed(v0.clamp_min(0.0), controls[..., 0], dt)
-    tri = torch.ones(T, T, dtype=dtype, device=device).tril()               # [j <= t]
+    tri = torch.ones(T, T, dtype=dtype, device=device).tril()  # [j <= t]
     cols = torch.arange(T, device=device)
     # dv_t/da_j = dt [j <= t] - dt [j <= argmin_t] [reflecting]
     below_min = (cols[None, None, :] <= run_argmin[..., None]) & reflect[..., None]
-    dv_da = dt * (tri[None] - below_min.to(dtype))                          # (B, T, T)
+    dv_da = dt * (tri[None] - below_min.to(dtype))  # (B, T, T)
     psi, speed = states[..., 2], states[..., 3]
     tan_d = torch.tan(controls[..., 1])
     sec2 = 1.0 + tan_d * tan_d
@@ -84,13 +84,14 @@ def rollout_jacobian(initial_state: torch.Tensor, controls: torch.Tensor, states
     dx_dd = dt * torch.cumsum(-v_ * sin_p * dpsi_dd, 1)
     dy_dd = dt * torch.cumsum(v_ * cos_p * dpsi_dd, 1)
     zero = torch.zeros_like(dv_da)
-    d_da = torch.stack((dx_da, dy_da, dpsi_da, dv_da), 2)                  # (B, T, 4, T)
+    d_da = torch.stack((dx_da, dy_da, dpsi_da, dv_da), 2)  # (B, T, 4, T)
     d_dd = torch.stack((dx_dd, dy_dd, dpsi_dd, zero), 2)
-    return torch.stack((d_da, d_dd), -1)                                   # (B, T, 4, T, 2)
+    return torch.stack((d_da, d_dd), -1)  # (B, T, 4, T, 2)
 
 
-def inverse_dynamics(states: torch.Tensor, initial_state: torch.Tensor, dt: float,
-                     wheelbase: float, min_speed: float = 1e-3) -> torch.Tensor:
+def inverse_dynamics(
+    states: torch.Tensor, initial_state: torch.Tensor, dt: float, wheelbase: float, min_speed: float = 1e-3
+) -> torch.Tensor:
     """Inverse dynamics ``u_t = T^-1(tau_{t+1}, tau_t)`` for all steps.
 
     Args:
@@ -106,13 +107,13 @@ def inverse_dynamics(states: torch.Tensor, initial_state: torch.Tensor, dt: floa
     speed = full[:, 1:, 3]
     moving = speed.abs() > min_speed
     safe_speed = torch.where(moving, speed, torch.ones_like(speed))
-    delta = torch.where(moving, torch.atan(wheelbase * dpsi / (safe_speed * dt)),
-                        torch.zeros_like(dpsi))
+    delta = torch.where(moving, torch.atan(wheelbase * dpsi / (safe_speed * dt)), torch.zeros_like(dpsi))
     return torch.stack((accel, delta), -1)
 
 
-def states_from_positions(plan_xy: torch.Tensor, initial_state: torch.Tensor, dt: float,
-                          min_step: float = 1e-3) -> torch.Tensor:
+def states_from_positions(
+    plan_xy: torch.Tensor, initial_state: torch.Tensor, dt: float, min_step: float = 1e-3
+) -> torch.Tensor:
     """States ``(B, T, 4)`` consistent with the model that pass through ``plan_xy (B, T, 2)``.
 
     Speed is the displacement per step over dt and the heading the displacement's direction
@@ -121,7 +122,7 @@ def states_from_positions(plan_xy: torch.Tensor, initial_state: torch.Tensor, dt
     standstill fallback; used to warm-start the controls.
     """
     full = torch.cat((initial_state[:, None, :2], plan_xy), 1)
-    disp = full[:, 1:] - full[:, :-1]                                       # (B, T, 2)
+    disp = full[:, 1:] - full[:, :-1]  # (B, T, 2)
     step = disp.norm(dim=-1)
     moving = step > min_step
     psi_raw = torch.atan2(disp[..., 1], disp[..., 0])

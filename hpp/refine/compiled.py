@@ -25,8 +25,9 @@ the torch solver):
 
 The problem's constants come through its public interface,
 :meth:`hpp.refine.problems.MotionProblem.kernel_constants`. It always works in float64 (the
-torch backend works in the problem's dtype); results are returned in the problem's dtype. It is used for CPU tensors without autograd, which is all
-the solver ever needs: gradients come from the implicit step in torch (:mod:`hpp.refine.refine`).
+torch backend works in the problem's dtype); results are returned in the problem's dtype. It is
+used for CPU tensors without autograd, which is all the solver ever needs: gradients come from
+the implicit step in torch (:mod:`hpp.refine.refine`).
 
 ``numba`` is a dependency of the package, but nothing needs it to work: :func:`available` says
 whether it imports, and without it ``RefineConfig(solver_backend="auto")`` runs the torch solver.
@@ -34,6 +35,7 @@ Its speed against the torch solver is measured by ``benchmarks/bench_refine.py``
 ``docs/results/bench_refine.json``; the per-iteration cost that motivated it:
 ``docs/results/design_measurements.md``).
 """
+
 from __future__ import annotations
 
 import math
@@ -52,12 +54,23 @@ except ImportError:  # pragma: no cover - exercised only where numba is missing
     numba = None
 
 # Rows of FrenetFrame's per-segment table (compile-time constants of the kernels).
-_R0, _V, _LTN, _M2A, _TN, _TDN = (FrenetFrame._R0, FrenetFrame._V, FrenetFrame._LTN,
-                                  FrenetFrame._M2A, FrenetFrame._TN, FrenetFrame._TDN)
-_W_LO, _W_HI, _LT, _RLT, _DN, _RDN = (FrenetFrame._W_LO, FrenetFrame._W_HI, FrenetFrame._LT,
-                                      FrenetFrame._RLT, FrenetFrame._DN, FrenetFrame._RDN)
-_RN0, _RRT, _T0, _DT, _RDT = (FrenetFrame._RN0, FrenetFrame._RRT, FrenetFrame._T0,
-                              FrenetFrame._DT, FrenetFrame._RDT)
+_R0, _V, _LTN, _M2A, _TN, _TDN = (
+    FrenetFrame._R0,
+    FrenetFrame._V,
+    FrenetFrame._LTN,
+    FrenetFrame._M2A,
+    FrenetFrame._TN,
+    FrenetFrame._TDN,
+)
+_W_LO, _W_HI, _LT, _RLT, _DN, _RDN = (
+    FrenetFrame._W_LO,
+    FrenetFrame._W_HI,
+    FrenetFrame._LT,
+    FrenetFrame._RLT,
+    FrenetFrame._DN,
+    FrenetFrame._RDN,
+)
+_RN0, _RRT, _T0, _DT, _RDT = (FrenetFrame._RN0, FrenetFrame._RRT, FrenetFrame._T0, FrenetFrame._DT, FrenetFrame._RDT)
 _L, _S0, _LIMIT = FrenetFrame._L, FrenetFrame._S0, FrenetFrame._LIMIT
 _HELD_PIVOT = 1e30
 _JITTER = 1e-9
@@ -73,11 +86,41 @@ def _njit(fn):
 
 
 @_njit
-def _normal_equations(x, T, dt, k, v0, psi0, x0, y0, W, offset, u_prev, lin_scale, plan_speed,
-                      stop_line, has_stop, to_limit, has_sources, sxy, sw, neg_gamma, circles,
-                      has_frenet,
-                      point_affine, point_const, table, first, last, seg_valid, gapless,
-                      G, MG, Jl, r_local):
+def _normal_equations(
+    x,
+    T,
+    dt,
+    k,
+    v0,
+    psi0,
+    x0,
+    y0,
+    W,
+    offset,
+    u_prev,
+    lin_scale,
+    plan_speed,
+    stop_line,
+    has_stop,
+    to_limit,
+    has_sources,
+    sxy,
+    sw,
+    neg_gamma,
+    circles,
+    has_frenet,
+    point_affine,
+    point_const,
+    table,
+    first,
+    last,
+    seg_valid,
+    gapless,
+    G,
+    MG,
+    Jl,
+    r_local,
+):
     """Cost, gradient ``g (n,)`` and ``H (n, n)`` of one sample at controls ``x (n,)``.
 
     ``G (T, 4, n)`` (zero at first: only the entries of columns j <= t are ever written),
@@ -104,7 +147,7 @@ def _normal_equations(x, T, dt, k, v0, psi0, x0, y0, W, offset, u_prev, lin_scal
     for t in range(T):
         acc += x[2 * t]
         free = acc * dt + v0
-        if t == 0 or free <= best:         # torch.cummin: ties go to the latest index
+        if t == 0 or free <= best:  # torch.cummin: ties go to the latest index
             best = free
             best_arg = t
         run_min[t] = best
@@ -179,8 +222,7 @@ def _normal_equations(x, T, dt, k, v0, psi0, x0, y0, W, offset, u_prev, lin_scal
                 if q < qbest:
                     qbest = q
                     kk = i
-            side = point_const[0, R + kk] + p0 * point_affine[0, R + kk] + \
-                p1 * point_affine[1, R + kk]
+            side = point_const[0, R + kk] + p0 * point_affine[0, R + kk] + p1 * point_affine[1, R + kk]
             ahead = side >= 0.0
             seg = kk if ahead else kk - 1
             seg = min(max(seg, first), last)
@@ -210,8 +252,7 @@ def _normal_equations(x, T, dt, k, v0, psi0, x0, y0, W, offset, u_prev, lin_scal
             s_arc = table[_S0, seg] + w * table[_L, seg]
             T_x = table[_T0, seg] + w * table[_DT, seg]
             T_y = table[_T0 + 1, seg] + w * table[_DT + 1, seg]
-            heading_err = math.atan2(-T_y * cos_psi[t] + T_x * sin_psi[t],
-                                     T_x * cos_psi[t] + T_y * sin_psi[t])
+            heading_err = math.atan2(-T_y * cos_psi[t] + T_x * sin_psi[t], T_x * cos_psi[t] + T_y * sin_psi[t])
             # derivatives (the segment held fixed)
             d_blend = d if blended else 0.0
             rm1x = table[_RLT, seg] + table[_RDN, seg] * d_blend
@@ -232,8 +273,7 @@ def _normal_equations(x, T, dt, k, v0, psi0, x0, y0, W, offset, u_prev, lin_scal
             dw1 = rm2y * inv
             dd0 = -rm1x * inv
             dd1 = -rm1y * inv
-            dh_dw = -(T_x * table[_RDT, seg] + T_y * table[_RDT + 1, seg]) / \
-                max(T_x * T_x + T_y * T_y, 1e-9)
+            dh_dw = -(T_x * table[_RDT, seg] + T_y * table[_RDT + 1, seg]) / max(T_x * T_x + T_y * T_y, 1e-9)
             L = table[_L, seg]
             ds0 = dw0 * L
             ds1 = dw1 * L
@@ -334,7 +374,7 @@ def _normal_equations(x, T, dt, k, v0, psi0, x0, y0, W, offset, u_prev, lin_scal
         H[ia, ia] += M[4, 4] + 2.0 * G[t, 3, ia] * M[3, 4]
         H[idl, idl] += M[5, 5]
         H[ia, idl] += M[4, 5]
-        for i in range(ia):     # v-a and v-delta couplings (d v / d delta = 0)
+        for i in range(ia):  # v-a and v-delta couplings (d v / d delta = 0)
             H[i, ia] += G[t, 3, i] * M[3, 4]
             H[i, idl] += G[t, 3, i] * M[3, 5]
         H[ia, idl] += G[t, 3, ia] * M[3, 5]
@@ -356,7 +396,7 @@ def _normal_equations(x, T, dt, k, v0, psi0, x0, y0, W, offset, u_prev, lin_scal
             g[i] += -lin_scale[c] * (nxt - r_lin[t, c])
             if t < T - 1:
                 H[i, i + 2] -= s2
-    for i in range(n):          # mirror the upper triangle
+    for i in range(n):  # mirror the upper triangle
         for j in range(i):
             H[i, j] = H[j, i]
     return cost, g, H
@@ -369,7 +409,7 @@ def _cholesky_solve(A, rhs):
     n = A.shape[0]
     try:
         L = np.linalg.cholesky(A)
-    except Exception:     # not positive definite (numba cannot bind the exception)
+    except Exception:  # not positive definite (numba cannot bind the exception)
         return np.zeros(n), 1
     y = np.empty(n)
     for i in range(n):
@@ -401,17 +441,74 @@ def _sample_buffers(b, problem, n):
 @_njit
 def _evaluate(b, x, problem, buffers):
     """:func:`_normal_equations` of sample ``b`` (``problem``: :func:`_kernel_inputs`)."""
-    (T, dt, k, v0, psi0, xy0, W, offset, u_prev, lin_scale, plan_speed, stop_line, stop_on,
-     has_stop, to_limit, has_sources, sxy, sw, neg_gamma, circles, has_frenet, point_affine,
-     point_const, table, first, last, seg_valid, gapless, _) = problem
+    (
+        T,
+        dt,
+        k,
+        v0,
+        psi0,
+        xy0,
+        W,
+        offset,
+        u_prev,
+        lin_scale,
+        plan_speed,
+        stop_line,
+        stop_on,
+        has_stop,
+        to_limit,
+        has_sources,
+        sxy,
+        sw,
+        neg_gamma,
+        circles,
+        has_frenet,
+        point_affine,
+        point_const,
+        table,
+        first,
+        last,
+        seg_valid,
+        gapless,
+        _,
+    ) = problem
     G, MG, Jl, r_local = buffers
     stop_b = has_stop and stop_on[b] > 0.0
     return _normal_equations(
-        x, T, dt, k, v0[b], psi0[b], xy0[b, 0], xy0[b, 1], W[b], offset[b], u_prev[b],
-        lin_scale[b], plan_speed[b], stop_line[b], stop_b, to_limit, has_sources,
-        sxy[b], sw[b], neg_gamma[b], circles[b], has_frenet, point_affine[b], point_const[b],
+        x,
+        T,
+        dt,
+        k,
+        v0[b],
+        psi0[b],
+        xy0[b, 0],
+        xy0[b, 1],
+        W[b],
+        offset[b],
+        u_prev[b],
+        lin_scale[b],
+        plan_speed[b],
+        stop_line[b],
+        stop_b,
+        to_limit,
+        has_sources,
+        sxy[b],
+        sw[b],
+        neg_gamma[b],
+        circles[b],
+        has_frenet,
+        point_affine[b],
+        point_const[b],
         table[b],
-        first[b], last[b], seg_valid[b], gapless, G, MG, Jl, r_local)
+        first[b],
+        last[b],
+        seg_valid[b],
+        gapless,
+        G,
+        MG,
+        Jl,
+        r_local,
+    )
 
 
 @_njit
@@ -425,8 +522,7 @@ def _normal_equations_rows(X, problem):
 
 
 @_njit
-def _solve_sample(b, x0, lower, upper, problem, solver, x_out, cost_out, init_out, iters_out,
-                  conv_out, finite_out):
+def _solve_sample(b, x0, lower, upper, problem, solver, x_out, cost_out, init_out, iters_out, conv_out, finite_out):
     """The torch solver's loop (:func:`hpp.refine.solver.levenberg_marquardt_normal`) for
     sample ``b``; writes row ``b`` of the outputs. ``problem``: :func:`_kernel_inputs`;
     ``solver``: (max_iterations, tol, damping_init, lam_min, lam_max, up, down)."""
@@ -488,12 +584,12 @@ def _solve_sample(b, x0, lower, upper, problem, solver, x_out, cost_out, init_ou
 
 
 @_njit
-def _solve_rows(start, stop, x0, lower, upper, problem, solver, x_out, cost_out, init_out,
-                iters_out, conv_out, finite_out):
+def _solve_rows(
+    start, stop, x0, lower, upper, problem, solver, x_out, cost_out, init_out, iters_out, conv_out, finite_out
+):
     """Samples ``start..stop-1`` in turn (the GIL is released: threads can share a batch)."""
     for b in range(start, stop):
-        _solve_sample(b, x0, lower, upper, problem, solver, x_out, cost_out, init_out,
-                      iters_out, conv_out, finite_out)
+        _solve_sample(b, x0, lower, upper, problem, solver, x_out, cost_out, init_out, iters_out, conv_out, finite_out)
 
 
 def _np(t: torch.Tensor, dtype=np.float64) -> np.ndarray:
@@ -505,16 +601,43 @@ def _kernel_inputs(c: MotionKernelConstants) -> tuple:
     B, T = c.v0.shape[0], c.T
     f = c.frenet
     if f is not None:
-        frenet = (True, f.point_affine, f.point_const, f.table, f.first, f.last, f.seg_valid,
-                  f.gapless)
+        frenet = (True, f.point_affine, f.point_const, f.table, f.first, f.last, f.seg_valid, f.gapless)
     else:
         zeros = np.zeros(B, dtype=np.int64)
-        frenet = (False, np.zeros((B, 2, 4)), np.zeros((B, 1, 4)), np.zeros((B, 39, 1)), zeros,
-                  zeros, np.ones((B, 1), dtype=np.bool_), True)
-    return (T, c.dt, c.k, c.v0, c.psi0, c.xy0, c.weights, c.offset, c.u_prev, c.lin_scale,
-            c.plan_speed, c.stop_line, c.stop_on, c.has_stop, c.progress_to_limit, c.has_sources,
-            c.source_xy,
-            c.source_weight, c.source_neg_gamma, c.circle_offsets, *frenet, c.jac_const)
+        frenet = (
+            False,
+            np.zeros((B, 2, 4)),
+            np.zeros((B, 1, 4)),
+            np.zeros((B, 39, 1)),
+            zeros,
+            zeros,
+            np.ones((B, 1), dtype=np.bool_),
+            True,
+        )
+    return (
+        T,
+        c.dt,
+        c.k,
+        c.v0,
+        c.psi0,
+        c.xy0,
+        c.weights,
+        c.offset,
+        c.u_prev,
+        c.lin_scale,
+        c.plan_speed,
+        c.stop_line,
+        c.stop_on,
+        c.has_stop,
+        c.progress_to_limit,
+        c.has_sources,
+        c.source_xy,
+        c.source_weight,
+        c.source_neg_gamma,
+        c.circle_offsets,
+        *frenet,
+        c.jac_const,
+    )
 
 
 def motion_normal_equations(problem, x: torch.Tensor):
@@ -526,9 +649,18 @@ def motion_normal_equations(problem, x: torch.Tensor):
     return _normal_equations_rows(_np(x), _kernel_inputs(problem.kernel_constants()))
 
 
-def solve_motion(problem, x0: torch.Tensor, *, max_iterations: int, tolerance: float,
-                 damping_init: float, damping_min: float, damping_max: float,
-                 damping_up: float, damping_down: float):
+def solve_motion(
+    problem,
+    x0: torch.Tensor,
+    *,
+    max_iterations: int,
+    tolerance: float,
+    damping_init: float,
+    damping_min: float,
+    damping_max: float,
+    damping_up: float,
+    damping_down: float,
+):
     """Solve a :class:`hpp.refine.problems.MotionProblem` from ``x0 (B, n)`` with the compiled
     kernel; returns a :class:`hpp.refine.solver.SolverResult` in the problem's dtype/device
     (arguments as :func:`hpp.refine.solver.levenberg_marquardt_normal`)."""
@@ -536,12 +668,25 @@ def solve_motion(problem, x0: torch.Tensor, *, max_iterations: int, tolerance: f
         raise RuntimeError("the compiled refinement backend needs numba (pip install numba)")
     dtype, device = x0.dtype, x0.device
     B, n = x0.shape
-    solver = (int(max_iterations), float(tolerance), float(damping_init), float(damping_min),
-              float(damping_max), float(damping_up), float(damping_down))
+    solver = (
+        int(max_iterations),
+        float(tolerance),
+        float(damping_init),
+        float(damping_min),
+        float(damping_max),
+        float(damping_up),
+        float(damping_down),
+    )
     constants = problem.kernel_constants()
     args = (_np(x0), constants.lower, constants.upper, _kernel_inputs(constants), solver)
-    out = (np.empty((B, n)), np.empty(B), np.empty(B), np.zeros(B, dtype=np.int64),
-           np.zeros(B, dtype=np.bool_), np.zeros(B, dtype=np.bool_))
+    out = (
+        np.empty((B, n)),
+        np.empty(B),
+        np.empty(B),
+        np.zeros(B, dtype=np.int64),
+        np.zeros(B, dtype=np.bool_),
+        np.zeros(B, dtype=np.bool_),
+    )
     # Batches are split over torch's thread count with plain Python threads (the kernel
     # releases the GIL). Not numba's parallel loops: their OpenMP pool is a second one beside
     # torch's, and the two pools' idle spinning slows both several-fold on a small machine.
@@ -549,8 +694,7 @@ def solve_motion(problem, x0: torch.Tensor, *, max_iterations: int, tolerance: f
     if workers > 1:
         bounds = np.linspace(0, B, workers + 1).round().astype(int)
         with ThreadPoolExecutor(workers) as pool:
-            jobs = [pool.submit(_solve_rows, int(lo), int(hi), *args, *out)
-                    for lo, hi in zip(bounds[:-1], bounds[1:])]
+            jobs = [pool.submit(_solve_rows, int(lo), int(hi), *args, *out) for lo, hi in zip(bounds[:-1], bounds[1:])]
             for job in jobs:
                 job.result()
     else:
@@ -560,9 +704,14 @@ def solve_motion(problem, x0: torch.Tensor, *, max_iterations: int, tolerance: f
     def back(a: np.ndarray, like=dtype) -> torch.Tensor:
         return torch.from_numpy(a).to(device=device, dtype=like)
 
-    return SolverResult(x=back(x), cost=back(cost), initial_cost=back(init),
-                        iterations=back(iters, torch.int64), converged=back(conv, torch.bool),
-                        finite=back(finite, torch.bool))
+    return SolverResult(
+        x=back(x),
+        cost=back(cost),
+        initial_cost=back(init),
+        iterations=back(iters, torch.int64),
+        converged=back(conv, torch.bool),
+        finite=back(finite, torch.bool),
+    )
 
 
 def warm_up() -> float:
@@ -584,9 +733,13 @@ def warm_up() -> float:
     predictions[:, 1, 0, :, 0] = 5.0 + 2.0 * t
     route = torch.zeros(1, 30, 5, dtype=torch.float64)
     route[..., 0] = route[..., 4] = torch.arange(30, dtype=torch.float64) - 5.0
-    ctx = RefineContext(predictions=predictions, scores=torch.ones(1, 2, 1, dtype=torch.float64),
-                        agent_valid=torch.ones(1, 2, dtype=torch.bool), route=route,
-                        route_valid=torch.ones(1, 30, dtype=torch.bool))
+    ctx = RefineContext(
+        predictions=predictions,
+        scores=torch.ones(1, 2, 1, dtype=torch.float64),
+        agent_valid=torch.ones(1, 2, dtype=torch.bool),
+        route=route,
+        route_valid=torch.ones(1, 30, dtype=torch.bool),
+    )
     cfg = RefineConfig(solver_backend="compiled")
     problem, _, _ = build_problem(plan, ctx, cfg, GridGeometry())
     solve_motion(problem, problem.initial_variables(), **cfg.solver_kwargs())

@@ -8,6 +8,7 @@ has 1 m), DIPP-style comfort/rule weights, and an anchor weight, progress target
 sigma chosen on training samples (the sweep: ``docs/results/refine_tuning_train.md``; what the
 earlier defaults gave: ``docs/results/design_measurements.md``).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
@@ -15,8 +16,21 @@ from typing import Literal
 
 #: Names of the weights in :class:`RefineConfig` (``w_<name>``) that can be overridden by
 #: tensors (e.g. learnable weights) in :func:`hpp.refine.refine_plan`.
-WEIGHT_NAMES = ("safety", "anchor", "smooth", "progress", "accel", "jerk", "steer",
-                "steer_rate", "lat_accel", "lane", "heading", "speed_limit", "stop")
+WEIGHT_NAMES = (
+    "safety",
+    "anchor",
+    "smooth",
+    "progress",
+    "accel",
+    "jerk",
+    "steer",
+    "steer_rate",
+    "lat_accel",
+    "lane",
+    "heading",
+    "speed_limit",
+    "stop",
+)
 
 
 @dataclass(frozen=True)
@@ -104,6 +118,7 @@ class RefineConfig:
             (default): compiled for the motion problem on CPU tensors when numba imports,
             torch otherwise. Gradients are the same either way (the implicit step is torch).
     """
+
     problem: Literal["path", "motion"] = "motion"
     use_occupancy: bool = True
     motion_guidance: Literal["full", "most_likely", "none"] = "full"
@@ -163,18 +178,15 @@ class RefineConfig:
         if self.problem not in ("path", "motion"):
             raise ValueError(f"problem must be 'path' or 'motion', got {self.problem!r}")
         if self.motion_guidance not in ("full", "most_likely", "none"):
-            raise ValueError(f"motion_guidance must be 'full', 'most_likely' or 'none', "
-                             f"got {self.motion_guidance!r}")
+            raise ValueError(f"motion_guidance must be 'full', 'most_likely' or 'none', got {self.motion_guidance!r}")
         if self.implicit_grad not in ("gauss_newton", "exact", "none"):
             raise ValueError(f"bad implicit_grad {self.implicit_grad!r}")
         if self.solver_backend not in ("auto", "torch", "compiled"):
-            raise ValueError(f"solver_backend must be 'auto', 'torch' or 'compiled', got "
-                             f"{self.solver_backend!r}")
+            raise ValueError(f"solver_backend must be 'auto', 'torch' or 'compiled', got {self.solver_backend!r}")
         if self.solver_backend == "compiled" and self.problem != "motion":
             raise ValueError("solver_backend='compiled' implements the motion problem only")
         if self.progress_target not in ("plan", "speed_limit"):
-            raise ValueError(f"progress_target must be 'plan' or 'speed_limit', got "
-                             f"{self.progress_target!r}")
+            raise ValueError(f"progress_target must be 'plan' or 'speed_limit', got {self.progress_target!r}")
         if self.dt <= 0 or self.wheelbase <= 0:
             raise ValueError("dt and wheelbase must be positive")
         if self.sigma_occupancy <= 0 or self.sigma_motion <= 0:
@@ -192,10 +204,15 @@ class RefineConfig:
         """The Levenberg-Marquardt settings as the solvers' keyword arguments
         (:func:`hpp.refine.solver.levenberg_marquardt_normal`,
         :func:`hpp.refine.compiled.solve_motion`), with ``changes`` replacing some."""
-        kwargs = dict(max_iterations=self.max_iterations, tolerance=self.tolerance,
-                      damping_init=self.damping_init, damping_min=self.damping_min,
-                      damping_max=self.damping_max, damping_up=self.damping_up,
-                      damping_down=self.damping_down)
+        kwargs = dict(
+            max_iterations=self.max_iterations,
+            tolerance=self.tolerance,
+            damping_init=self.damping_init,
+            damping_min=self.damping_min,
+            damping_max=self.damping_max,
+            damping_up=self.damping_up,
+            damping_down=self.damping_down,
+        )
         kwargs.update(changes)
         return kwargs
 
@@ -218,10 +235,14 @@ class RefineConfig:
     def for_model(self, model_cfg) -> "RefineConfig":
         """This config with the guidance switches of a :class:`hpp.model.config.ModelConfig`
         (Table 11's ``guide_occupancy`` / ``guide_motion``)."""
-        return replace(self, use_occupancy=bool(model_cfg.guide_occupancy),
-                       motion_guidance=model_cfg.guide_motion)
+        return replace(self, use_occupancy=bool(model_cfg.guide_occupancy), motion_guidance=model_cfg.guide_motion)
 
 
 #: Named guidance settings -> (use_occupancy, motion_guidance).
-GUIDANCE = {"both": (True, "full"), "occupancy": (True, "none"), "modes": (False, "full"),
-            "most_likely": (False, "most_likely"), "none": (False, "none")}
+GUIDANCE = {
+    "both": (True, "full"),
+    "occupancy": (True, "none"),
+    "modes": (False, "full"),
+    "most_likely": (False, "most_likely"),
+    "none": (False, "none"),
+}

@@ -4,6 +4,7 @@ One typed, frozen record of the hybrid predictions and the scene (every field op
 missing input drops its cost terms), built from explicit tensors or from an
 :class:`hpp.data.batch.HPPBatch` and the network's predictions (:meth:`RefineContext.from_batch`).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
@@ -21,6 +22,7 @@ class GridGeometry:
         pixels_per_meter: grid resolution.
         ego_row, ego_col: the ego's cell.
     """
+
     occupancy_frames: tuple[int, ...] = (5, 10, 15, 20, 25, 30, 35, 40, 45, 50)
     pixels_per_meter: float = 2.0
     ego_row: int = 64
@@ -29,8 +31,12 @@ class GridGeometry:
     @classmethod
     def from_data_config(cls, data_cfg: Any) -> "GridGeometry":
         """From a :class:`hpp.config.DataConfig`."""
-        return cls(tuple(data_cfg.occupancy_frames), float(data_cfg.pixels_per_meter),
-                   int(data_cfg.ego_row), int(data_cfg.ego_col))
+        return cls(
+            tuple(data_cfg.occupancy_frames),
+            float(data_cfg.pixels_per_meter),
+            int(data_cfg.ego_row),
+            int(data_cfg.ego_col),
+        )
 
     @property
     def cell_area(self) -> float:
@@ -66,6 +72,7 @@ class RefineContext:
         ego_size: ``(B, 2)`` [length, width] of the ego (its footprint); ``None``:
             ``RefineConfig.ego_length / ego_width``.
     """
+
     predictions: torch.Tensor | None = None
     scores: torch.Tensor | None = None
     sigmas: torch.Tensor | None = None
@@ -90,17 +97,24 @@ class RefineContext:
         return replace(self, **changes)
 
     def to(self, device: torch.device | str) -> "RefineContext":
-        return replace(self, **{f.name: getattr(self, f.name).to(device) for f in fields(self)
-                                if getattr(self, f.name) is not None})
+        return replace(
+            self,
+            **{f.name: getattr(self, f.name).to(device) for f in fields(self) if getattr(self, f.name) is not None},
+        )
 
     def select(self, index: torch.Tensor | slice) -> "RefineContext":
         """The samples ``index`` of every field (all are batch-first)."""
-        return replace(self, **{f.name: getattr(self, f.name)[index] for f in fields(self)
-                                if getattr(self, f.name) is not None})
+        return replace(
+            self, **{f.name: getattr(self, f.name)[index] for f in fields(self) if getattr(self, f.name) is not None}
+        )
 
     @classmethod
-    def from_batch(cls, batch: Any, predictions: Mapping[str, Any] | Any | None = None,
-                   occupancy_types: tuple[int, ...] | None = None) -> "RefineContext":
+    def from_batch(
+        cls,
+        batch: Any,
+        predictions: Mapping[str, Any] | Any | None = None,
+        occupancy_types: tuple[int, ...] | None = None,
+    ) -> "RefineContext":
         """From an :class:`hpp.data.batch.HPPBatch` (agents now, route, ego status) and the
         network's predictions (a mapping or object with ``predictions`` (or ``trajectories``,
         as :class:`hpp.inference.Prediction`), ``scores``, ``sigmas``, ``occupancy`` and
@@ -118,21 +132,33 @@ class RefineContext:
         now = batch.agent_history[:, :, -1]
         col = AGENT_FEATURES.index
         heading = torch.atan2(now[..., col("sin_heading")], now[..., col("cos_heading")])
-        boxes = torch.stack((now[..., col("x")], now[..., col("y")], heading,
-                             now[..., col("length")], now[..., col("width")]), -1)
+        boxes = torch.stack(
+            (now[..., col("x")], now[..., col("y")], heading, now[..., col("length")], now[..., col("width")]), -1
+        )
         valid = batch.agent_valid.bool() & batch.agent_history_valid[:, :, -1].bool()
         occupies = valid
         if occupancy_types is not None:
-            table = torch.zeros(max(max(occupancy_types), int(batch.agent_type.max())) + 1,
-                                dtype=torch.bool, device=valid.device)
+            table = torch.zeros(
+                max(max(occupancy_types), int(batch.agent_type.max())) + 1, dtype=torch.bool, device=valid.device
+            )
             table[list(occupancy_types)] = True
             occupies = valid & table[batch.agent_type.long()]
         modes = get("predictions")
         modes = get("trajectories") if modes is None else modes
-        return cls(predictions=modes, scores=get("scores"), sigmas=get("sigmas"),
-                   agent_valid=batch.agent_valid, agent_boxes=boxes, agent_occupies=occupies,
-                   occupancy=get("occupancy"), agent_occupancy=get("agent_occupancy"),
-                   route=batch.route, route_valid=batch.route_valid,
-                   route_speed_limit=batch.route_speed_limit, route_stop_s=batch.route_stop_s,
-                   route_stop_valid=batch.route_stop_valid, ego_status=batch.ego_status,
-                   ego_size=boxes[:, 0, 3:5])
+        return cls(
+            predictions=modes,
+            scores=get("scores"),
+            sigmas=get("sigmas"),
+            agent_valid=batch.agent_valid,
+            agent_boxes=boxes,
+            agent_occupies=occupies,
+            occupancy=get("occupancy"),
+            agent_occupancy=get("agent_occupancy"),
+            route=batch.route,
+            route_valid=batch.route_valid,
+            route_speed_limit=batch.route_speed_limit,
+            route_stop_s=batch.route_stop_s,
+            route_stop_valid=batch.route_stop_valid,
+            ego_status=batch.ego_status,
+            ego_size=boxes[:, 0, 3:5],
+        )

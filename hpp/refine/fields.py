@@ -35,6 +35,7 @@ avoided by moving and would only push a stopped or slow ego sideways. With
 The live sources are compacted per step (K = the busiest step's count). Non-finite
 predictions, scores or probabilities are ignored (weight 0), never propagated.
 """
+
 from __future__ import annotations
 
 import functools
@@ -58,6 +59,7 @@ class FieldSources:
         circle_offsets: ``(B, C)`` the footprint circles' offsets along the ego's heading (m).
         sanitized: ``(B,)`` bool, some non-finite input was ignored for this sample.
     """
+
     positions: torch.Tensor
     weights: torch.Tensor
     gamma: torch.Tensor
@@ -73,14 +75,16 @@ class FieldSources:
 class Footprint:
     """The ego as circles on its long axis. ``offsets (B, C)`` from the reference point (the
     box centre) along the heading, ``radius (B,)``, ``length``/``width (B,)``."""
+
     offsets: torch.Tensor
     radius: torch.Tensor
     length: torch.Tensor
     width: torch.Tensor
 
 
-def ego_footprint(ego_size: torch.Tensor | None, cfg: RefineConfig, B: int, dtype: torch.dtype,
-                  device: torch.device) -> Footprint:
+def ego_footprint(
+    ego_size: torch.Tensor | None, cfg: RefineConfig, B: int, dtype: torch.dtype, device: torch.device
+) -> Footprint:
     """``footprint_circles`` circles on the ``length x width`` box's long axis: centres evenly
     spaced over ``+-(length - width) / 2`` (one circle: the centre), radius ``width / 2``
     (inscribed: the box's sides are its sides; the corners are left to the fields' smoothing) or,
@@ -96,8 +100,11 @@ def ego_footprint(ego_size: torch.Tensor | None, cfg: RefineConfig, B: int, dtyp
     length, width = size.unbind(-1)
     C = cfg.footprint_circles
     half_span = (0.5 * (length - width)).clamp_min(0.0)
-    frac = torch.linspace(-1.0, 1.0, C, dtype=dtype, device=device) if C > 1 else \
-        torch.zeros(1, dtype=dtype, device=device)
+    frac = (
+        torch.linspace(-1.0, 1.0, C, dtype=dtype, device=device)
+        if C > 1
+        else torch.zeros(1, dtype=dtype, device=device)
+    )
     offsets = half_span[:, None] * frac
     if cfg.footprint_covering:
         radius = torch.sqrt((length / (2 * C)).square() + (0.5 * width).square())
@@ -108,13 +115,13 @@ def ego_footprint(ego_size: torch.Tensor | None, cfg: RefineConfig, B: int, dtyp
 
 def circle_centres(xy: torch.Tensor, heading: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
     """``(B, T, C, 2)`` circle centres of the footprint at ``xy (B, T, 2)``, ``heading (B, T)``."""
-    direction = torch.stack((torch.cos(heading), torch.sin(heading)), -1)        # (B, T, 2)
+    direction = torch.stack((torch.cos(heading), torch.sin(heading)), -1)  # (B, T, 2)
     return xy[:, :, None] + offsets[:, None, :, None] * direction[:, :, None]
 
 
-def frame_interpolation(frame_steps: tuple[int, ...], num_steps: int,
-                        device: torch.device | None = None
-                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def frame_interpolation(
+    frame_steps: tuple[int, ...], num_steps: int, device: torch.device | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """For each plan step 1..T, the two frames around it and their weights.
 
     Args:
@@ -124,20 +131,17 @@ def frame_interpolation(frame_steps: tuple[int, ...], num_steps: int,
         ``w_lo O[lo] + w_hi O[hi]``. Steps at or after the last frame use it alone; steps
         before the first frame get no occupancy (both weights 0), never a later frame's.
     """
-    if not frame_steps or any(b <= a for a, b in zip(frame_steps, frame_steps[1:])) or \
-            frame_steps[0] < 0:
-        raise ValueError(f"occupancy frames must be increasing non-negative steps, got "
-                         f"{frame_steps}")
+    if not frame_steps or any(b <= a for a, b in zip(frame_steps, frame_steps[1:])) or frame_steps[0] < 0:
+        raise ValueError(f"occupancy frames must be increasing non-negative steps, got {frame_steps}")
     times = torch.tensor(frame_steps, dtype=torch.float64, device=device)
     steps = torch.arange(1, num_steps + 1, dtype=torch.float64, device=device)
     last = len(frame_steps) - 1
-    hi = torch.searchsorted(times, steps).clamp_max(last)        # first frame at or after t
+    hi = torch.searchsorted(times, steps).clamp_max(last)  # first frame at or after t
     lo = (hi - 1).clamp_min(0)
     after = steps >= times[last]
     lo = torch.where(after, hi, lo)
     span = times[hi] - times[lo]
-    w_hi = torch.where(span > 0, (steps - times[lo]) / span.clamp_min(1e-9),
-                       torch.ones_like(steps))
+    w_hi = torch.where(span > 0, (steps - times[lo]) / span.clamp_min(1e-9), torch.ones_like(steps))
     w_hi = torch.where(steps < times[0], torch.zeros_like(w_hi), w_hi)
     w_lo = torch.where((lo == hi) | (steps < times[0]), torch.zeros_like(w_hi), 1.0 - w_hi)
     return lo, hi, w_lo, w_hi
@@ -150,8 +154,7 @@ def _interpolation(frame_steps: tuple[int, ...], num_steps: int, device: torch.d
         return frame_interpolation(frame_steps, num_steps, device)
 
 
-def cell_centres(H: int, W: int, grid: GridGeometry, dtype: torch.dtype, device: torch.device
-                 ) -> torch.Tensor:
+def cell_centres(H: int, W: int, grid: GridGeometry, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
     """``(H, W, 2)`` ego-frame xy of the cell centres (grid convention of :mod:`hpp.config`)."""
     rows = torch.arange(H, dtype=dtype, device=device)
     cols = torch.arange(W, dtype=dtype, device=device)
@@ -160,8 +163,9 @@ def cell_centres(H: int, W: int, grid: GridGeometry, dtype: torch.dtype, device:
     return torch.stack(torch.meshgrid(x, y, indexing="ij"), -1)
 
 
-def current_occupancy(agent_boxes: torch.Tensor, occupies: torch.Tensor, H: int, W: int,
-                      grid: GridGeometry) -> torch.Tensor:
+def current_occupancy(
+    agent_boxes: torch.Tensor, occupies: torch.Tensor, H: int, W: int, grid: GridGeometry
+) -> torch.Tensor:
     """``(B, H, W)`` occupancy now: 1 in the cells whose centre lies in the box of an agent that
     ``occupies (B, N_A)`` (slot 0, the ego, never counts), else 0.
 
@@ -169,20 +173,24 @@ def current_occupancy(agent_boxes: torch.Tensor, occupies: torch.Tensor, H: int,
         agent_boxes: ``(B, N_A, 5)`` [x, y, heading, length, width].
     """
     dtype, device = agent_boxes.dtype, agent_boxes.device
-    centres = cell_centres(H, W, grid, dtype, device)                          # (H, W, 2)
+    centres = cell_centres(H, W, grid, dtype, device)  # (H, W, 2)
     boxes = torch.nan_to_num(agent_boxes[:, 1:])
     on = occupies[:, 1:].bool() & torch.isfinite(agent_boxes[:, 1:]).all(-1)
-    rel = centres[None, None] - boxes[:, :, None, None, :2]                      # (B,N,H,W,2)
+    rel = centres[None, None] - boxes[:, :, None, None, :2]  # (B,N,H,W,2)
     c, s = torch.cos(boxes[..., 2])[..., None, None], torch.sin(boxes[..., 2])[..., None, None]
     along = rel[..., 0] * c + rel[..., 1] * s
     across = -rel[..., 0] * s + rel[..., 1] * c
-    inside = (along.abs() <= 0.5 * boxes[..., 3, None, None]) & \
-        (across.abs() <= 0.5 * boxes[..., 4, None, None]) & on[..., None, None]
+    inside = (
+        (along.abs() <= 0.5 * boxes[..., 3, None, None])
+        & (across.abs() <= 0.5 * boxes[..., 4, None, None])
+        & on[..., None, None]
+    )
     return inside.any(1).to(dtype)
 
 
-def _occupied_cells(frames: torch.Tensor, threshold: float, max_cells: int
-                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _occupied_cells(
+    frames: torch.Tensor, threshold: float, max_cells: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The cells above ``threshold`` of each frame, most probable first.
 
     Args:
@@ -206,10 +214,14 @@ def _occupied_cells(frames: torch.Tensor, threshold: float, max_cells: int
     return index, prob, sanitized
 
 
-def occupancy_sources(occupancy: torch.Tensor | None, current: torch.Tensor | None,
-                      num_steps: int, grid: GridGeometry, cfg: RefineConfig,
-                      footprint_radius: torch.Tensor
-                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def occupancy_sources(
+    occupancy: torch.Tensor | None,
+    current: torch.Tensor | None,
+    num_steps: int,
+    grid: GridGeometry,
+    cfg: RefineConfig,
+    footprint_radius: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Occupied cells as sources per plan step, interpolated in time (see module doc).
 
     Args:
@@ -228,23 +240,29 @@ def occupancy_sources(occupancy: torch.Tensor | None, current: torch.Tensor | No
         frames_list.append(current[:, None])
     if occupancy is not None:
         if len(grid.occupancy_frames) != occupancy.shape[1]:
-            raise ValueError(f"occupancy has {occupancy.shape[1]} frames but occupancy_frames "
-                             f"lists {len(grid.occupancy_frames)}")
+            raise ValueError(
+                f"occupancy has {occupancy.shape[1]} frames but occupancy_frames lists {len(grid.occupancy_frames)}"
+            )
         frames_list.append(occupancy)
-    frames = torch.cat(frames_list, 1)                                         # (B, F, H, W)
-    index, prob, sanitized = _occupied_cells(frames, cfg.occupancy_threshold,
-                                             cfg.occupancy_max_cells)
+    frames = torch.cat(frames_list, 1)  # (B, F, H, W)
+    index, prob, sanitized = _occupied_cells(frames, cfg.occupancy_threshold, cfg.occupancy_max_cells)
     row = torch.div(index, W, rounding_mode="floor")
     col = index - row * W
-    xy = torch.stack(((grid.ego_row - row.to(dtype)) / grid.pixels_per_meter,
-                      (grid.ego_col - col.to(dtype)) / grid.pixels_per_meter), -1)  # (B,F,K,2)
-    frame_steps = ((0,) if current is not None else ()) + \
-        (tuple(grid.occupancy_frames) if occupancy is not None else ())
+    xy = torch.stack(
+        (
+            (grid.ego_row - row.to(dtype)) / grid.pixels_per_meter,
+            (grid.ego_col - col.to(dtype)) / grid.pixels_per_meter,
+        ),
+        -1,
+    )  # (B,F,K,2)
+    frame_steps = ((0,) if current is not None else ()) + (
+        tuple(grid.occupancy_frames) if occupancy is not None else ()
+    )
     lo, hi, w_lo, w_hi = _interpolation(frame_steps, num_steps, device)
     w_lo, w_hi = w_lo.to(dtype), w_hi.to(dtype)
-    positions = torch.cat((xy[:, lo], xy[:, hi]), 2)                           # (B, T, 2K, 2)
+    positions = torch.cat((xy[:, lo], xy[:, hi]), 2)  # (B, T, 2K, 2)
     weights = torch.cat((prob[:, lo] * w_lo[:, None], prob[:, hi] * w_hi[:, None]), 2)
-    var = cfg.sigma_occupancy ** 2 + footprint_radius.square() / 4.0             # (B,)
+    var = cfg.sigma_occupancy**2 + footprint_radius.square() / 4.0  # (B,)
     # Area weighting: sum_cells p * area * N(0, var) ~ the smoothed occupancy (see module doc).
     weights = weights * (cfg.alpha_occupancy * grid.cell_area / (2 * math.pi * var))[:, None, None]
     gamma = (0.5 / var)[:, None, None, None].expand(*weights.shape, 2)
@@ -261,16 +279,14 @@ def mode_probabilities(scores: torch.Tensor, scores_are_logits: bool | None) -> 
     elif scores_are_logits is False:
         probs = clean.clamp_min(0.0)
     else:
-        looks_like_probs = ((clean >= 0) & (clean <= 1)).all(-1) & \
-            ((clean.sum(-1) - 1).abs() < 1e-3) & finite.all(-1)
-        probs = torch.where(looks_like_probs[..., None], clean.clamp_min(0.0),
-                            torch.softmax(clean, dim=-1))
+        looks_like_probs = ((clean >= 0) & (clean <= 1)).all(-1) & ((clean.sum(-1) - 1).abs() < 1e-3) & finite.all(-1)
+        probs = torch.where(looks_like_probs[..., None], clean.clamp_min(0.0), torch.softmax(clean, dim=-1))
     return torch.where(finite.all(-1, keepdim=True), probs, torch.zeros_like(probs))
 
 
-def motion_sources(ctx: RefineContext, num_steps: int, cfg: RefineConfig,
-                   footprint_radius: torch.Tensor
-                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def motion_sources(
+    ctx: RefineContext, num_steps: int, cfg: RefineConfig, footprint_radius: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Mode points of the other agents as eq. 8 Gaussians.
 
     Returns positions ``(B, T, (N_A-1)*M, 2)``, weights ``(B, T, (N_A-1)*M)``, gamma
@@ -282,32 +298,35 @@ def motion_sources(ctx: RefineContext, num_steps: int, cfg: RefineConfig,
     if scores is None or agent_valid is None:
         raise ValueError("predictions need scores and agent_valid")
     if scores.shape != (B, N_A, M) or agent_valid.shape != (B, N_A):
-        raise ValueError(f"scores {tuple(scores.shape)} / agent_valid {tuple(agent_valid.shape)} "
-                         f"do not match predictions {tuple(predictions.shape)}")
+        raise ValueError(
+            f"scores {tuple(scores.shape)} / agent_valid {tuple(agent_valid.shape)} "
+            f"do not match predictions {tuple(predictions.shape)}"
+        )
     dtype = footprint_radius.dtype
     T_use = min(num_steps, T_pred)
     pred = predictions[:, 1:, :, :T_use].to(dtype)
     valid = agent_valid[:, 1:].bool()
-    prob = mode_probabilities(scores[:, 1:].to(dtype), cfg.scores_are_logits)   # (B, N-1, M)
+    prob = mode_probabilities(scores[:, 1:].to(dtype), cfg.scores_are_logits)  # (B, N-1, M)
     if cfg.motion_guidance == "most_likely":
         prob = torch.zeros_like(prob).scatter_(-1, prob.argmax(dim=-1, keepdim=True), 1.0)
     if ctx.sigmas is not None:
         sigma = ctx.sigmas[:, 1:, :, :T_use].to(dtype)
     else:
         sigma = torch.full_like(pred, cfg.sigma_motion)
-    point_finite = torch.isfinite(pred).all(-1) & torch.isfinite(sigma).all(-1)   # (B,N-1,M,T)
-    sanitized = (~point_finite & valid[..., None, None]).flatten(1).any(1) | \
-        (~torch.isfinite(scores[:, 1:]) & valid[..., None]).flatten(1).any(1)
+    point_finite = torch.isfinite(pred).all(-1) & torch.isfinite(sigma).all(-1)  # (B,N-1,M,T)
+    sanitized = (~point_finite & valid[..., None, None]).flatten(1).any(1) | (
+        ~torch.isfinite(scores[:, 1:]) & valid[..., None]
+    ).flatten(1).any(1)
     pred = torch.where(point_finite[..., None], pred, torch.zeros_like(pred))
     sigma = torch.where(point_finite[..., None], sigma, torch.ones_like(sigma))
     sigma = sigma.clamp(cfg.sigma_motion_min, cfg.sigma_motion_max)
     if ctx.agent_boxes is not None:
         size = torch.nan_to_num(ctx.agent_boxes[:, 1:, 3:5].to(dtype)).clamp_min(0.0)
-        agent_radius = 0.5 * (size[..., 0] * size[..., 1]).sqrt()                   # (B, N-1)
+        agent_radius = 0.5 * (size[..., 0] * size[..., 1]).sqrt()  # (B, N-1)
     else:
         agent_radius = torch.zeros(B, N_A - 1, dtype=dtype, device=pred.device)
-    spread = (footprint_radius[:, None].square() + agent_radius.square()) / 4.0    # (B, N-1)
-    var = sigma.square() + spread[:, :, None, None, None]                      # (B,N-1,M,T,2)
+    spread = (footprint_radius[:, None].square() + agent_radius.square()) / 4.0  # (B, N-1)
+    var = sigma.square() + spread[:, :, None, None, None]  # (B,N-1,M,T,2)
     weight = cfg.alpha_motion * prob[..., None] * (valid[..., None, None] & point_finite)
     pos = pred.permute(0, 3, 1, 2, 4).reshape(B, T_use, -1, 2)
     w = weight.permute(0, 3, 1, 2).reshape(B, T_use, -1)
@@ -322,8 +341,7 @@ def motion_sources(ctx: RefineContext, num_steps: int, cfg: RefineConfig,
     return pos, w, gamma, radius, sanitized
 
 
-def followers(agent_boxes: torch.Tensor, agent_valid: torch.Tensor, foot: Footprint,
-              corridor_m: float) -> torch.Tensor:
+def followers(agent_boxes: torch.Tensor, agent_valid: torch.Tensor, foot: Footprint, corridor_m: float) -> torch.Tensor:
     """``(B, N_A)`` bool: agents now behind the ego in its corridor, heading its way (see
     ``RefineConfig.ignore_followers``). Slot 0 is never one.
 
@@ -339,15 +357,16 @@ def followers(agent_boxes: torch.Tensor, agent_valid: torch.Tensor, foot: Footpr
     return out
 
 
-def build_field_sources(plan_xy: torch.Tensor, plan_heading: torch.Tensor, ctx: RefineContext,
-                        cfg: RefineConfig, grid: GridGeometry) -> FieldSources:
+def build_field_sources(
+    plan_xy: torch.Tensor, plan_heading: torch.Tensor, ctx: RefineContext, cfg: RefineConfig, grid: GridGeometry
+) -> FieldSources:
     """All sources for the plan ``plan_xy (B, T, 2)`` / ``plan_heading (B, T)``, masked (see
     module doc) and compacted to the largest number of live sources of any (sample, step),
     in their original order (occupancy cells first, then the modes)."""
     B, T, _ = plan_xy.shape
     dtype, device = plan_xy.dtype, plan_xy.device
     foot = ego_footprint(ctx.ego_size, cfg, B, dtype, device)
-    centres = circle_centres(plan_xy, plan_heading, foot.offsets)                  # (B,T,C,2)
+    centres = circle_centres(plan_xy, plan_heading, foot.offsets)  # (B,T,C,2)
     parts = []
     sanitized = torch.zeros(B, dtype=torch.bool, device=device)
     half_length = 0.5 * foot.length[:, None, None] + cfg.self_margin_m
@@ -355,8 +374,7 @@ def build_field_sources(plan_xy: torch.Tensor, plan_heading: torch.Tensor, ctx: 
 
     def add(pos, w, gamma, reach):
         # reach (B, T, K) or float: the source counts within reach of a circle's edge.
-        gap = (pos[:, :, :, None] - centres[:, :, None]).norm(dim=-1).amin(-1) - \
-            foot.radius[:, None, None]                                             # (B, T, K)
+        gap = (pos[:, :, :, None] - centres[:, :, None]).norm(dim=-1).amin(-1) - foot.radius[:, None, None]  # (B, T, K)
         near = gap < reach
         on_ego_now = (pos[..., 0].abs() <= half_length) & (pos[..., 1].abs() <= half_width)
         parts.append(torch.cat((pos, (w * (near & ~on_ego_now))[..., None], gamma), -1))
@@ -370,8 +388,7 @@ def build_field_sources(plan_xy: torch.Tensor, plan_heading: torch.Tensor, ctx: 
         skip = followers(ctx.agent_boxes.to(dtype), ctx.agent_valid, foot, cfg.follower_corridor_m)
         if not bool(skip.any()):
             skip = None
-    if skip is not None and occupancy is not None and ctx.agent_occupancy is not None \
-            and occupies is not None:
+    if skip is not None and occupancy is not None and ctx.agent_occupancy is not None and occupies is not None:
         # The joint occupancy again (max over the agents that count), without the followers.
         keep = occupies.bool() & ~skip
         keep = torch.cat((torch.zeros_like(keep[:, :1]), keep[:, 1:]), 1)[:, None, None, None]
@@ -382,27 +399,31 @@ def build_field_sources(plan_xy: torch.Tensor, plan_heading: torch.Tensor, ctx: 
     current = None
     # The current frame only brackets predicted ones (alone it would be a static obstacle).
     if occupancy is not None and ctx.agent_boxes is not None and occupies is not None:
-        current = current_occupancy(ctx.agent_boxes.to(dtype), occupies, *occupancy.shape[-2:],
-                                    grid)
+        current = current_occupancy(ctx.agent_boxes.to(dtype), occupies, *occupancy.shape[-2:], grid)
     if occupancy is not None:
-        pos, w, gamma, bad = occupancy_sources(None if occupancy is None else occupancy.to(dtype),
-                                               current, T, grid, cfg, foot.radius)
+        pos, w, gamma, bad = occupancy_sources(
+            None if occupancy is None else occupancy.to(dtype), current, T, grid, cfg, foot.radius
+        )
         add(pos, w, gamma, cfg.d1_occupancy)
         sanitized |= bad
-    if cfg.motion_guidance != "none" and ctx.predictions is not None and \
-            ctx.predictions.shape[1] > 1 and ctx.predictions.shape[2] > 0:
+    if (
+        cfg.motion_guidance != "none"
+        and ctx.predictions is not None
+        and ctx.predictions.shape[1] > 1
+        and ctx.predictions.shape[2] > 0
+    ):
         mode_ctx = ctx if skip is None else ctx.replace(agent_valid=ctx.agent_valid.bool() & ~skip)
         pos, w, gamma, radius, bad = motion_sources(mode_ctx, T, cfg, foot.radius)
         add(pos, w, gamma, cfg.d2_motion + radius)
         sanitized |= bad
-    values = torch.cat(parts, 2) if parts else plan_xy.new_zeros(B, T, 0, 5)    # (B,T,N,5)
+    values = torch.cat(parts, 2) if parts else plan_xy.new_zeros(B, T, 0, 5)  # (B,T,N,5)
     live = values[..., 2] > 0
-    b, t, k = live.nonzero(as_tuple=True)                        # ordered by (sample, step, k)
-    counts = live.sum(-1).flatten()                                                # (B * T,)
+    b, t, k = live.nonzero(as_tuple=True)  # ordered by (sample, step, k)
+    counts = live.sum(-1).flatten()  # (B * T,)
     K = int(counts.max()) if counts.numel() else 0
     slot = torch.arange(k.shape[0], device=device) - (torch.cumsum(counts, 0) - counts)[b * T + t]
     out = values.new_zeros(B, T, K, 5)
-    out[..., 3:] = 1.0                           # unused slots: weight 0, a harmless gamma
+    out[..., 3:] = 1.0  # unused slots: weight 0, a harmless gamma
     out[b, t, slot] = values[b, t, k]
     return FieldSources(out[..., :2], out[..., 2], out[..., 3:], foot.offsets, sanitized)
 
@@ -423,23 +444,25 @@ class SourceField:
         """Field ``c (B, T)`` at the footprint of ``xy (B, 2, T)`` with ``heading (B, 2, T)``
         ([cos psi, sin psi]), plus what :meth:`gradient` needs."""
         centres = xy[..., None] + self.offsets[:, None, None, :] * heading[..., None]  # (B,2,T,C)
-        diff = centres[..., None] - self.sxy[:, :, :, None]                        # (B,2,T,C,K)
+        diff = centres[..., None] - self.sxy[:, :, :, None]  # (B,2,T,C,K)
         # The exponent is floored at -80 (exp(-80) ~ 2e-35, already a zero contribution):
         # far and padded sources would otherwise underflow, and exp's underflow path is
         # several times slower than the whole rest of the field.
-        e = torch.exp(((diff * diff) * self.neg_gamma[:, :, :, None]).sum(1).clamp_min(-80.0)) \
-            * self.w[:, :, None]                                                     # (B,T,C,K)
+        e = (
+            torch.exp(((diff * diff) * self.neg_gamma[:, :, :, None]).sum(1).clamp_min(-80.0)) * self.w[:, :, None]
+        )  # (B,T,C,K)
         return e.sum((-1, -2)) * self.inv_circles, (diff, e)
 
     def gradient(self, cache, heading: torch.Tensor | None = None):
         """``dc/dxy (B, 2, T)`` and, with ``heading (B, 2, T)``, ``dc/dpsi (B, T)``."""
         diff, e = cache
-        per_circle = (diff * (2.0 * self.neg_gamma[:, :, :, None]) * e[:, None]).sum(-1) \
-            * self.inv_circles                                                   # (B, 2, T, C)
+        per_circle = (diff * (2.0 * self.neg_gamma[:, :, :, None]) * e[:, None]).sum(
+            -1
+        ) * self.inv_circles  # (B, 2, T, C)
         gxy = per_circle.sum(-1)
         if heading is None:
             return gxy, None
         # d centre / d psi = offset * (-sin psi, cos psi).
-        normal = torch.stack((-heading[:, 1], heading[:, 0]), 1)                     # (B, 2, T)
+        normal = torch.stack((-heading[:, 1], heading[:, 0]), 1)  # (B, 2, T)
         gpsi = ((per_circle * normal[..., None]).sum(1) * self.offsets[:, None]).sum(-1)
         return gxy, gpsi

@@ -21,6 +21,7 @@ is the same computation returned as a :class:`FrenetProjection`.
 
 Shapes: ``B`` batch, ``R`` route points, ``S = R - 1`` segments, ``P`` query points.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -62,6 +63,7 @@ class FrenetLocation:
         d: ``(B, P)`` signed lateral offset (not masked by ``has_route``).
         table: ``(B, 39, P)`` the segment's constants (rows ``FrenetFrame._R0`` ...).
     """
+
     seg: torch.Tensor
     blended: torch.Tensor
     w: torch.Tensor
@@ -81,6 +83,7 @@ class FrenetProjection:
         segment: ``(B, P)`` int64 index of the segment the point projects onto.
         ds_dxy, dd_dxy, dheading_dxy: ``(B, P, 2)`` derivatives (piecewise, the segment fixed).
     """
+
     s: torch.Tensor
     d: torch.Tensor
     heading: torch.Tensor
@@ -96,6 +99,7 @@ class FrenetKernelTables:
     """:class:`FrenetFrame` for the compiled backend: ``point_affine (B, 2, 2R)``,
     ``point_const (B, 1, 2R)``, ``table (B, 39, S)``, ``first`` / ``last (B,)`` int64 valid
     segment range, ``seg_valid (B, S)`` bool, ``gapless`` (valid segments form one block)."""
+
     point_affine: np.ndarray
     point_const: np.ndarray
     table: np.ndarray
@@ -120,13 +124,11 @@ class FrenetFrame:
     the others every projection returns zeros.
     """
 
-    def __init__(self, route: torch.Tensor, route_valid: torch.Tensor,
-                 speed_limit: torch.Tensor | None = None):
+    def __init__(self, route: torch.Tensor, route_valid: torch.Tensor, speed_limit: torch.Tensor | None = None):
         if route.dim() != 3 or route.shape[-1] < 2:
             raise ValueError(f"route must be (B, R, >=2), got {tuple(route.shape)}")
         if route_valid.shape != route.shape[:2]:
-            raise ValueError(f"route_valid {tuple(route_valid.shape)} does not match route "
-                             f"{tuple(route.shape)}")
+            raise ValueError(f"route_valid {tuple(route_valid.shape)} does not match route {tuple(route.shape)}")
         B, R = route.shape[:2]
         dtype, device = route.dtype, route.device
         if R < 2:
@@ -138,21 +140,19 @@ class FrenetFrame:
         finite_point = torch.isfinite(route[..., :2]).all(-1)
         point_valid = route_valid.bool() & finite_point
         xy = torch.where(point_valid[..., None], route[..., :2], torch.zeros_like(route[..., :2]))
-        seg_vec = xy[:, 1:] - xy[:, :-1]                                        # (B, S, 2)
+        seg_vec = xy[:, 1:] - xy[:, :-1]  # (B, S, 2)
         seg_len_raw = seg_vec.norm(dim=-1)
         seg_valid = point_valid[:, 1:] & point_valid[:, :-1] & (seg_len_raw > MIN_SEGMENT_LENGTH)
         seg_len = torch.where(seg_valid, seg_len_raw, torch.ones_like(seg_len_raw))
-        seg_dir = torch.where(seg_valid[..., None], seg_vec / seg_len[..., None],
-                              torch.zeros_like(seg_vec))
+        seg_dir = torch.where(seg_valid[..., None], seg_vec / seg_len[..., None], torch.zeros_like(seg_vec))
         # Point tangents: mean direction of the valid segments before and after each point.
         zeros = torch.zeros_like(seg_dir[:, :1])
         tangent_sum = torch.cat((seg_dir, zeros), 1) + torch.cat((zeros, seg_dir), 1)  # (B,R,2)
         tangent_norm = tangent_sum.norm(dim=-1, keepdim=True)
         fallback_dir = torch.zeros_like(tangent_sum)
         fallback_dir[..., 0] = 1.0
-        tangent = torch.where(tangent_norm > 1e-6, tangent_sum / tangent_norm.clamp_min(1e-6),
-                              fallback_dir)
-        self.has_route = seg_valid.any(dim=1)                                   # (B,)
+        tangent = torch.where(tangent_norm > 1e-6, tangent_sum / tangent_norm.clamp_min(1e-6), fallback_dir)
+        self.has_route = seg_valid.any(dim=1)  # (B,)
         seg_index = torch.arange(R - 1, device=device)
         big = R + 1
         self.first_segment = torch.where(seg_valid, seg_index, big).min(dim=1).values.clamp_max(R - 2)
@@ -165,20 +165,18 @@ class FrenetFrame:
             s_col = torch.where(point_valid, route[..., 4], torch.zeros_like(route[..., 4]))
             offset = torch.gather(s_col, 1, self.first_segment[:, None])
             offset = offset - torch.gather(seg_start_s, 1, self.first_segment[:, None])
-            seg_start_s = seg_start_s + torch.where(torch.isfinite(offset), offset,
-                                                    torch.zeros_like(offset))
-        self.points = xy                        # (B, R, 2)
-        self.tangent = tangent                  # (B, R, 2)
-        self.normal = _rot90(tangent)           # (B, R, 2)
-        self.seg_dir = seg_dir                  # (B, S, 2)
-        self.seg_len = seg_len                  # (B, S)
-        self.seg_valid = seg_valid              # (B, S)
-        self.seg_start_s = seg_start_s          # (B, S)
+            seg_start_s = seg_start_s + torch.where(torch.isfinite(offset), offset, torch.zeros_like(offset))
+        self.points = xy  # (B, R, 2)
+        self.tangent = tangent  # (B, R, 2)
+        self.normal = _rot90(tangent)  # (B, R, 2)
+        self.seg_dir = seg_dir  # (B, S, 2)
+        self.seg_len = seg_len  # (B, S)
+        self.seg_valid = seg_valid  # (B, S)
+        self.seg_start_s = seg_start_s  # (B, S)
         if speed_limit is None or speed_limit.shape != route_valid.shape:
             self.speed_limit = torch.zeros(B, R - 1, dtype=dtype, device=device)
         else:
-            sl = torch.where(point_valid & torch.isfinite(speed_limit), speed_limit,
-                             torch.zeros_like(speed_limit))
+            sl = torch.where(point_valid & torch.isfinite(speed_limit), speed_limit, torch.zeros_like(speed_limit))
             self.speed_limit = sl[:, :-1].clamp_min(0.0)
 
         self._build_tables()
@@ -207,11 +205,10 @@ class FrenetFrame:
         # A point is a candidate if it belongs to a valid segment.
         no = torch.zeros_like(self.seg_valid[:, :1])
         on_route = torch.cat((self.seg_valid, no), 1) | torch.cat((no, self.seg_valid), 1)
-        self._point_affine = torch.cat((torch.stack((-2 * rx, -2 * ry), 1),
-                                        torch.stack((ny, -nx), 1)), 2)              # (B, 2, 2R)
-        self._point_const = torch.cat((
-            torch.where(on_route, rx * rx + ry * ry, torch.full_like(rx, float("inf"))),
-            ry * nx - rx * ny), 1)[:, None]                                        # (B, 1, 2R)
+        self._point_affine = torch.cat((torch.stack((-2 * rx, -2 * ry), 1), torch.stack((ny, -nx), 1)), 2)  # (B, 2, 2R)
+        self._point_const = torch.cat(
+            (torch.where(on_route, rx * rx + ry * ry, torch.full_like(rx, float("inf"))), ry * nx - rx * ny), 1
+        )[:, None]  # (B, 1, 2R)
         r0, n0 = self.points[:, :-1], self.normal[:, :-1]
         dn = self.normal[:, 1:] - n0
         t, L = self.seg_dir, self.seg_len
@@ -223,11 +220,9 @@ class FrenetFrame:
         inf_s = torch.full_like(L, float("inf"))
         # Admissible patch coordinate: w in [0, 1] (with a small tolerance); the end patches
         # extrapolate (no bound on that side); invalid segments never qualify (lower = +inf).
-        w_lo = torch.where(seg_index == self.first_segment[:, None], -inf_s,
-                           torch.full_like(L, -tol))
+        w_lo = torch.where(seg_index == self.first_segment[:, None], -inf_s, torch.full_like(L, -tol))
         w_lo = torch.where(self.seg_valid, w_lo, inf_s)
-        w_hi = torch.where(seg_index == self.last_segment[:, None], inf_s,
-                           torch.full_like(L, 1 + tol))
+        w_hi = torch.where(seg_index == self.last_segment[:, None], inf_s, torch.full_like(L, 1 + tol))
         tan0 = self.tangent[:, :-1]
         dtan = self.tangent[:, 1:] - tan0
         # q . V_m for the four maps m of the inversion, V (2, 4): b0 = q x dn, c2 = 2 q x n0,
@@ -235,14 +230,14 @@ class FrenetFrame:
         # V is (B, S, 2, 4), flattened to 8 rows in (component, map) order. tn = 1 on invalid
         # segments keeps d = h / (tn + w tdn) finite there (never used; no 0/0 for autograd).
         V = torch.stack((_rot90(dn) * -1, _rot90(n0) * -2, _rot90(t), t / L[..., None]), -1)
-        rows = [r0, V.flatten(-2)] + [v[..., None] for v in (
-            L * tn, 2 * L * tdn, torch.where(self.seg_valid, tn, torch.ones_like(tn)), tdn,
-            w_lo, w_hi)]
+        rows = [r0, V.flatten(-2)] + [
+            v[..., None]
+            for v in (L * tn, 2 * L * tdn, torch.where(self.seg_valid, tn, torch.ones_like(tn)), tdn, w_lo, w_hi)
+        ]
         Lt = L[..., None] * t
         rows += [Lt, _rot90(Lt), dn, _rot90(dn), _rot90(n0), -t, n0, tan0, dtan, _rot90(dtan)]
-        rows += [v[..., None] for v in (L, self.seg_start_s, self.speed_limit *
-                                        self.has_route[:, None])]
-        self._table = torch.cat(rows, -1).transpose(1, 2).contiguous()              # (B, 39, S)
+        rows += [v[..., None] for v in (L, self.seg_start_s, self.speed_limit * self.has_route[:, None])]
+        self._table = torch.cat(rows, -1).transpose(1, 2).contiguous()  # (B, 39, S)
         self._first = self.first_segment[:, None]
         self._last = self.last_segment[:, None]
         # Valid segments form one block per sample (the usual padded route): then clamping to
@@ -260,12 +255,19 @@ class FrenetFrame:
         """The frame's precomputed tables as float64 numpy arrays (the compiled backend's
         interface, :mod:`hpp.refine.compiled`; row layout of ``table``: the ``_R0 .. _LIMIT``
         class constants)."""
+
         def arr(t: torch.Tensor, dtype=np.float64) -> np.ndarray:
             return np.ascontiguousarray(t.detach().cpu().numpy(), dtype=dtype)
 
-        return FrenetKernelTables(arr(self._point_affine), arr(self._point_const), arr(self._table),
-                                  arr(self.first_segment, np.int64), arr(self.last_segment, np.int64),
-                                  arr(self.seg_valid, np.bool_), bool(self._gapless))
+        return FrenetKernelTables(
+            arr(self._point_affine),
+            arr(self._point_const),
+            arr(self._table),
+            arr(self.first_segment, np.int64),
+            arr(self.last_segment, np.int64),
+            arr(self.seg_valid, np.bool_),
+            bool(self._gapless),
+        )
 
     # ------------------------------------------------------------------ Cartesian -> Frenet
     # (hot path of the motion problem: constants are 0-dim tensors, not Python numbers, since a
@@ -288,7 +290,7 @@ class FrenetFrame:
         B, _, P = xy.shape
         R = self.points.shape[1]
         Q = torch.baddbmm(self._point_const, xy.transpose(1, 2), self._point_affine)  # (B,P,2R)
-        nearest = Q[..., :R].argmin(-1, keepdim=True)                                 # (B,P,1)
+        nearest = Q[..., :R].argmin(-1, keepdim=True)  # (B,P,1)
         ahead = torch.gather(Q[..., R:], 2, nearest)[..., 0] >= self._zero
         k = nearest[..., 0]
         behind = k - self._one_long
@@ -297,24 +299,23 @@ class FrenetFrame:
             other = torch.where(ahead, behind, k).clamp_(self._first, self._last)
             seg = torch.where(torch.gather(self.seg_valid, 1, seg), seg, other)
         table = torch.gather(self._table, 2, seg[:, None, :].expand(-1, self._table.shape[1], -1))
-        q = xy - table[:, self._R0:self._R0 + 2]
-        b0, c2, h, u = (q[:, :, None] * table[:, self._V:self._V + 8].view(B, 2, 4, P)).sum(1) \
-            .unbind(1)
-        Ltn, m2a, tn, tdn, w_lo, w_hi = table[:, self._LTN:self._W_HI + 1].unbind(1)
+        q = xy - table[:, self._R0 : self._R0 + 2]
+        b0, c2, h, u = (q[:, :, None] * table[:, self._V : self._V + 8].view(B, 2, 4, P)).sum(1).unbind(1)
+        Ltn, m2a, tn, tdn, w_lo, w_hi = table[:, self._LTN : self._W_HI + 1].unbind(1)
         # (q - w L t) x (n0 + w dn) = 0  ->  a w^2 + b w + c = 0, stable root near c / (L t x n0).
         b = b0 - Ltn
-        disc = torch.addcmul(b * b, m2a, c2)                                       # b^2 - 4ac
+        disc = torch.addcmul(b * b, m2a, c2)  # b^2 - 4ac
         den = disc.clamp_min(0.0).sqrt() - b
         ok = (disc >= self._zero) & (den > self._tiny)
         w = c2 / torch.where(ok, den, self._one)
         # p = r0 + w L t + d N(w)  ->  t x q = d (t x N(w)).
         d = h / torch.addcmul(tn, w, tdn)
         blended = ok & (w >= w_lo) & (w <= w_hi)
-        return FrenetLocation(seg=seg, blended=blended, w=torch.where(blended, w, u),
-                              d=torch.where(blended, d, h), table=table)
+        return FrenetLocation(
+            seg=seg, blended=blended, w=torch.where(blended, w, u), d=torch.where(blended, d, h), table=table
+        )
 
-    def derivatives(self, loc: "FrenetLocation") -> tuple[torch.Tensor, torch.Tensor,
-                                                            torch.Tensor]:
+    def derivatives(self, loc: "FrenetLocation") -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Derivatives of (s, d, heading) w.r.t. the point's (x, y) at a :meth:`locate` result,
         the segment held fixed: ``(ds_dxy, dd_dxy, dheading_dxy)``, each ``(B, 2, P)`` (not
         masked by :attr:`has_route`).
@@ -326,23 +327,24 @@ class FrenetFrame:
         tab = loc.table
         blended = loc.blended[:, None]
         d_blend = torch.where(blended, loc.d[:, None], self._zero)
-        rot_m1 = torch.addcmul(tab[:, self._RLT:self._RLT + 2], tab[:, self._RDN:self._RDN + 2],
-                               d_blend)
-        m1 = torch.addcmul(tab[:, self._LT:self._LT + 2], tab[:, self._DN:self._DN + 2], d_blend)
-        rot_m2 = torch.where(blended, torch.addcmul(tab[:, self._RN0:self._RN0 + 2],
-                                                    tab[:, self._RDN:self._RDN + 2],
-                                                    loc.w[:, None]),
-                             tab[:, self._RRT:self._RRT + 2])
-        det = (m1 * rot_m2).sum(1, keepdim=True)                                      # -det
+        rot_m1 = torch.addcmul(tab[:, self._RLT : self._RLT + 2], tab[:, self._RDN : self._RDN + 2], d_blend)
+        m1 = torch.addcmul(tab[:, self._LT : self._LT + 2], tab[:, self._DN : self._DN + 2], d_blend)
+        rot_m2 = torch.where(
+            blended,
+            torch.addcmul(tab[:, self._RN0 : self._RN0 + 2], tab[:, self._RDN : self._RDN + 2], loc.w[:, None]),
+            tab[:, self._RRT : self._RRT + 2],
+        )
+        det = (m1 * rot_m2).sum(1, keepdim=True)  # -det
         det = torch.where(det.abs() <= self._det_min, -self._det_min, det)
-        inv = det.reciprocal()                                                       # -1/det
+        inv = det.reciprocal()  # -1/det
         dw = rot_m2 * inv
         dd = rot_m1 * -inv
         # heading = atan2(T) with T = tan0 + w dtan: dheading/dw = (T x dtan) / |T|^2.
         T = self.tangent_at(loc)
-        dh_dw = (T * tab[:, self._RDT:self._RDT + 2]).sum(1, keepdim=True).neg_() / \
-            (T * T).sum(1, keepdim=True).clamp_min(_EPS)
-        return dw * tab[:, self._L:self._L + 1], dd, dw * dh_dw
+        dh_dw = (T * tab[:, self._RDT : self._RDT + 2]).sum(1, keepdim=True).neg_() / (T * T).sum(
+            1, keepdim=True
+        ).clamp_min(_EPS)
+        return dw * tab[:, self._L : self._L + 1], dd, dw * dh_dw
 
     def arc_length(self, loc: "FrenetLocation") -> torch.Tensor:
         """``(B, P)`` arc length s at a :meth:`locate` result (not masked by has_route)."""
@@ -355,8 +357,9 @@ class FrenetFrame:
     def tangent_at(self, loc: "FrenetLocation") -> torch.Tensor:
         """Blended (unnormalised) route tangent ``T = tan_i + w (tan_{i+1} - tan_i)``,
         ``(B, 2, P)``: the reference heading is ``atan2(T_y, T_x)``."""
-        return torch.addcmul(loc.table[:, self._T0:self._T0 + 2],
-                             loc.table[:, self._DT:self._DT + 2], loc.w[:, None])
+        return torch.addcmul(
+            loc.table[:, self._T0 : self._T0 + 2], loc.table[:, self._DT : self._DT + 2], loc.w[:, None]
+        )
 
     def project(self, xy: torch.Tensor) -> FrenetProjection:
         """Frenet coordinates of ``xy (B, P, 2)`` (see :class:`FrenetProjection`)."""
@@ -374,10 +377,15 @@ class FrenetFrame:
             return torch.where(has[..., None], v.transpose(1, 2), zero[..., None])
 
         return FrenetProjection(
-            s=scalar(self.arc_length(loc)), d=scalar(loc.d),
+            s=scalar(self.arc_length(loc)),
+            d=scalar(loc.d),
             heading=scalar(torch.atan2(T[:, 1], T[:, 0])),
-            speed_limit=scalar(self.speed_limit_at(loc)), segment=loc.seg,
-            ds_dxy=vector(ds), dd_dxy=vector(dd), dheading_dxy=vector(dh))
+            speed_limit=scalar(self.speed_limit_at(loc)),
+            segment=loc.seg,
+            ds_dxy=vector(ds),
+            dd_dxy=vector(dd),
+            dheading_dxy=vector(dh),
+        )
 
     def to_frenet(self, xy: torch.Tensor) -> torch.Tensor:
         """``xy (B, P, 2)`` -> ``(B, P, 2)`` [s, d]."""

@@ -19,6 +19,7 @@ implicit-function-theorem gradient ``-H^-1 d(grad_x C)/d theta`` (H = J^T J for
 ``implicit_grad="gauss_newton"``, the exact Hessian for ``"exact"``). Variables sitting on a box
 limit are held fixed in that step.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -36,6 +37,7 @@ from hpp.refine.solver import levenberg_marquardt_normal
 @dataclass
 class RefineCounter:
     """Running totals over calls (pass the same instance to every :func:`refine_plan`)."""
+
     calls: int = 0
     samples: int = 0
     fallbacks: int = 0
@@ -58,6 +60,7 @@ class RefineResult:
             improvement possible because the start was non-finite).
         sanitized: ``(B,)`` bool, non-finite predictions/scores/occupancy were ignored.
     """
+
     plan: torch.Tensor
     controls: torch.Tensor | None
     initial_cost: torch.Tensor
@@ -73,8 +76,7 @@ class RefineResult:
         return int(self.fallback.sum().item())
 
 
-def _implicit_step(problem, x_star: torch.Tensor, jacobian: torch.Tensor,
-                   mode: str) -> torch.Tensor:
+def _implicit_step(problem, x_star: torch.Tensor, jacobian: torch.Tensor, mode: str) -> torch.Tensor:
     """``dx`` whose value is ~0 and whose gradient is the implicit one (see module doc)."""
     lower, upper = problem.lower, problem.upper
     free = torch.ones_like(x_star, dtype=torch.bool)
@@ -88,10 +90,11 @@ def _implicit_step(problem, x_star: torch.Tensor, jacobian: torch.Tensor,
         with torch.enable_grad():
             r = problem.residuals(x_req)
             cost = 0.5 * (r * r).sum()
-            g = torch.autograd.grad(cost, x_req, create_graph=True)[0]              # (B, n)
+            g = torch.autograd.grad(cost, x_req, create_graph=True)[0]  # (B, n)
             basis = eye[:, None, :].expand(n, x_star.shape[0], n)
-            rows = torch.autograd.grad(g, x_req, grad_outputs=basis, is_grads_batched=True,
-                                       retain_graph=True)[0]                      # (n, B, n)
+            rows = torch.autograd.grad(g, x_req, grad_outputs=basis, is_grads_batched=True, retain_graph=True)[
+                0
+            ]  # (n, B, n)
         H = rows.detach().permute(1, 0, 2)
         H = 0.5 * (H + H.transpose(1, 2))
     else:
@@ -117,14 +120,17 @@ def use_compiled_solver(cfg: RefineConfig, device: torch.device) -> bool:
         if not compiled.available():
             raise RuntimeError("solver_backend='compiled' needs numba (pip install numba)")
         return True
-    return (cfg.solver_backend == "auto" and cfg.problem == "motion" and device.type == "cpu"
-            and compiled.available())
+    return cfg.solver_backend == "auto" and cfg.problem == "motion" and device.type == "cpu" and compiled.available()
 
 
-def refine_plan(plan: torch.Tensor, context: RefineContext | None = None,
-                cfg: RefineConfig = RefineConfig(), grid: GridGeometry = GridGeometry(),
-                weights: Mapping[str, torch.Tensor | float] | None = None,
-                counter: RefineCounter | None = None) -> RefineResult:
+def refine_plan(
+    plan: torch.Tensor,
+    context: RefineContext | None = None,
+    cfg: RefineConfig = RefineConfig(),
+    grid: GridGeometry = GridGeometry(),
+    weights: Mapping[str, torch.Tensor | float] | None = None,
+    counter: RefineCounter | None = None,
+) -> RefineResult:
     """Refine the network plan with hybrid-prediction guidance (paper eq. 15).
 
     Args:
@@ -141,33 +147,34 @@ def refine_plan(plan: torch.Tensor, context: RefineContext | None = None,
         :class:`RefineResult`.
     """
     if plan.dim() != 3 or plan.shape[-1] not in (2, 3) or plan.shape[1] < 1:
-        raise ValueError(f"plan must be (B, T, 2) or (B, T, 3) with T >= 1, got "
-                         f"{tuple(plan.shape)}")
+        raise ValueError(f"plan must be (B, T, 2) or (B, T, 3) with T >= 1, got {tuple(plan.shape)}")
     if not torch.isfinite(plan).all():
         raise ValueError("plan contains non-finite values; there is no plan to fall back to")
     if not plan.is_floating_point():
         plan = plan.float()
     context = RefineContext() if context is None else context
     inputs = (plan, *context.tensors(), *((weights or {}).values()))
-    wants_grad = torch.is_grad_enabled() and any(
-        isinstance(t, torch.Tensor) and t.requires_grad for t in inputs)
-    if plan.shape[0] == 0:          # nothing to refine (e.g. an empty last batch)
+    wants_grad = torch.is_grad_enabled() and any(isinstance(t, torch.Tensor) and t.requires_grad for t in inputs)
+    if plan.shape[0] == 0:  # nothing to refine (e.g. an empty last batch)
         empty = plan.new_zeros(0)
-        result = RefineResult(plan=plan.clone(), controls=plan.new_zeros(0, plan.shape[1], 2)
-                              if cfg.problem == "motion" else None, initial_cost=empty,
-                              final_cost=empty.clone(), iterations=empty.long(),
-                              converged=empty.bool(), fallback=empty.bool(),
-                              sanitized=empty.bool())
+        result = RefineResult(
+            plan=plan.clone(),
+            controls=plan.new_zeros(0, plan.shape[1], 2) if cfg.problem == "motion" else None,
+            initial_cost=empty,
+            final_cost=empty.clone(),
+            iterations=empty.long(),
+            converged=empty.bool(),
+            fallback=empty.bool(),
+            sanitized=empty.bool(),
+        )
     elif wants_grad:
-        result = _refine(plan, context, cfg, grid, weights,
-                         needs_grad=cfg.implicit_grad != "none")
+        result = _refine(plan, context, cfg, grid, weights, needs_grad=cfg.implicit_grad != "none")
     else:
         # Nothing can carry a gradient: skip autograd bookkeeping altogether (cheaper per op),
         # then hand back ordinary tensors (inference tensors reject later in-place updates).
         with torch.inference_mode():
             result = _refine(plan, context, cfg, grid, weights, needs_grad=False)
-        result = RefineResult(**{k: None if v is None else v.clone()
-                                 for k, v in vars(result).items()})
+        result = RefineResult(**{k: None if v is None else v.clone() for k, v in vars(result).items()})
     if counter is not None:
         counter.calls += 1
         counter.samples += plan.shape[0]
@@ -175,8 +182,9 @@ def refine_plan(plan: torch.Tensor, context: RefineContext | None = None,
     return result
 
 
-def _refine(plan: torch.Tensor, context: RefineContext, cfg: RefineConfig, grid: GridGeometry,
-            weights, needs_grad: bool) -> RefineResult:
+def _refine(
+    plan: torch.Tensor, context: RefineContext, cfg: RefineConfig, grid: GridGeometry, weights, needs_grad: bool
+) -> RefineResult:
     """Body of :func:`refine_plan` (arguments as there; ``plan`` already validated)."""
     B, T, C = plan.shape
     problem, sources, w = build_problem(plan, context, cfg, grid, weights)
@@ -185,15 +193,16 @@ def _refine(plan: torch.Tensor, context: RefineContext, cfg: RefineConfig, grid:
     if use_compiled_solver(cfg, x0.device):
         sol = compiled.solve_motion(problem, x0, **solver_args)
     else:
-        sol = levenberg_marquardt_normal(problem.normal_equations, x0, lower=problem.lower,
-                                         upper=problem.upper, **solver_args)
+        sol = levenberg_marquardt_normal(
+            problem.normal_equations, x0, lower=problem.lower, upper=problem.upper, **solver_args
+        )
     x_star = sol.x
     x_out = x_star
     if needs_grad:
         # The dense Jacobian is only needed here (training), never inside the solver.
         _, jacobian = problem.residuals_and_jacobian(x_star)
         x_out = x_star + _implicit_step(problem, x_star, jacobian, cfg.implicit_grad)
-    refined = problem.plan(x_out)                                           # (B, T, 3)
+    refined = problem.plan(x_out)  # (B, T, 3)
     out_ok = torch.isfinite(refined.detach()).flatten(1).all(-1)
     # Never worse, never NaN: keep the network plan unless the solve is finite and no worse.
     fallback = ~(sol.finite & out_ok & (sol.cost <= sol.initial_cost))
@@ -204,17 +213,24 @@ def _refine(plan: torch.Tensor, context: RefineContext, cfg: RefineConfig, grid:
     controls = None
     if cfg.problem == "motion":
         u = x_out.reshape(B, T, 2)
-        controls = torch.where(fallback[:, None, None], x0.reshape(B, T, 2),
-                               torch.nan_to_num(u))
+        controls = torch.where(fallback[:, None, None], x0.reshape(B, T, 2), torch.nan_to_num(u))
     initial_cost = torch.nan_to_num(sol.initial_cost, nan=float("inf"))
     final_cost = torch.where(fallback, initial_cost, sol.cost)
-    return RefineResult(plan=plan_out, controls=controls, initial_cost=initial_cost,
-                        final_cost=final_cost, iterations=sol.iterations,
-                        converged=sol.converged, fallback=fallback, sanitized=sources.sanitized)
+    return RefineResult(
+        plan=plan_out,
+        controls=controls,
+        initial_cost=initial_cost,
+        final_cost=final_cost,
+        iterations=sol.iterations,
+        converged=sol.converged,
+        fallback=fallback,
+        sanitized=sources.sanitized,
+    )
 
 
-def refine_batch(plan: torch.Tensor, predictions: Any, batch: Any, data_cfg: Any,
-                 cfg: RefineConfig = RefineConfig(), **kwargs: Any) -> RefineResult:
+def refine_batch(
+    plan: torch.Tensor, predictions: Any, batch: Any, data_cfg: Any, cfg: RefineConfig = RefineConfig(), **kwargs: Any
+) -> RefineResult:
     """:func:`refine_plan` with the context taken from an :class:`hpp.data.batch.HPPBatch`.
 
     Args:
@@ -228,6 +244,5 @@ def refine_batch(plan: torch.Tensor, predictions: Any, batch: Any, data_cfg: Any
         kwargs: passed on (``weights``, ``counter``).
     """
     cfg = cfg.with_(dt=float(data_cfg.dt))
-    context = RefineContext.from_batch(batch, predictions,
-                                       tuple(int(t) for t in data_cfg.occupancy_types))
+    context = RefineContext.from_batch(batch, predictions, tuple(int(t) for t in data_cfg.occupancy_types))
     return refine_plan(plan, context, cfg, GridGeometry.from_data_config(data_cfg), **kwargs)

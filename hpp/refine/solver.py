@@ -17,6 +17,7 @@ Jacobian. :func:`levenberg_marquardt` is the same solver for a plain ``x -> (r, 
 No collective operations and no global state: safe under DDP (each rank solves its own
 batch) and on any device.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -42,6 +43,7 @@ class SolverResult:
         converged: ``(B,)`` bool, stopped by the tolerance (not by the cap or stalling).
         finite: ``(B,)`` bool, the start and the solution have finite cost.
     """
+
     x: torch.Tensor
     cost: torch.Tensor
     initial_cost: torch.Tensor
@@ -77,13 +79,20 @@ def _select(mask_t: torch.Tensor | None, new: torch.Tensor, old: torch.Tensor) -
     return torch.where(mask_t.view((-1,) + (1,) * (new.dim() - 1)), new, old)
 
 
-def levenberg_marquardt_normal(fn: NormalEquationsFn, x0: torch.Tensor, *,
-                               lower: torch.Tensor | None = None,
-                               upper: torch.Tensor | None = None, max_iterations: int = 20,
-                               tolerance: float = 1e-6, damping_init: float = 1e-3,
-                               damping_min: float = 1e-7, damping_max: float = 1e7,
-                               damping_up: float = 10.0, damping_down: float = 0.3
-                               ) -> SolverResult:
+def levenberg_marquardt_normal(
+    fn: NormalEquationsFn,
+    x0: torch.Tensor,
+    *,
+    lower: torch.Tensor | None = None,
+    upper: torch.Tensor | None = None,
+    max_iterations: int = 20,
+    tolerance: float = 1e-6,
+    damping_init: float = 1e-3,
+    damping_min: float = 1e-7,
+    damping_max: float = 1e7,
+    damping_up: float = 10.0,
+    damping_down: float = 0.3,
+) -> SolverResult:
     """Solve ``min_x C(x)`` per sample from the normal equations.
 
     Args:
@@ -166,8 +175,8 @@ def levenberg_marquardt_normal(fn: NormalEquationsFn, x0: torch.Tensor, *,
             # column-major lower one and cholesky_ex needs no transposed copy.
             U, info = torch.linalg.cholesky_ex(A, upper=True)
             step = torch.linalg.solve_triangular(
-                U, torch.linalg.solve_triangular(U.mT, g_free[..., None], upper=False),
-                upper=True)[..., 0]
+                U, torch.linalg.solve_triangular(U.mT, g_free[..., None], upper=False), upper=True
+            )[..., 0]
             # A finite positive definite factor of a finite system gives a finite step; a failed
             # factorisation (info > 0) is a rejected step whatever it left in U.
             x_new = _project(x - step, lower, upper)
@@ -175,8 +184,9 @@ def levenberg_marquardt_normal(fn: NormalEquationsFn, x0: torch.Tensor, *,
             diag_new = H_new.diagonal(dim1=1, dim2=2)
             x_norm_new = torch.linalg.vector_norm(x_new, dim=-1)
             norms = torch.linalg.vector_norm(torch.stack((g_free, x_new - x)), dim=-1)  # (2, B)
-            stats = torch.cat((norms, torch.stack((
-                info.to(dtype), cost_new_t, torch.cat((g_new, diag_new), -1).sum(-1), x_norm))))
+            stats = torch.cat(
+                (norms, torch.stack((info.to(dtype), cost_new_t, torch.cat((g_new, diag_new), -1).sum(-1), x_norm)))
+            )
             g_norm, moved, info_h, cost_new, derivative_sum, x_norm_h = stats.cpu().numpy()
             # --- per-sample control logic (host; new arrays, as the device tensors made from
             # them share their memory) ---
@@ -201,19 +211,31 @@ def levenberg_marquardt_normal(fn: NormalEquationsFn, x0: torch.Tensor, *,
                 cost_t = _select(accept_t, cost_new_t, cost_t)
                 x_norm = _select(accept_t, x_norm_new, x_norm)
                 diag = H.diagonal(dim1=1, dim2=2)
-        finite = torch.from_numpy(finite0.copy()).to(device) & (cost_t.abs() < inf) & \
-            _finite_rows(x, inf)
-    return SolverResult(x=x, cost=cost_t, initial_cost=initial_cost,
-                        iterations=torch.from_numpy(iterations.copy()).to(device),
-                        converged=torch.from_numpy(converged.copy()).to(device), finite=finite)
+        finite = torch.from_numpy(finite0.copy()).to(device) & (cost_t.abs() < inf) & _finite_rows(x, inf)
+    return SolverResult(
+        x=x,
+        cost=cost_t,
+        initial_cost=initial_cost,
+        iterations=torch.from_numpy(iterations.copy()).to(device),
+        converged=torch.from_numpy(converged.copy()).to(device),
+        finite=finite,
+    )
 
 
-def levenberg_marquardt(fn: ResidualJacobianFn, x0: torch.Tensor, *,
-                        lower: torch.Tensor | None = None, upper: torch.Tensor | None = None,
-                        max_iterations: int = 20, tolerance: float = 1e-6,
-                        damping_init: float = 1e-3, damping_min: float = 1e-7,
-                        damping_max: float = 1e7, damping_up: float = 10.0,
-                        damping_down: float = 0.3) -> SolverResult:
+def levenberg_marquardt(
+    fn: ResidualJacobianFn,
+    x0: torch.Tensor,
+    *,
+    lower: torch.Tensor | None = None,
+    upper: torch.Tensor | None = None,
+    max_iterations: int = 20,
+    tolerance: float = 1e-6,
+    damping_init: float = 1e-3,
+    damping_min: float = 1e-7,
+    damping_max: float = 1e7,
+    damping_up: float = 10.0,
+    damping_down: float = 0.3,
+) -> SolverResult:
     """Solve ``min_x 1/2 ||r(x)||^2`` per sample for a residual/Jacobian function.
 
     Args:
@@ -222,12 +244,22 @@ def levenberg_marquardt(fn: ResidualJacobianFn, x0: torch.Tensor, *,
     Returns:
         :class:`SolverResult`.
     """
+
     def normal_equations(x: torch.Tensor):
         r, J = fn(x)
         Jt = J.transpose(1, 2)
         return 0.5 * (r * r).sum(-1), (Jt @ r[..., None])[..., 0], Jt @ J
 
     return levenberg_marquardt_normal(
-        normal_equations, x0, lower=lower, upper=upper, max_iterations=max_iterations,
-        tolerance=tolerance, damping_init=damping_init, damping_min=damping_min,
-        damping_max=damping_max, damping_up=damping_up, damping_down=damping_down)
+        normal_equations,
+        x0,
+        lower=lower,
+        upper=upper,
+        max_iterations=max_iterations,
+        tolerance=tolerance,
+        damping_init=damping_init,
+        damping_min=damping_min,
+        damping_max=damping_max,
+        damping_up=damping_up,
+        damping_down=damping_down,
+    )

@@ -10,12 +10,27 @@
 * :mod:`hpp.sim.report` — per-scenario records -> the ``hpp simulate`` JSON.
 * :mod:`hpp.sim.gif` — closed-loop GIFs.
 """
+
 from hpp.sim.collision import box_corners, boxes_overlap
 from hpp.sim.follower import BicycleFollower, ExactFollower, PurePursuitTracker, resample_plan
 from hpp.sim.log_replay import EpisodeResult, LogReplayConfig, simulate_log_replay
 from hpp.sim.planners import ConstantVelocityPlanner, HPPPlanner, LogPlanner, Planner
 from hpp.sim.report import SUMMARY_KEYS, summarize
 
-__all__ = ["boxes_overlap", "box_corners", "BicycleFollower", "ExactFollower", "PurePursuitTracker",
-           "resample_plan", "EpisodeResult", "LogReplayConfig", "simulate_log_replay", "Planner",
-           "LogPlanner", "ConstantVelocityPlanner", "HPPPlanner", "SUMMARY_KEYS", "summarize"]
+__all__ = [
+    "boxes_overlap",
+    "box_corners",
+    "BicycleFollower",
+    "ExactFollower",
+    "PurePursuitTracker",
+    "resample_plan",
+    "EpisodeResult",
+    "LogReplayConfig",
+    "simulate_log_replay",
+    "Planner",
+    "LogPlanner",
+    "ConstantVelocityPlanner",
+    "HPPPlanner",
+    "SUMMARY_KEYS",
+    "summarize",
+]

@@ -4,6 +4,7 @@ A box is ``[x, y, heading, length, width]`` (centre, heading of the length axis 
 extents in metres). Two convex rectangles are disjoint iff their projections onto one of the four
 edge normals (two per box) are disjoint. Touching boxes (zero-area contact) do not overlap.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -17,6 +18,7 @@ BOX_FIELDS = ("x", "y", "heading", "length", "width")
 def _xp(a: Any):
     try:
         import torch
+
         if isinstance(a, torch.Tensor):
             return torch
     except ImportError:  # pragma: no cover
@@ -32,7 +34,7 @@ def boxes_overlap(box_a, boxes_b, eps: float = 1e-9):
     touching, not overlap. Boxes with non-finite values never overlap anything.
     """
     xp = _xp(boxes_b)
-    a = box_a[..., None, :]                                          # (..., 1, 5)
+    a = box_a[..., None, :]  # (..., 1, 5)
     b = boxes_b
     ca, sa = xp.cos(a[..., 2]), xp.sin(a[..., 2])
     cb, sb = xp.cos(b[..., 2]), xp.sin(b[..., 2])

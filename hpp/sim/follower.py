@@ -11,6 +11,7 @@ one (too hard a brake, too sharp a turn) is followed as closely as the limits al
 CARLA): one control per step, pure pursuit on the plan's path for steering and the plan's
 speed profile for acceleration.
 """
+
 from __future__ import annotations
 
 import math
@@ -23,8 +24,7 @@ from hpp.data.geometry import ego_to_world
 from hpp.refine import bicycle
 
 
-def plan_in_world(plan: np.ndarray, pose: np.ndarray, plan_dt: float, sim_dt: float,
-                  min_steps: int) -> np.ndarray:
+def plan_in_world(plan: np.ndarray, pose: np.ndarray, plan_dt: float, sim_dt: float, min_steps: int) -> np.ndarray:
     """An ego-frame plan ``(T, 2|3)`` [x, y(, heading)] made at ``pose`` (world [x, y, heading])
     as ``(n, 3)`` world [x, y, heading] at the simulator's steps (:func:`resample_plan`); a
     2-column plan keeps the pose's heading. ``n`` = the plan's horizon in simulator steps, at
@@ -35,8 +35,9 @@ def plan_in_world(plan: np.ndarray, pose: np.ndarray, plan_dt: float, sim_dt: fl
     return resample_plan(world, plan_dt, sim_dt, n, start=pose)
 
 
-def resample_plan(plan: np.ndarray, plan_dt: float, sim_dt: float, num_steps: int | None = None,
-                  start: np.ndarray | None = None) -> np.ndarray:
+def resample_plan(
+    plan: np.ndarray, plan_dt: float, sim_dt: float, num_steps: int | None = None, start: np.ndarray | None = None
+) -> np.ndarray:
     """A plan ``(T, C)`` (``C >= 2``: x, y[, heading]) at times ``plan_dt * (1..T)`` re-timed to
     ``sim_dt * (1..n)``: linear interpolation from ``start (C,)`` at t = 0 (default zeros), a
     heading column is unwrapped first; beyond the plan's end positions extrapolate at the last
@@ -73,6 +74,7 @@ class BicycleFollower:
     trajectory instead of accumulating the clamping error. ``clamp=False`` follows any plan
     exactly (unbounded controls).
     """
+
     wheelbase: float = 2.8
     min_accel: float = -6.0
     max_accel: float = 4.0
@@ -153,6 +155,7 @@ class ExactFollower:
     """Executes the plan verbatim: positions and heading from the plan (heading of the
     displacement where the plan has no heading column), speed from the displacement. For the
     log-replay sanity check (the expert's log is reproduced bit for bit)."""
+
     name: str = "exact"
 
     def follow(self, plan: np.ndarray, state: np.ndarray, dt: float) -> np.ndarray:
@@ -180,6 +183,7 @@ class PurePursuitTracker:
     plan was made, ``elapsed`` steps since then, ``state [x, y, heading, speed]`` now. Returns
     ``(acceleration, yaw_rate)``; the caller converts the yaw rate to its vehicle's steering.
     """
+
     dt: float = 0.1
     lookahead_min_m: float = 4.0
     lookahead_s: float = 0.8
@@ -187,8 +191,9 @@ class PurePursuitTracker:
     max_accel: float = 4.0
     speed_gain: float = 1.0
 
-    def control(self, plan_xy: np.ndarray, plan_start: np.ndarray, elapsed: int,
-                state: np.ndarray) -> tuple[float, float]:
+    def control(
+        self, plan_xy: np.ndarray, plan_start: np.ndarray, elapsed: int, state: np.ndarray
+    ) -> tuple[float, float]:
         plan_xy = np.asarray(plan_xy, np.float64)
         pts = np.concatenate([np.asarray(plan_start, np.float64)[None, :2], plan_xy])
         x, y, heading, speed = (float(v) for v in state)
@@ -205,7 +210,7 @@ class PurePursuitTracker:
             return accel, 0.0
         cum = np.concatenate([[0.0], np.cumsum(seg_len)])
         rel = np.array([x, y]) - pts[:-1]
-        t = np.clip((rel * seg).sum(-1) / np.maximum(seg_len ** 2, 1e-12), 0.0, 1.0)
+        t = np.clip((rel * seg).sum(-1) / np.maximum(seg_len**2, 1e-12), 0.0, 1.0)
         foot = pts[:-1] + t[:, None] * seg
         i = int(np.argmin(np.hypot(*(foot - [x, y]).T)))
         s_now = cum[i] + t[i] * seg_len[i]

@@ -32,6 +32,7 @@ Adapter conventions:
 Success = no crash (the env's collision flag) and never off-road (``vehicle.on_road``) within
 the episode length.
 """
+
 from __future__ import annotations
 
 import math
@@ -48,8 +49,12 @@ from hpp.data.features import ego_to_world
 from hpp.data.scenario import BOX_SIZE, HEADING, POSITION_XY, MapFeature, MapKind, ObjectType, Scenario, TrafficLights
 from hpp.sim.follower import PurePursuitTracker, resample_plan
 
-ENV_IDS = {"highway": "highway-v0", "merge": "merge-v0", "roundabout": "roundabout-v0",
-           "intersection": "intersection-v0"}
+ENV_IDS = {
+    "highway": "highway-v0",
+    "merge": "merge-v0",
+    "roundabout": "roundabout-v0",
+    "intersection": "intersection-v0",
+}
 #: Destination node of the ego's route per scene (None: follow the current lane).
 ENV_DESTINATIONS = {"highway": None, "merge": None, "roundabout": "nxs", "intersection": "o1"}
 
@@ -63,6 +68,7 @@ class StepStatus:
 
 class InteractiveEnv(Protocol):
     """What :func:`run_interactive_episode` drives (world frame: x, y, heading, metres/radians)."""
+
     dt: float
 
     def reset(self, seed: int) -> None: ...
@@ -89,8 +95,11 @@ def _zero_reward_env(gym: Any, env_id: str, config: dict[str, Any]):
 
     module, name = gym.spec(env_id).entry_point.split(":")
     base = getattr(importlib.import_module(module), name)
-    cls = type(f"ZeroReward{base.__name__}", (base,),
-               {"_reward": lambda self, action: 0.0, "_rewards": lambda self, action: {}})
+    cls = type(
+        f"ZeroReward{base.__name__}",
+        (base,),
+        {"_reward": lambda self, action: 0.0, "_rewards": lambda self, action: {}},
+    )
     return cls(config=config)
 
 
@@ -103,10 +112,17 @@ def _flip(xy: np.ndarray) -> np.ndarray:
 class HighwayEnvAdapter:
     """A highway-env scene as an :class:`InteractiveEnv` (see the module docstring)."""
 
-    def __init__(self, scene: str = "highway", data_cfg: DataConfig | None = None,
-                 config: dict[str, Any] | None = None, history_steps: int | None = None,
-                 map_spacing_m: float = 2.0, map_crop_m: float = 120.0, route_length_m: float = 400.0,
-                 tracker: PurePursuitTracker | None = None):
+    def __init__(
+        self,
+        scene: str = "highway",
+        data_cfg: DataConfig | None = None,
+        config: dict[str, Any] | None = None,
+        history_steps: int | None = None,
+        map_spacing_m: float = 2.0,
+        map_crop_m: float = 120.0,
+        route_length_m: float = 400.0,
+        tracker: PurePursuitTracker | None = None,
+    ):
         if scene not in ENV_IDS:
             raise ValueError(f"unknown scene {scene!r}; choose one of {sorted(ENV_IDS)}")
         os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
@@ -122,9 +138,14 @@ class HighwayEnvAdapter:
         self.tracker = tracker or PurePursuitTracker(dt=self.dt)
         self.acc_range, self.steer_range = (-6.0, 4.0), (-0.6, 0.6)
         env_config = {
-            "action": {"type": "ContinuousAction", "acceleration_range": list(self.acc_range),
-                       "steering_range": list(self.steer_range)},
-            "simulation_frequency": 10, "policy_frequency": 10, "duration": 10_000,
+            "action": {
+                "type": "ContinuousAction",
+                "acceleration_range": list(self.acc_range),
+                "steering_range": list(self.steer_range),
+            },
+            "simulation_frequency": 10,
+            "policy_frequency": 10,
+            "duration": 10_000,
             "offscreen_rendering": True,
         }
         env_config.update(config or {})
@@ -179,8 +200,13 @@ class HighwayEnvAdapter:
                 self._dims.append((float(obj.LENGTH), float(obj.WIDTH)))
             speed = float(getattr(obj, "speed", 0.0))
             heading = -float(obj.heading)
-            snap[self._rows[key]] = (float(obj.position[0]), -float(obj.position[1]), heading,
-                                     speed * math.cos(heading), speed * math.sin(heading))
+            snap[self._rows[key]] = (
+                float(obj.position[0]),
+                -float(obj.position[1]),
+                heading,
+                speed * math.cos(heading),
+                speed * math.sin(heading),
+            )
         self._history.append(snap)
 
     # ---------------------------------------------------------------------------- map
@@ -202,11 +228,22 @@ class HighwayEnvAdapter:
                     s = np.unique(np.append(np.arange(lo, hi, self.map_spacing_m), hi))
                     centre = _flip(np.array([lane.position(si, 0.0) for si in s]))
                     width = np.array([lane.width_at(si) for si in s])
-                    sides = [_flip(np.array([lane.position(si, sign * wi / 2) for si, wi in zip(s, width)]))
-                             for sign in (-1.0, 1.0)]
-                    lanes.append({"id": f"{_from}>{_to}>{i}", "from": _from, "to": _to, "index": i,
-                                  "points": centre, "sides": sides, "line_types": tuple(lane.line_types),
-                                  "speed_limit": float(getattr(lane, "speed_limit", 0.0) or 0.0)})
+                    sides = [
+                        _flip(np.array([lane.position(si, sign * wi / 2) for si, wi in zip(s, width)]))
+                        for sign in (-1.0, 1.0)
+                    ]
+                    lanes.append(
+                        {
+                            "id": f"{_from}>{_to}>{i}",
+                            "from": _from,
+                            "to": _to,
+                            "index": i,
+                            "points": centre,
+                            "sides": sides,
+                            "line_types": tuple(lane.line_types),
+                            "speed_limit": float(getattr(lane, "speed_limit", 0.0) or 0.0),
+                        }
+                    )
         starts = {ln["id"]: ln["points"][0] for ln in lanes}
         for ln in lanes:
             exits = []
@@ -222,16 +259,17 @@ class HighwayEnvAdapter:
             ln["right"] = (f"{ln['from']}>{ln['to']}>{ln['index'] + 1}",) if ln["index"] + 1 < n_same else ()
             ln["type"] = "LANE_FREEWAY" if freeway else "LANE_SURFACE_STREET"
         self._lanes = lanes
-        line_names = {LineType.STRIPED: ("ROAD_LINE_BROKEN_SINGLE_WHITE", MapKind.ROAD_LINE),
-                      LineType.CONTINUOUS: ("ROAD_LINE_SOLID_SINGLE_WHITE", MapKind.ROAD_LINE),
-                      LineType.CONTINUOUS_LINE: ("ROAD_EDGE_BOUNDARY", MapKind.ROAD_EDGE)}
+        line_names = {
+            LineType.STRIPED: ("ROAD_LINE_BROKEN_SINGLE_WHITE", MapKind.ROAD_LINE),
+            LineType.CONTINUOUS: ("ROAD_LINE_SOLID_SINGLE_WHITE", MapKind.ROAD_LINE),
+            LineType.CONTINUOUS_LINE: ("ROAD_EDGE_BOUNDARY", MapKind.ROAD_EDGE),
+        }
         lines = []
         for ln in lanes:
             for side, line_type in enumerate(ln["line_types"]):
                 if line_type in line_names:
                     name, kind = line_names[line_type]
-                    lines.append({"id": f"{ln['id']}:{side}", "kind": kind, "type": name,
-                                  "points": ln["sides"][side]})
+                    lines.append({"id": f"{ln['id']}:{side}", "kind": kind, "type": name, "points": ln["sides"][side]})
         self._lines = lines
 
     def _crop(self, points: np.ndarray, centre: np.ndarray) -> list[np.ndarray]:
@@ -254,16 +292,29 @@ class HighwayEnvAdapter:
         for ln in self._lanes:
             for k, run in enumerate(self._crop(ln["points"], centre)):
                 fid = ln["id"] if k == 0 else f"{ln['id']}#{k}"
-                feats.append(MapFeature(
-                    id=fid, kind=MapKind.LANE, type=ln["type"],
-                    points=np.concatenate([run, np.zeros((len(run), 1))], 1),
-                    speed_limit_mph=ln["speed_limit"] * mph if ln["speed_limit"] > 0 else float("nan"),
-                    entry_lanes=(), exit_lanes=ln["exits"], left_neighbors=ln["left"],
-                    right_neighbors=ln["right"]))
+                feats.append(
+                    MapFeature(
+                        id=fid,
+                        kind=MapKind.LANE,
+                        type=ln["type"],
+                        points=np.concatenate([run, np.zeros((len(run), 1))], 1),
+                        speed_limit_mph=ln["speed_limit"] * mph if ln["speed_limit"] > 0 else float("nan"),
+                        entry_lanes=(),
+                        exit_lanes=ln["exits"],
+                        left_neighbors=ln["left"],
+                        right_neighbors=ln["right"],
+                    )
+                )
         for line in self._lines:
             for k, run in enumerate(self._crop(line["points"], centre)):
-                feats.append(MapFeature(id=f"{line['id']}#{k}", kind=line["kind"], type=line["type"],
-                                        points=np.concatenate([run, np.zeros((len(run), 1))], 1)))
+                feats.append(
+                    MapFeature(
+                        id=f"{line['id']}#{k}",
+                        kind=line["kind"],
+                        type=line["type"],
+                        points=np.concatenate([run, np.zeros((len(run), 1))], 1),
+                    )
+                )
         return tuple(feats)
 
     def _route_polyline(self) -> np.ndarray:
@@ -344,13 +395,23 @@ class HighwayEnvAdapter:
         states[0, H:, 8] = v_ref * np.sin(fh)
         valid[0, H:] = True
         return Scenario(
-            scenario_id=f"{self.scene}-seed{self.seed}-t{self.steps}", dataset="highway_env",
+            scenario_id=f"{self.scene}-seed{self.seed}-t{self.steps}",
+            dataset="highway_env",
             source=f"highway-env:{ENV_IDS[self.scene]}#seed={self.seed}",
-            timestamps=self.dt * np.arange(T), dt=self.dt, current_index=H - 1, sdc_index=0,
-            track_ids=tuple(str(r) for r in range(N)), object_types=np.asarray(self._types, np.int8),
-            states=states, valid=valid, tracks_to_predict=np.zeros(0, np.int64),
-            objects_of_interest=np.zeros(0, np.int64), map_features=self._map_features(ego[:2]),
-            traffic_lights=TrafficLights.empty(T), metadata={"scene": self.scene, "seed": self.seed})
+            timestamps=self.dt * np.arange(T),
+            dt=self.dt,
+            current_index=H - 1,
+            sdc_index=0,
+            track_ids=tuple(str(r) for r in range(N)),
+            object_types=np.asarray(self._types, np.int8),
+            states=states,
+            valid=valid,
+            tracks_to_predict=np.zeros(0, np.int64),
+            objects_of_interest=np.zeros(0, np.int64),
+            map_features=self._map_features(ego[:2]),
+            traffic_lights=TrafficLights.empty(T),
+            metadata={"scene": self.scene, "seed": self.seed},
+        )
 
     # ---------------------------------------------------------------------------- control
     def _env_action(self, accel: float, yaw_rate: float) -> np.ndarray:
@@ -386,8 +447,9 @@ class InteractiveResult:
     frames: list[tuple[Scenario, np.ndarray | None]] = field(default_factory=list)
 
 
-def run_interactive_episode(env: InteractiveEnv, planner: Any, seed: int, replan_hz: float = 2.0,
-                            duration_s: float = 15.0, record: bool = False) -> InteractiveResult:
+def run_interactive_episode(
+    env: InteractiveEnv, planner: Any, seed: int, replan_hz: float = 2.0, duration_s: float = 15.0, record: bool = False
+) -> InteractiveResult:
     """One seeded episode: replan every ``round(1 / (replan_hz * dt))`` steps, follow the plan,
     stop on crash, off-road, arrival or after ``duration_s``."""
     from hpp.metrics.closed_loop import closed_loop_statistics
@@ -410,10 +472,13 @@ def run_interactive_episode(env: InteractiveEnv, planner: Any, seed: int, replan
             plan_seconds += time.perf_counter() - tic
             calls += 1
             pose = state[:3]
-            plan_world = np.concatenate([ego_to_world(plan[:, :2], pose), plan[:, 2:3] + pose[2]], -1) \
-                if plan.shape[1] > 2 else ego_to_world(plan[:, :2], pose)
+            plan_world = (
+                np.concatenate([ego_to_world(plan[:, :2], pose), plan[:, 2:3] + pose[2]], -1)
+                if plan.shape[1] > 2
+                else ego_to_world(plan[:, :2], pose)
+            )
             n = max(every, int(math.floor(len(plan) * planner.dt / dt + 1e-9)))
-            plan_world = resample_plan(plan_world, planner.dt, dt, n, start=pose[:plan_world.shape[1]])
+            plan_world = resample_plan(plan_world, planner.dt, dt, n, start=pose[: plan_world.shape[1]])
             plan_start, elapsed = state.copy(), 0
             if record:
                 frames.append((scenario, plan_world.copy()))
@@ -430,13 +495,25 @@ def run_interactive_episode(env: InteractiveEnv, planner: Any, seed: int, replan
     st = closed_loop_statistics(ex[:, :3], ex[:, :3], crashed, off_road, dt=dt, seconds=())
     end_reason = "collision" if crashed else "off_road" if off_road else "arrived" if status.arrived else "time_limit"
     stats = {
-        "scenario_id": f"{getattr(env, 'scene', 'env')}-seed{seed}", "seed": int(seed),
-        "planner": getattr(planner, "name", type(planner).__name__), "replan_hz": float(replan_hz),
-        "replan_every_steps": every, "duration_s": round((len(ex) - 1) * dt, 6), "end_reason": end_reason,
-        "success": float(not crashed and not off_road), "collision": float(crashed),
-        "off_route": float(off_road), "off_road": float(off_road),
-        "progress_m": st["progress"], "acc": st["acc"], "jerk": st["jerk"], "lat_acc": st["lat_acc"],
-        "pos_err_3s": None, "pos_err_5s": None, "pos_err_8s": None,
-        "planner_calls": calls, "plan_seconds": round(plan_seconds, 4),
+        "scenario_id": f"{getattr(env, 'scene', 'env')}-seed{seed}",
+        "seed": int(seed),
+        "planner": getattr(planner, "name", type(planner).__name__),
+        "replan_hz": float(replan_hz),
+        "replan_every_steps": every,
+        "duration_s": round((len(ex) - 1) * dt, 6),
+        "end_reason": end_reason,
+        "success": float(not crashed and not off_road),
+        "collision": float(crashed),
+        "off_route": float(off_road),
+        "off_road": float(off_road),
+        "progress_m": st["progress"],
+        "acc": st["acc"],
+        "jerk": st["jerk"],
+        "lat_acc": st["lat_acc"],
+        "pos_err_3s": None,
+        "pos_err_5s": None,
+        "pos_err_8s": None,
+        "planner_calls": calls,
+        "plan_seconds": round(plan_seconds, 4),
     }
     return InteractiveResult(stats=stats, executed=ex, frames=frames)

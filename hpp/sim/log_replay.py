@@ -36,6 +36,7 @@ Protocol (:func:`simulate_log_replay`):
   invalid or too short). The expert's own statistics over its logged trajectory from the start
   to the simulation horizon are reported alongside (``log_*``).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -57,6 +58,7 @@ from hpp.sim.planners import Planner
 @dataclass(frozen=True)
 class LogReplayConfig:
     """Settings of :func:`simulate_log_replay` (see the module docstring)."""
+
     replan_hz: float = 2.0
     off_route_m: float = 5.0
     route_extension_m: float = 50.0
@@ -80,6 +82,7 @@ class EpisodeResult:
     episode's end (all-agents variant). ``stats``: the per-scenario record (JSON-ready).
     ``frames`` (only with ``record``): per executed step ``(step, plan_world (T_p, 2) or None)``.
     """
+
     scenario_id: str
     start_index: int
     end_index: int
@@ -107,7 +110,7 @@ def replay_skip_reason(scenario: Scenario, cfg: LogReplayConfig, data_cfg: DataC
         return "no logged step after the first history window"
     if not scenario.valid[scenario.sdc_index, start]:
         return "SDC invalid at the start"
-    if not scenario.valid[scenario.sdc_index, start + 1:].any():
+    if not scenario.valid[scenario.sdc_index, start + 1 :].any():
         return "no logged SDC future after the first history window (test split?)"
     return None
 
@@ -164,6 +167,7 @@ class _Episode:
     not a label artifact); log_overlap: ``(N, T)`` bool, the label artifacts (the logged ego box
     already overlaps that agent's); route: ``(P, 2)`` the reference path (off-route test).
     """
+
     ego: int
     start: int
     last: int
@@ -191,6 +195,7 @@ class _LoopState:
     the other agents' track ids; at_fault: of the first (all-agents) collision; t: the last
     loop step run.
     """
+
     sim: Scenario
     state: np.ndarray
     executed: list[np.ndarray]
@@ -217,6 +222,7 @@ class _Outcome:
     is set); collision_pred / off_route_pred: the predicted-only variant's, ``None`` where it was
     not simulated (stopped at a background collision with ``continue_for_predicted`` off).
     """
+
     end: int
     collision: bool
     off_route: bool
@@ -240,11 +246,20 @@ def _prepare_episode(scenario: Scenario, cfg: LogReplayConfig, data_cfg: DataCon
     # Label artifacts: (agent, step) pairs whose box overlaps the *logged* ego box are ignored.
     log_overlap = boxes_overlap(boxes[ego], boxes.transpose(1, 0, 2)).T  # (N, T)
     log_overlap &= others & scenario.valid[ego][None]
-    log_overlap[:, :start + 1] = False
+    log_overlap[:, : start + 1] = False
     others &= ~log_overlap
-    return _Episode(ego=ego, start=start, last=last, dt=dt, every=cfg.replan_every(dt),
-                    ego_size=scenario.states[ego, start, [LENGTH, WIDTH]], boxes=boxes, others=others,
-                    log_overlap=log_overlap, route=reference_path(scenario, ego, start, cfg.route_extension_m))
+    return _Episode(
+        ego=ego,
+        start=start,
+        last=last,
+        dt=dt,
+        every=cfg.replan_every(dt),
+        ego_size=scenario.states[ego, start, [LENGTH, WIDTH]],
+        boxes=boxes,
+        others=others,
+        log_overlap=log_overlap,
+        route=reference_path(scenario, ego, start, cfg.route_extension_m),
+    )
 
 
 def _initial_state(scenario: Scenario, ep: _Episode) -> _LoopState:
@@ -252,8 +267,9 @@ def _initial_state(scenario: Scenario, ep: _Episode) -> _LoopState:
     sim = dataclasses.replace(scenario, states=scenario.states.copy(), valid=scenario.valid.copy())
     s0 = scenario.states[ep.ego, ep.start]
     state = np.array([s0[0], s0[1], s0[HEADING], math.hypot(s0[VX], s0[VY])])
-    return _LoopState(sim=sim, state=state, executed=[state.copy()],
-                      predicted=np.zeros(scenario.num_tracks, bool), t=ep.start)
+    return _LoopState(
+        sim=sim, state=state, executed=[state.copy()], predicted=np.zeros(scenario.num_tracks, bool), t=ep.start
+    )
 
 
 def _needs_plan(ep: _Episode, st: _LoopState, t: int) -> bool:
@@ -261,8 +277,9 @@ def _needs_plan(ep: _Episode, st: _LoopState, t: int) -> bool:
     return (t - ep.start) % ep.every == 0 or st.rollout is None or st.next_index >= len(st.rollout)
 
 
-def _plan(ep: _Episode, st: _LoopState, t: int, planner: Planner, follower: Any, cfg: LogReplayConfig,
-          data_cfg: DataConfig) -> None:
+def _plan(
+    ep: _Episode, st: _LoopState, t: int, planner: Planner, follower: Any, cfg: LogReplayConfig, data_cfg: DataConfig
+) -> None:
     """Call the planner at step ``t``, roll its plan out from the ego's state, and note which
     agents its sample holds (the predicted-only collision variant)."""
     tic = time.perf_counter()
@@ -341,12 +358,18 @@ def _outcome(st: _LoopState, cfg: LogReplayConfig) -> _Outcome:
     off_route_pred = st.first_off_route is not None and st.first_off_route == end_pred and not collision_pred
     if not cfg.continue_for_predicted and st.first_collision is not None and st.first_pred_collision is None:
         collision_pred, off_route_pred = None, None  # not simulated
-    return _Outcome(end=end_all, collision=collision, off_route=off_route, collision_pred=collision_pred,
-                    off_route_pred=off_route_pred)
+    return _Outcome(
+        end=end_all,
+        collision=collision,
+        off_route=off_route,
+        collision_pred=collision_pred,
+        off_route_pred=off_route_pred,
+    )
 
 
-def _episode_metrics(scenario: Scenario, ep: _Episode, executed: np.ndarray,
-                     out: _Outcome) -> tuple[dict[str, float], dict[str, float], dict[str, float]]:
+def _episode_metrics(
+    scenario: Scenario, ep: _Episode, executed: np.ndarray, out: _Outcome
+) -> tuple[dict[str, float], dict[str, float], dict[str, float]]:
     """``(stats, errors, expert)``: the executed trajectory's progress and comfort, its position
     errors to the log at :data:`~hpp.metrics.closed_loop.CLOSED_LOOP_SECONDS`, and the expert's
     own progress and comfort over the same horizon (valid prefix of the log only)."""
@@ -357,8 +380,14 @@ def _episode_metrics(scenario: Scenario, ep: _Episode, executed: np.ndarray,
     log = scenario.states[ep.ego, log_steps][:, [0, 1, HEADING]].copy()
     log[~scenario.valid[ep.ego, log_steps]] = np.nan
     stats = closed_loop_statistics(traj, log, out.collision, out.off_route, dt=ep.dt, seconds=())
-    errors = closed_loop_statistics(traj[1:] if len(traj) > 1 else traj, log[1:], out.collision, out.off_route,
-                                    dt=ep.dt, seconds=CLOSED_LOOP_SECONDS)
+    errors = closed_loop_statistics(
+        traj[1:] if len(traj) > 1 else traj,
+        log[1:],
+        out.collision,
+        out.off_route,
+        dt=ep.dt,
+        seconds=CLOSED_LOOP_SECONDS,
+    )
     # The expert over the same horizon (up to the simulation's last step), valid prefix only.
     log_window = log[: ep.last - ep.start + 1]
     log_ok = log_window[np.cumprod(np.isfinite(log_window[:, 0])).astype(bool)]
@@ -366,42 +395,71 @@ def _episode_metrics(scenario: Scenario, ep: _Episode, executed: np.ndarray,
     return stats, errors, expert
 
 
-def _episode_record(scenario: Scenario, planner: Planner, follower: Any, cfg: LogReplayConfig, ep: _Episode,
-                    st: _LoopState, out: _Outcome, executed: np.ndarray) -> dict[str, Any]:
+def _episode_record(
+    scenario: Scenario,
+    planner: Planner,
+    follower: Any,
+    cfg: LogReplayConfig,
+    ep: _Episode,
+    st: _LoopState,
+    out: _Outcome,
+    executed: np.ndarray,
+) -> dict[str, Any]:
     """The per-scenario record (JSON-ready), see :class:`EpisodeResult`."""
     stats, errors, expert = _episode_metrics(scenario, ep, executed, out)
     collision, off_route, collision_pred = out.collision, out.off_route, out.collision_pred
     success_pred = None if collision_pred is None else float(not collision_pred and not out.off_route_pred)
-    end_reason = "collision" if collision else "off_route" if off_route else (
-        "end_of_log" if out.end >= scenario.num_steps - 1 else "max_steps")
+    end_reason = (
+        "collision"
+        if collision
+        else "off_route"
+        if off_route
+        else ("end_of_log" if out.end >= scenario.num_steps - 1 else "max_steps")
+    )
     return {
-        "scenario_id": str(scenario.scenario_id), "source": str(scenario.source),
+        "scenario_id": str(scenario.scenario_id),
+        "source": str(scenario.source),
         "planner": getattr(planner, "name", type(planner).__name__),
-        "replan_hz": float(cfg.replan_hz), "replan_every_steps": ep.every,
-        "start_index": ep.start, "end_index": int(out.end), "duration_s": round((out.end - ep.start) * ep.dt, 6),
+        "replan_hz": float(cfg.replan_hz),
+        "replan_every_steps": ep.every,
+        "start_index": ep.start,
+        "end_index": int(out.end),
+        "duration_s": round((out.end - ep.start) * ep.dt, 6),
         "end_reason": end_reason,
         "success": float(not collision and not off_route),
-        "collision": float(collision), "off_route": float(off_route),
+        "collision": float(collision),
+        "off_route": float(off_route),
         "collision_at_fault": float(collision and st.at_fault),
         "collision_step": st.first_collision if collision else None,
         "collided_with": st.collided_with if collision else None,
         "success_predicted": success_pred,
         "collision_predicted": None if collision_pred is None else float(collision_pred),
         "collided_with_predicted": st.pred_collided_with if collision_pred else None,
-        "progress_m": stats["progress"], "acc": stats["acc"], "jerk": stats["jerk"], "lat_acc": stats["lat_acc"],
-        "pos_err_3s": errors.get("l2_3s", float("nan")), "pos_err_5s": errors.get("l2_5s", float("nan")),
+        "progress_m": stats["progress"],
+        "acc": stats["acc"],
+        "jerk": stats["jerk"],
+        "lat_acc": stats["lat_acc"],
+        "pos_err_3s": errors.get("l2_3s", float("nan")),
+        "pos_err_5s": errors.get("l2_5s", float("nan")),
         "pos_err_8s": errors.get("l2_8s", float("nan")),
-        "log_progress_m": expert["progress"], "log_acc": expert["acc"], "log_jerk": expert["jerk"],
+        "log_progress_m": expert["progress"],
+        "log_acc": expert["acc"],
+        "log_jerk": expert["jerk"],
         "log_lat_acc": expert["lat_acc"],
         "ignored_log_overlaps": int(ep.log_overlap.any(1).sum()),
         "follower": getattr(follower, "name", type(follower).__name__),
-        "planner_calls": st.calls, "plan_seconds": round(st.plan_seconds, 4),
+        "planner_calls": st.calls,
+        "plan_seconds": round(st.plan_seconds, 4),
     }
 
 
-def simulate_log_replay(scenario: Scenario, planner: Planner, cfg: LogReplayConfig = LogReplayConfig(),
-                        data_cfg: DataConfig | None = None,
-                        follower: Any = None) -> EpisodeResult:
+def simulate_log_replay(
+    scenario: Scenario,
+    planner: Planner,
+    cfg: LogReplayConfig = LogReplayConfig(),
+    data_cfg: DataConfig | None = None,
+    follower: Any = None,
+) -> EpisodeResult:
     """Drive the scenario's SDC with ``planner`` against the replayed log (module docstring).
 
     ``follower``: how the ego executes a plan (``follow(plan_world (T, 3), state (4,), dt) ->
@@ -425,5 +483,12 @@ def simulate_log_replay(scenario: Scenario, planner: Planner, cfg: LogReplayConf
     out = _outcome(st, cfg)
     executed = np.asarray(st.executed)[: out.end - ep.start + 1]
     record = _episode_record(scenario, planner, follower, cfg, ep, st, out, executed)
-    return EpisodeResult(scenario_id=str(scenario.scenario_id), start_index=ep.start, end_index=int(out.end),
-                         executed=executed, stats=record, route=ep.route, plans=st.plans)
+    return EpisodeResult(
+        scenario_id=str(scenario.scenario_id),
+        start_index=ep.start,
+        end_index=int(out.end),
+        executed=executed,
+        stats=record,
+        route=ep.route,
+        plans=st.plans,
+    )

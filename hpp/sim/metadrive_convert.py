@@ -13,6 +13,7 @@ Two kinds of inputs need a conversion, written to ``<cache>/converted/`` (never 
 The planner then drives the converted (10 Hz) scenario too, so planner and simulator see the
 same log.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -54,13 +55,22 @@ def resample_scenario(scenario: Scenario, dt: float = TARGET_DT) -> Scenario:
     meta = dict(scenario.metadata)
     meta["resampled_from_dt"] = old
     return dataclasses.replace(
-        scenario, timestamps=float(scenario.timestamps[0]) + t_new, dt=dt,
-        current_index=int(round(scenario.current_index * old / dt)), states=states, valid=valid,
-        traffic_lights=lights, metadata=meta)
+        scenario,
+        timestamps=float(scenario.timestamps[0]) + t_new,
+        dt=dt,
+        current_index=int(round(scenario.current_index * old / dt)),
+        states=states,
+        valid=valid,
+        traffic_lights=lights,
+        metadata=meta,
+    )
 
 
-_TYPE_NAMES = {int(ObjectType.VEHICLE): "VEHICLE", int(ObjectType.PEDESTRIAN): "PEDESTRIAN",
-               int(ObjectType.CYCLIST): "CYCLIST"}
+_TYPE_NAMES = {
+    int(ObjectType.VEHICLE): "VEHICLE",
+    int(ObjectType.PEDESTRIAN): "PEDESTRIAN",
+    int(ObjectType.CYCLIST): "CYCLIST",
+}
 
 
 def to_scenarionet(scenario: Scenario) -> dict[str, Any]:
@@ -74,21 +84,32 @@ def to_scenarionet(scenario: Scenario) -> dict[str, Any]:
         kind = _TYPE_NAMES.get(int(scenario.object_types[row]), "OTHER")
         tracks[str(tid)] = {
             "type": kind,
-            "state": {"position": s[:, 0:3].astype(f32), "length": s[:, 3].astype(f32),
-                      "width": s[:, 4].astype(f32), "height": s[:, 5].astype(f32),
-                      "heading": s[:, HEADING].astype(f32), "velocity": s[:, 7:9].astype(f32),
-                      "valid": scenario.valid[row].copy()},
+            "state": {
+                "position": s[:, 0:3].astype(f32),
+                "length": s[:, 3].astype(f32),
+                "width": s[:, 4].astype(f32),
+                "height": s[:, 5].astype(f32),
+                "heading": s[:, HEADING].astype(f32),
+                "velocity": s[:, 7:9].astype(f32),
+                "valid": scenario.valid[row].copy(),
+            },
             "metadata": {"object_id": str(tid), "type": kind, "track_length": T, "dataset": scenario.dataset},
         }
     features: dict[str, Any] = {}
     for f in scenario.map_features:
         pts = np.asarray(f.points, np.float64)
         if f.kind == MapKind.LANE:
-            entry = {"type": f.type, "polyline": pts, "interpolating": False,
-                     "entry_lanes": list(f.entry_lanes), "exit_lanes": list(f.exit_lanes),
-                     "left_neighbor": [{"feature_id": n} for n in f.left_neighbors],
-                     "right_neighbor": [{"feature_id": n} for n in f.right_neighbors],
-                     "left_boundaries": [], "right_boundaries": []}
+            entry = {
+                "type": f.type,
+                "polyline": pts,
+                "interpolating": False,
+                "entry_lanes": list(f.entry_lanes),
+                "exit_lanes": list(f.exit_lanes),
+                "left_neighbor": [{"feature_id": n} for n in f.left_neighbors],
+                "right_neighbor": [{"feature_id": n} for n in f.right_neighbors],
+                "left_boundaries": [],
+                "right_boundaries": [],
+            }
             if np.isfinite(f.speed_limit_mph):
                 entry["speed_limit_mph"] = float(f.speed_limit_mph)
         elif f.kind == MapKind.STOP_SIGN:
@@ -101,20 +122,41 @@ def to_scenarionet(scenario: Scenario) -> dict[str, Any]:
     tl = scenario.traffic_lights
     lights = {}
     for j, lane in enumerate(tl.lane_ids):
-        states = [None if not tl.observed[t, j] else f"LANE_STATE_{LaneState(int(tl.states[t, j])).name}"
-                  for t in range(T)]
-        lights[str(lane)] = {"type": "TRAFFIC_LIGHT", "lane": str(lane), "stop_point": tl.stop_points[j].astype(f32),
-                             "state": {"object_state": states}, "metadata": {"dataset": scenario.dataset}}
+        states = [
+            None if not tl.observed[t, j] else f"LANE_STATE_{LaneState(int(tl.states[t, j])).name}" for t in range(T)
+        ]
+        lights[str(lane)] = {
+            "type": "TRAFFIC_LIGHT",
+            "lane": str(lane),
+            "stop_point": tl.stop_points[j].astype(f32),
+            "state": {"object_state": states},
+            "metadata": {"dataset": scenario.dataset},
+        }
     sdc = str(scenario.track_ids[scenario.sdc_index])
     metadata = {
-        "scenario_id": str(scenario.scenario_id), "id": str(scenario.scenario_id), "dataset": scenario.dataset,
-        "ts": np.asarray(scenario.timestamps, np.float64), "timestep": float(scenario.dt),
-        "sdc_id": sdc, "sdc_track_index": int(scenario.sdc_index), "current_time_index": int(scenario.current_index),
-        "metadrive_processed": False, "coordinate": "waymo", "track_length": T,
-        "converted_by": "hpp.sim.metadrive_convert", "converted_from": str(scenario.source),
+        "scenario_id": str(scenario.scenario_id),
+        "id": str(scenario.scenario_id),
+        "dataset": scenario.dataset,
+        "ts": np.asarray(scenario.timestamps, np.float64),
+        "timestep": float(scenario.dt),
+        "sdc_id": sdc,
+        "sdc_track_index": int(scenario.sdc_index),
+        "current_time_index": int(scenario.current_index),
+        "metadrive_processed": False,
+        "coordinate": "waymo",
+        "track_length": T,
+        "converted_by": "hpp.sim.metadrive_convert",
+        "converted_from": str(scenario.source),
     }
-    return {"id": str(scenario.scenario_id), "version": "hpp-converted", "length": T, "tracks": tracks,
-            "dynamic_map_states": lights, "map_features": features, "metadata": metadata}
+    return {
+        "id": str(scenario.scenario_id),
+        "version": "hpp-converted",
+        "length": T,
+        "tracks": tracks,
+        "dynamic_map_states": lights,
+        "map_features": features,
+        "metadata": metadata,
+    }
 
 
 def write_converted(scenario: Scenario, cache_dir: str | Path) -> Path:

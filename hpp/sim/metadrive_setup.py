@@ -18,6 +18,7 @@ never in the data directory:
   for a list of ScenarioNet pickles into ``<cache>/datasets/<hash of the file list>/``, mapping
   each file to its own (absolute) folder, so the pickles are read in place.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -47,8 +48,10 @@ def require_metadrive():
         import metadrive  # noqa: F401
         from metadrive.version import VERSION
     except ImportError as error:
-        raise RuntimeError("the MetaDrive simulator is not installed: pip install '.[metadrive]' "
-                           f"(metadrive-simulator=={METADRIVE_VERSION}) ({error})") from None
+        raise RuntimeError(
+            "the MetaDrive simulator is not installed: pip install '.[metadrive]' "
+            f"(metadrive-simulator=={METADRIVE_VERSION}) ({error})"
+        ) from None
     return VERSION
 
 
@@ -81,20 +84,26 @@ def ensure_offline_assets(cache_dir: str | Path | None = None, quiet: bool = Fal
     def no_download() -> None:
         # Replaces BaseEngine.try_pull_asset: check, never download.
         if not _markers_ok(cache_assets, version):
-            raise RuntimeError(f"MetaDrive asset markers missing in {cache_assets} (hpp never downloads "
-                               "assets; run `python -m metadrive.pull_asset` for the real ones)")
+            raise RuntimeError(
+                f"MetaDrive asset markers missing in {cache_assets} (hpp never downloads "
+                "assets; run `python -m metadrive.pull_asset` for the real ones)"
+            )
 
     base_engine.BaseEngine.try_pull_asset = staticmethod(no_download)
     if not _ANNOUNCED and not quiet:
-        print(f"hpp: MetaDrive's 3-D assets are not installed; running headless with marker files in "
-              f"{cache_assets} (nothing is downloaded; `python -m metadrive.pull_asset` gets the real "
-              "assets for rendering)", file=sys.stderr)
+        print(
+            f"hpp: MetaDrive's 3-D assets are not installed; running headless with marker files in "
+            f"{cache_assets} (nothing is downloaded; `python -m metadrive.pull_asset` gets the real "
+            "assets for rendering)",
+            file=sys.stderr,
+        )
     _ANNOUNCED = True
     return cache_assets
 
 
-def write_dataset_index(files: Sequence[str | Path], cache_dir: str | Path | None = None,
-                        metadata: Sequence[dict] | None = None) -> Path:
+def write_dataset_index(
+    files: Sequence[str | Path], cache_dir: str | Path | None = None, metadata: Sequence[dict] | None = None
+) -> Path:
     """Write ``dataset_summary.pkl`` / ``dataset_mapping.pkl`` for ``files`` (ScenarioNet
     ``.pkl``; their order is MetaDrive's scenario index) and return the directory to pass as
     ``data_directory``. ``metadata``: optional summary entry per file (default ``{}``).

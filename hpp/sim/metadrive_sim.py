@@ -50,6 +50,7 @@ A scenario whose map or objects MetaDrive cannot build raises :class:`MetaDriveS
 from :meth:`MetaDriveSimulator.run_episode` naming the file; the simulator rebuilds its env so
 the next scenario runs.
 """
+
 from __future__ import annotations
 
 import math
@@ -102,6 +103,7 @@ class MetaDriveConfig:
             :func:`hpp.sim.metadrive_setup.default_cache_dir`).
         extra_env_config: more ``ScenarioEnv`` config keys (override the ones set here).
     """
+
     traffic: str = "replay"
     replan_hz: float = 2.0
     start_index: int | None = None
@@ -130,6 +132,7 @@ class MetaDriveEpisode:
     """One episode. ``executed``: ``(T, 4)`` world [x, y, heading, speed] from the planner's start
     step; ``stats``: the JSON record; ``frames`` (``record``): per step ``(ego_box (5,),
     agent_boxes (M, 5), plan_world (P, 2) or None, text)``; ``route``: the logged ego path."""
+
     scenario_id: str
     stats: dict[str, Any]
     executed: np.ndarray
@@ -145,6 +148,7 @@ def _commanded_state_policy():
         """Places its vehicle on ``CommandedStatePolicy.target`` ``(5,)`` [x, y, heading, vx, vy]
         (MetaDrive frame) at every step and holds it there as a kinematic body (one ego per
         engine, so a class slot is enough)."""
+
         target: np.ndarray | None = None
         #: ``(2,)`` [steering, throttle_brake] in [-1, 1] for MetaDrive's dynamics (``target`` None).
         action: np.ndarray | None = None
@@ -185,8 +189,13 @@ class MetaDriveSimulator:
         data_cfg: the planner's data preset (history length -> start step).
     """
 
-    def __init__(self, files: Sequence[str | Path], cfg: MetaDriveConfig = MetaDriveConfig(),
-                 data_cfg: DataConfig | None = None, quiet: bool = False):
+    def __init__(
+        self,
+        files: Sequence[str | Path],
+        cfg: MetaDriveConfig = MetaDriveConfig(),
+        data_cfg: DataConfig | None = None,
+        quiet: bool = False,
+    ):
         self.files = [Path(f) for f in files]
         if not self.files:
             raise ValueError("MetaDriveSimulator needs at least one scenario file")
@@ -200,13 +209,21 @@ class MetaDriveSimulator:
     # ------------------------------------------------------------------ env lifecycle
     def _env_config(self) -> dict[str, Any]:
         config = dict(
-            data_directory=str(self.data_directory), start_scenario_index=0, num_scenarios=len(self.files),
-            use_render=False, reactive_traffic=self.cfg.traffic == "reactive",
-            agent_policy=commanded_state_policy(), horizon=None, crash_vehicle_done=self.cfg.crash_done,
-            crash_object_done=self.cfg.crash_done, crash_human_done=self.cfg.crash_done,
-            max_lateral_dist=float(self.cfg.max_lateral_dist), log_level=40,
+            data_directory=str(self.data_directory),
+            start_scenario_index=0,
+            num_scenarios=len(self.files),
+            use_render=False,
+            reactive_traffic=self.cfg.traffic == "reactive",
+            agent_policy=commanded_state_policy(),
+            horizon=None,
+            crash_vehicle_done=self.cfg.crash_done,
+            crash_object_done=self.cfg.crash_done,
+            crash_human_done=self.cfg.crash_done,
+            max_lateral_dist=float(self.cfg.max_lateral_dist),
+            log_level=40,
             # Store nothing between episodes: every scenario is used once per run.
-            store_map=False, store_data=False,
+            store_map=False,
+            store_data=False,
         )
         config.update(dict(self.cfg.extra_env_config))
         return config
@@ -214,6 +231,7 @@ class MetaDriveSimulator:
     def _open(self):
         if self.env is None:
             from metadrive.envs.scenario_env import ScenarioEnv
+
             self.env = ScenarioEnv(self._env_config())
         return self.env
 
@@ -251,8 +269,19 @@ class MetaDriveSimulator:
             if row < 0:
                 continue
             pos, vel = obj.position, obj.velocity
-            vals.append((pos[0], pos[1], 0.0, obj.LENGTH, obj.WIDTH, getattr(obj, "HEIGHT", 1.5),
-                         obj.heading_theta, vel[0], vel[1]))
+            vals.append(
+                (
+                    pos[0],
+                    pos[1],
+                    0.0,
+                    obj.LENGTH,
+                    obj.WIDTH,
+                    getattr(obj, "HEIGHT", 1.5),
+                    obj.heading_theta,
+                    vel[0],
+                    vel[1],
+                )
+            )
             rows.append(row)
         states = np.asarray(vals, np.float64).reshape(-1, 9)
         states[:, :2] += self._offset
@@ -285,7 +314,7 @@ class MetaDriveSimulator:
             valid[rows, k] = True
         # The ego keeps its logged size (MetaDrive's ego model has its own; HPP was trained on logs).
         s_ref = min(max(int(self._start), 0), raw.num_steps - 1)
-        states[self._ego_row, ego_hist, LENGTH:HEIGHT + 1] = raw.states[self._ego_row, s_ref, LENGTH:HEIGHT + 1]
+        states[self._ego_row, ego_hist, LENGTH : HEIGHT + 1] = raw.states[self._ego_row, s_ref, LENGTH : HEIGHT + 1]
         return dataclasses.replace(raw, states=states, valid=valid)
 
     # ------------------------------------------------------------------ episode
@@ -309,8 +338,7 @@ class MetaDriveSimulator:
         # Engine: 4 driven wheels * max_engine_force / mass (2.8 m/s^2 for the default ego, as
         # measured); brakes: bullet's wheel brake is far stronger than its nominal force suggests
         # (full brake measured at about -14 m/s^2 at 3 m/s), so a fixed authority is used.
-        authority = (4.0 * float(ego.config["max_engine_force"]) / float(ego.MASS) if accel >= 0
-                     else PHYSICS_BRAKE_DECEL)
+        authority = 4.0 * float(ego.config["max_engine_force"]) / float(ego.MASS) if accel >= 0 else PHYSICS_BRAKE_DECEL
         throttle = float(np.clip(accel / max(authority, 1e-3), -1.0, 1.0))
         policy = commanded_state_policy()
         policy.target, policy.action = None, np.array([steer, throttle])
@@ -321,8 +349,9 @@ class MetaDriveSimulator:
         pos = np.asarray(ego.position, np.float64) + self._offset
         return np.array([pos[0], pos[1], float(ego.heading_theta), float(ego.speed)])
 
-    def run_episode(self, index: int, planner: Planner, scenario: Scenario | None = None,
-                    follower: Any = None) -> MetaDriveEpisode:
+    def run_episode(
+        self, index: int, planner: Planner, scenario: Scenario | None = None, follower: Any = None
+    ) -> MetaDriveEpisode:
         """Drive scenario ``index`` (of ``files``) with ``planner`` (module docstring).
 
         ``scenario``: the file read by :func:`hpp.data.readers.read_scenarios` (read here when
@@ -338,8 +367,9 @@ class MetaDriveSimulator:
         if scenario is None:
             scenario = next(iter(read_scenarios(path)))
         if abs(float(scenario.dt) - METADRIVE_DT) > 1e-3:
-            raise ValueError(f"{path}: step {scenario.dt:g} s, MetaDrive replays ScenarioNet logs at "
-                             f"{METADRIVE_DT:g} s per step")
+            raise ValueError(
+                f"{path}: step {scenario.dt:g} s, MetaDrive replays ScenarioNet logs at {METADRIVE_DT:g} s per step"
+            )
         cfg, data_cfg = self.cfg, self.data_cfg
         ego = int(scenario.sdc_index)
         start = episode_start(scenario, LogReplayConfig(start_index=cfg.start_index), data_cfg)
@@ -363,8 +393,9 @@ class MetaDriveSimulator:
             md = env.engine.data_manager.current_scenario
             sdc = str(md["metadata"]["sdc_id"])
             if sdc != str(scenario.track_ids[ego]):
-                raise MetaDriveScenarioError(f"{path}: MetaDrive's ego {sdc} is not the scenario's SDC "
-                                             f"{scenario.track_ids[ego]}")
+                raise MetaDriveScenarioError(
+                    f"{path}: MetaDrive's ego {sdc} is not the scenario's SDC {scenario.track_ids[ego]}"
+                )
             raw0 = scenario.states[ego, 0, :2]
             self._offset = raw0 - np.asarray(md["tracks"][sdc]["state"]["position"][0][:2], np.float64)
             self._record()
@@ -376,8 +407,9 @@ class MetaDriveSimulator:
             raise
         except Exception as error:  # noqa: BLE001 - any MetaDrive failure on this file
             self.close()
-            raise MetaDriveScenarioError(f"{path}: MetaDrive could not build the scenario: "
-                                         f"{type(error).__name__}: {error}") from error
+            raise MetaDriveScenarioError(
+                f"{path}: MetaDrive could not build the scenario: {type(error).__name__}: {error}"
+            ) from error
 
         last = scenario.num_steps - 1
         if cfg.max_steps is not None:
@@ -388,13 +420,14 @@ class MetaDriveSimulator:
         out_of_road_step = arrive_step = None
         executed, frames = [], []
         rollout, j, calls, plan_seconds, plan_world = None, 0, 0, 0.0, None
-        state = np.array([s_log[start, 0], s_log[start, 1], s_log[start, HEADING],
-                          math.hypot(s_log[start, VX], s_log[start, VY])])
+        state = np.array(
+            [s_log[start, 0], s_log[start, 1], s_log[start, HEADING], math.hypot(s_log[start, VX], s_log[start, VY])]
+        )
         k, warmup_end = 0, None
         try:
             for k in range(last):  # step k -> k + 1
                 if k < start:  # warm-up: the ego replays its log (holding its last valid state)
-                    seen = np.flatnonzero(scenario.valid[ego, :k + 2])
+                    seen = np.flatnonzero(scenario.valid[ego, : k + 2])
                     nxt = s_log[seen[-1]] if len(seen) else s_log[start]
                     cmd = np.array([nxt[0], nxt[1], nxt[HEADING], math.hypot(nxt[VX], nxt[VY])])
                 else:
@@ -441,8 +474,9 @@ class MetaDriveSimulator:
                         break
         except Exception as error:  # noqa: BLE001
             self.close()
-            raise MetaDriveScenarioError(f"{path}: MetaDrive failed at step {k}: "
-                                         f"{type(error).__name__}: {error}") from error
+            raise MetaDriveScenarioError(
+                f"{path}: MetaDrive failed at step {k}: {type(error).__name__}: {error}"
+            ) from error
         wall = time.perf_counter() - wall0
         if not executed:  # MetaDrive ended the episode during the warm-up
             executed.append(state.copy())
@@ -458,49 +492,80 @@ class MetaDriveSimulator:
         out_of_road = out_of_road_step is not None
         arrived = bool(info.get("arrive_dest", False)) or arrive_step is not None
         stats = closed_loop_statistics(ex[:, :3], log, crashed, out_of_road, dt=dt, seconds=())
-        errors = closed_loop_statistics(ex[1:, :3] if len(ex) > 1 else ex[:, :3], log[1:], crashed, out_of_road,
-                                        dt=dt, seconds=CLOSED_LOOP_SECONDS)
+        errors = closed_loop_statistics(
+            ex[1:, :3] if len(ex) > 1 else ex[:, :3], log[1:], crashed, out_of_road, dt=dt, seconds=CLOSED_LOOP_SECONDS
+        )
         if arrived:  # MetaDrive ends the episode on arrival: no position to compare after it
             for s_ in CLOSED_LOOP_SECONDS:
                 if int(round(s_ / dt)) > len(ex) - 1:
                     errors[f"l2_{s_:g}s"] = float("nan")
         n_cmp = min(len(ex), len(log))
         d = np.hypot(*(ex[:n_cmp, :2] - log[:n_cmp, :2]).T)
-        end_reason = (f"warmup_end_at_step_{warmup_end}" if warmup_end is not None else
-                      "arrive_dest" if arrived and not static else "out_of_road" if out_of_road else
-                      "crash" if crashed and cfg.crash_done else
-                      "end_of_log" if end >= scenario.num_steps - 1 else "max_steps" if cfg.max_steps else "terminated")
+        end_reason = (
+            f"warmup_end_at_step_{warmup_end}"
+            if warmup_end is not None
+            else "arrive_dest"
+            if arrived and not static
+            else "out_of_road"
+            if out_of_road
+            else "crash"
+            if crashed and cfg.crash_done
+            else "end_of_log"
+            if end >= scenario.num_steps - 1
+            else "max_steps"
+            if cfg.max_steps
+            else "terminated"
+        )
         record: dict[str, Any] = {
-            "scenario_id": str(scenario.scenario_id), "source": str(path), "dataset": scenario.dataset,
-            "sim": "metadrive", "traffic": cfg.traffic,
+            "scenario_id": str(scenario.scenario_id),
+            "source": str(path),
+            "dataset": scenario.dataset,
+            "sim": "metadrive",
+            "traffic": cfg.traffic,
             "planner": getattr(planner, "name", type(planner).__name__),
-            "replan_hz": float(cfg.replan_hz), "replan_every_steps": every,
-            "start_index": start, "end_index": int(end), "duration_s": round((end - start) * dt, 6),
+            "replan_hz": float(cfg.replan_hz),
+            "replan_every_steps": every,
+            "start_index": start,
+            "end_index": int(end),
+            "duration_s": round((end - start) * dt, 6),
             "end_reason": end_reason,
-            "success": float(arrived), "arrive_dest": float(arrived),
+            "success": float(arrived),
+            "arrive_dest": float(arrived),
             "success_no_crash": float(arrived and not crashed and not out_of_road),
-            "collision": float(crashed), "off_route": float(out_of_road), "out_of_road": float(out_of_road),
-            "crash_vehicle": float(crash["vehicle"] is not None), "crash_object": float(crash["object"] is not None),
+            "collision": float(crashed),
+            "off_route": float(out_of_road),
+            "out_of_road": float(out_of_road),
+            "crash_vehicle": float(crash["vehicle"] is not None),
+            "crash_object": float(crash["object"] is not None),
             "crash_human": float(crash["human"] is not None),
             "crash_step": min([v for v in crash.values() if v is not None], default=None),
-            "out_of_road_step": out_of_road_step, "arrive_step": arrive_step,
+            "out_of_road_step": out_of_road_step,
+            "arrive_step": arrive_step,
             # Undefined for a static logged ego (MetaDrive divides by a path under 2 m).
             "route_completion": float("nan") if static else float(info.get("route_completion", float("nan"))),
             "route_completion_metadrive": float(info.get("route_completion", float("nan"))),
-            "progress_m": stats["progress"], "acc": stats["acc"], "jerk": stats["jerk"], "lat_acc": stats["lat_acc"],
-            "pos_err_3s": errors.get("l2_3s", float("nan")), "pos_err_5s": errors.get("l2_5s", float("nan")),
+            "progress_m": stats["progress"],
+            "acc": stats["acc"],
+            "jerk": stats["jerk"],
+            "lat_acc": stats["lat_acc"],
+            "pos_err_3s": errors.get("l2_3s", float("nan")),
+            "pos_err_5s": errors.get("l2_5s", float("nan")),
             "pos_err_8s": errors.get("l2_8s", float("nan")),
             "pos_err_mean": float(np.nanmean(d)) if np.isfinite(d).any() else float("nan"),
             "sdc_is_proxy": bool(scenario.metadata.get("sdc_is_proxy", False)),
-            "ego_path_m": round(path_m, 3), "static_sdc": static,
+            "ego_path_m": round(path_m, 3),
+            "static_sdc": static,
             "follower": "pure-pursuit" if physics else getattr(follower, "name", type(follower).__name__),
             "ego_control": cfg.ego_control,
-            "planner_calls": calls, "plan_seconds": round(plan_seconds, 4),
-            "wall_seconds": round(wall, 4), "simulated_seconds": round(k * dt + dt, 6),
+            "planner_calls": calls,
+            "plan_seconds": round(plan_seconds, 4),
+            "wall_seconds": round(wall, 4),
+            "simulated_seconds": round(k * dt + dt, 6),
         }
         route = reference_path(scenario, ego, start, 0.0)
-        return MetaDriveEpisode(scenario_id=str(scenario.scenario_id), stats=record, executed=ex,
-                                route=route, frames=frames)
+        return MetaDriveEpisode(
+            scenario_id=str(scenario.scenario_id), stats=record, executed=ex, route=route, frames=frames
+        )
 
     def _frame(self, step: int, plan_world, state: np.ndarray, start: int):
         rows, snap = self._snapshots[-1]
@@ -512,13 +577,22 @@ class MetaDriveSimulator:
         return ego_box, boxes, None if plan_world is None else plan_world[:, :2].copy(), text
 
 
-def metadrive_gif(path: str | Path, scenario: Scenario, episode: MetaDriveEpisode, every: int = 2,
-                  dpi: int = 60) -> Path:
+def metadrive_gif(
+    path: str | Path, scenario: Scenario, episode: MetaDriveEpisode, every: int = 2, dpi: int = 60
+) -> Path:
     """Top-down GIF of an episode recorded with ``record=True`` (our renderer, :mod:`hpp.sim.gif`)."""
     from hpp.sim.gif import Frame, map_polylines, write_gif
 
     frames = [Frame(ego_box=e, agent_boxes=b, plan=p, text=t) for e, b, p, t in episode.frames]
     s = episode.stats
     title = f"metadrive/{s['traffic']} {s['planner']} @{s['replan_hz']:g}Hz {s['scenario_id']}: {s['end_reason']}"
-    return write_gif(path, map_polylines(scenario), frames, route=episode.route, dpi=dpi, every=every,
-                     title=title, step_s=METADRIVE_DT)
+    return write_gif(
+        path,
+        map_polylines(scenario),
+        frames,
+        route=episode.route,
+        dpi=dpi,
+        every=every,
+        title=title,
+        step_s=METADRIVE_DT,
+    )

@@ -11,6 +11,7 @@ route intent) and returns a plan in the ego frame at ``current_index`` (x forwar
 * :class:`HPPPlanner` — the HPP network (+ optional refinement) through the same
   :func:`hpp.data.features.build_sample` path as training.
 """
+
 from __future__ import annotations
 
 import time
@@ -26,6 +27,7 @@ from hpp.data.scenario import HEADING, VX, VY, Scenario
 @runtime_checkable
 class Planner(Protocol):
     """What the simulators call. ``dt``: step of the returned plan (s)."""
+
     name: str
     dt: float
 
@@ -37,6 +39,7 @@ class Planner(Protocol):
 class LogPlanner:
     """Replays the ego track's logged future (invalid/missing steps: constant-velocity
     extrapolation from the last valid one)."""
+
     name = "log"
     #: Executed verbatim by the simulator (:class:`hpp.sim.follower.ExactFollower`).
     exact_execution = True
@@ -60,7 +63,7 @@ class LogPlanner:
         if first_bad < n:
             last = steps[first_bad - 1] if first_bad > 0 else current_index
             base = states[last]
-            vel = base[VX:VY + 1]
+            vel = base[VX : VY + 1]
             k = np.arange(1, n - first_bad + 1) * self.dt
             xy[first_bad:] = base[:2] + k[:, None] * vel
             heading[first_bad:] = base[HEADING]
@@ -73,6 +76,7 @@ class LogPlanner:
 
 class ConstantVelocityPlanner:
     """Keeps the ego's current velocity vector (ego frame) for the whole horizon."""
+
     name = "constant-velocity"
 
     def __init__(self, horizon_s: float = 5.0, dt: float = 0.1):
@@ -81,7 +85,7 @@ class ConstantVelocityPlanner:
     def plan(self, scenario: Scenario, current_index: int, ego_row: int) -> np.ndarray:
         state = scenario.states[ego_row, current_index]
         pose = np.array([0.0, 0.0, state[HEADING]])
-        vel = rotate_world_to_ego(state[VX:VY + 1], pose)
+        vel = rotate_world_to_ego(state[VX : VY + 1], pose)
         n = int(round(self.horizon_s / self.dt))
         t = self.dt * np.arange(1, n + 1)
         out = np.zeros((n, 3))
@@ -100,8 +104,10 @@ def refine_with_hpp_outputs(data_cfg: Any, refine_cfg: Any = None) -> Callable[[
     cfg = refine_cfg if refine_cfg is not None else RefineConfig()
 
     def refine(batch, output):
-        return refine_batch(output.plan, prediction_from_output(output, agent_occupancy=True), batch,
-                            data_cfg, cfg).plan
+        return refine_batch(
+            output.plan, prediction_from_output(output, agent_occupancy=True), batch, data_cfg, cfg
+        ).plan
+
     return refine
 
 
@@ -114,8 +120,8 @@ class HPPPlanner:
         refine: optional ``refine(batch, output) -> plan (B, T_p, 2|3)`` applied to the network's
             plan (see :func:`refine_with_hpp_outputs`).
     """
-    def __init__(self, model: Any, data_cfg: Any, refine: Callable[[Any, Any], Any] | None = None,
-                 device: str = "cpu"):
+
+    def __init__(self, model: Any, data_cfg: Any, refine: Callable[[Any, Any], Any] | None = None, device: str = "cpu"):
         self.model = model.eval().to(device) if hasattr(model, "eval") else model
         self.data_cfg, self.refine, self.device = data_cfg, refine, device
         self.dt = float(data_cfg.dt)
@@ -148,5 +154,6 @@ def load_hpp_model(checkpoint: str | Path | None = None, device: str = "cpu"):
     """``(model, preset)`` from a checkpoint (see :func:`hpp.inference.load_checkpoint`; ``None``
     loads the shipped one)."""
     from hpp.inference import load_checkpoint
+
     model, preset = load_checkpoint(checkpoint, map_location=device)
     return model.to(device), preset

@@ -4,18 +4,40 @@ Means over episodes come from :class:`hpp.metrics.closed_loop.ClosedLoopMetrics`
 e.g. a position error past the end of a short log — are not counted). Rates are fractions in
 [0, 1].
 """
+
 from __future__ import annotations
 
 import math
 from typing import Any, Sequence
 
 #: Summary keys required by the CLI contract, in order.
-SUMMARY_KEYS = ("success_rate", "collision_rate", "off_route_rate", "progress_m", "acc", "jerk",
-                "lat_acc", "pos_err_3s", "pos_err_5s", "pos_err_8s", "num_scenarios", "per_scenario")
+SUMMARY_KEYS = (
+    "success_rate",
+    "collision_rate",
+    "off_route_rate",
+    "progress_m",
+    "acc",
+    "jerk",
+    "lat_acc",
+    "pos_err_3s",
+    "pos_err_5s",
+    "pos_err_8s",
+    "num_scenarios",
+    "per_scenario",
+)
 
-_TO_METRIC = {"progress_m": "progress", "acc": "acc", "jerk": "jerk", "lat_acc": "lat_acc",
-              "success": "success", "collision": "collision", "off_route": "off_route",
-              "pos_err_3s": "l2_3s", "pos_err_5s": "l2_5s", "pos_err_8s": "l2_8s"}
+_TO_METRIC = {
+    "progress_m": "progress",
+    "acc": "acc",
+    "jerk": "jerk",
+    "lat_acc": "lat_acc",
+    "success": "success",
+    "collision": "collision",
+    "off_route": "off_route",
+    "pos_err_3s": "l2_3s",
+    "pos_err_5s": "l2_5s",
+    "pos_err_8s": "l2_8s",
+}
 
 
 def _num(x: Any) -> float:
@@ -49,9 +71,16 @@ def summarize(records: Sequence[dict[str, Any]], **meta: Any) -> dict[str, Any]:
     means = {k: float(v) for k, v in metric.compute().items()} if records else {}
     g = lambda key: means.get(key, float("nan"))  # noqa: E731
     out: dict[str, Any] = {
-        "success_rate": g("success"), "collision_rate": g("collision"), "off_route_rate": g("off_route"),
-        "progress_m": g("progress"), "acc": g("acc"), "jerk": g("jerk"), "lat_acc": g("lat_acc"),
-        "pos_err_3s": g("l2_3s"), "pos_err_5s": g("l2_5s"), "pos_err_8s": g("l2_8s"),
+        "success_rate": g("success"),
+        "collision_rate": g("collision"),
+        "off_route_rate": g("off_route"),
+        "progress_m": g("progress"),
+        "acc": g("acc"),
+        "jerk": g("jerk"),
+        "lat_acc": g("lat_acc"),
+        "pos_err_3s": g("l2_3s"),
+        "pos_err_5s": g("l2_5s"),
+        "pos_err_8s": g("l2_8s"),
         "num_scenarios": len(records),
     }
     extras = {

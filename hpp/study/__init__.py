@@ -68,6 +68,7 @@ keys and directions), :mod:`~hpp.study.training`, :mod:`~hpp.study.evaluation`,
 :mod:`~hpp.study.tables` (rows, intervals, claims, tables, plot), :mod:`~hpp.study.cache`;
 this module runs them in order.
 """
+
 from __future__ import annotations
 
 import os
@@ -92,15 +93,33 @@ from hpp.study.evaluation import EvalData, closed_loop, cv_open_loop, cv_planner
 from hpp.study.tables import StudyResults, build_table, plot_study, resolve_row, study_rows, write_tables
 from hpp.study.training import ensure_trained, read_marker
 
-__all__ = ["Claim", "EvalSettings", "GuidanceRow", "Run", "StudyConfig", "StudyError", "StudyResults", "Variant",
-           "build_table", "eval_jobs", "load_results", "load_study", "plan_text", "resolve_row", "run_study",
-           "study_from_dict", "study_rows", "validate_study"]
+__all__ = [
+    "Claim",
+    "EvalSettings",
+    "GuidanceRow",
+    "Run",
+    "StudyConfig",
+    "StudyError",
+    "StudyResults",
+    "Variant",
+    "build_table",
+    "eval_jobs",
+    "load_results",
+    "load_study",
+    "plan_text",
+    "resolve_row",
+    "run_study",
+    "study_from_dict",
+    "study_rows",
+    "validate_study",
+]
 
 
 @dataclass
 class EvalJob:
     """One cached evaluation: open loop of a run (``plan`` None) or closed loop of a run's
     ``plan`` (``"raw"`` or a guidance); ``run`` is a run id or ``"constant-velocity"``."""
+
     label: str
     run: str
     plan: str | None
@@ -119,16 +138,33 @@ def eval_jobs(study: StudyConfig, out: Path, eval_data: EvalData, progress: bool
         if marker is None:
             continue  # not trained yet: a later invocation trains and evaluates it
         jobs += _run_jobs(study, out, run, marker["model_sha256"], eval_data, closed, plans_cl, progress)
-    jobs.append(EvalJob("constant-velocity:open_loop", "constant-velocity", None,
-                        out / "eval" / "constant-velocity.open_loop.json",
-                        {"kind": "open_loop", "run": "constant-velocity", **eval_data.open_loop_key()},
-                        lambda: cv_open_loop(study, eval_data, progress)))
+    jobs.append(
+        EvalJob(
+            "constant-velocity:open_loop",
+            "constant-velocity",
+            None,
+            out / "eval" / "constant-velocity.open_loop.json",
+            {"kind": "open_loop", "run": "constant-velocity", **eval_data.open_loop_key()},
+            lambda: cv_open_loop(study, eval_data, progress),
+        )
+    )
     if closed:
-        jobs.append(EvalJob("constant-velocity:closed_loop:raw", "constant-velocity", "raw",
-                            out / "eval" / "constant-velocity.closed_loop.json",
-                            {"kind": "closed_loop", "run": "constant-velocity", **eval_data.closed_loop_key()},
-                            lambda: closed_loop(cv_planner(eval_data.data_cfg), eval_data.scenarios(), eval_data,
-                                                "closed loop constant velocity", progress=progress)))
+        jobs.append(
+            EvalJob(
+                "constant-velocity:closed_loop:raw",
+                "constant-velocity",
+                "raw",
+                out / "eval" / "constant-velocity.closed_loop.json",
+                {"kind": "closed_loop", "run": "constant-velocity", **eval_data.closed_loop_key()},
+                lambda: closed_loop(
+                    cv_planner(eval_data.data_cfg),
+                    eval_data.scenarios(),
+                    eval_data,
+                    "closed loop constant velocity",
+                    progress=progress,
+                ),
+            )
+        )
     return jobs
 
 
@@ -138,25 +174,60 @@ def _run_jobs(study, out, run, model_sha, eval_data, closed, plans_cl, progress)
     def model():
         if not loaded:  # loaded once per run, and only if one of its evaluations is not cached
             from hpp.inference import load_checkpoint
+
             loaded.extend(load_checkpoint(out / "runs" / run.id / "model.pt"))
         return loaded
 
     guidances = study.guidances_of(run)
-    jobs = [EvalJob(f"{run.id}:open_loop", run.id, None, out / "eval" / f"{run.id}.open_loop.json",
-                    {"kind": "open_loop", "run": run.id, "model_sha256": model_sha, "guidances": guidances,
-                     **eval_data.open_loop_key()},
-                    lambda: open_loop(*model(), eval_data.samples(), guidances, study.eval.batch_size,
-                                      f"open loop {run.row}", occupancy=run.variant.occupancy_trained,
-                                      progress=progress))]
+    jobs = [
+        EvalJob(
+            f"{run.id}:open_loop",
+            run.id,
+            None,
+            out / "eval" / f"{run.id}.open_loop.json",
+            {
+                "kind": "open_loop",
+                "run": run.id,
+                "model_sha256": model_sha,
+                "guidances": guidances,
+                **eval_data.open_loop_key(),
+            },
+            lambda: open_loop(
+                *model(),
+                eval_data.samples(),
+                guidances,
+                study.eval.batch_size,
+                f"open loop {run.row}",
+                occupancy=run.variant.occupancy_trained,
+                progress=progress,
+            ),
+        )
+    ]
     if closed:
         plans = (["raw"] if "raw" in plans_cl else []) + (guidances if "refined" in plans_cl else [])
         for plan in plans:
-            jobs.append(EvalJob(
-                f"{run.id}:closed_loop:{plan}", run.id, plan, out / "eval" / f"{run.id}.closed_loop.{plan}.json",
-                {"kind": "closed_loop", "run": run.id, "plan": plan, "model_sha256": model_sha,
-                 **eval_data.closed_loop_key()},
-                lambda plan=plan: closed_loop(hpp_planner(*model(), plan), eval_data.scenarios(), eval_data,
-                                              f"closed loop {run.row} [{plan}]", progress=progress)))
+            jobs.append(
+                EvalJob(
+                    f"{run.id}:closed_loop:{plan}",
+                    run.id,
+                    plan,
+                    out / "eval" / f"{run.id}.closed_loop.{plan}.json",
+                    {
+                        "kind": "closed_loop",
+                        "run": run.id,
+                        "plan": plan,
+                        "model_sha256": model_sha,
+                        **eval_data.closed_loop_key(),
+                    },
+                    lambda plan=plan: closed_loop(
+                        hpp_planner(*model(), plan),
+                        eval_data.scenarios(),
+                        eval_data,
+                        f"closed loop {run.row} [{plan}]",
+                        progress=progress,
+                    ),
+                )
+            )
     return jobs
 
 
@@ -179,8 +250,14 @@ def load_results(study: StudyConfig, out: str | os.PathLike, data: Sequence[str]
     return _results_of(study, jobs, found)
 
 
-def run_study(study: StudyConfig, out: str | os.PathLike, results_dir: str | os.PathLike | None = None,
-              data: Sequence[str] | None = None, only: Sequence[str] | None = None, progress: bool = True) -> dict:
+def run_study(
+    study: StudyConfig,
+    out: str | os.PathLike,
+    results_dir: str | os.PathLike | None = None,
+    data: Sequence[str] | None = None,
+    only: Sequence[str] | None = None,
+    progress: bool = True,
+) -> dict:
     """Train, evaluate and tabulate (see the module docstring); returns what this invocation
     did: ``{"trained", "resumed", "train_cached", "evaluated", "eval_cached": [labels],
     "tables": {key: md path}, "plot", "plot_differences": paths}`` (also written to
@@ -231,23 +308,35 @@ def run_study(study: StudyConfig, out: str | os.PathLike, results_dir: str | os.
 
 def plan_text(study: StudyConfig, out: Path | None = None) -> str:
     """What the study will do (``hpp study --plan``): its runs, budget and rows."""
-    lines = [f"study {study.name!r}: preset {study.preset}, {study.steps} steps per run, "
-             f"{len(study.runs())} runs = {study.total_steps()} optimiser steps in all"]
+    lines = [
+        f"study {study.name!r}: preset {study.preset}, {study.steps} steps per run, "
+        f"{len(study.runs())} runs = {study.total_steps()} optimiser steps in all"
+    ]
     if study.budget_note:
         lines.append(f"  budget: {study.budget_note}")
     for run in study.runs():
         state = ""
         if out is not None:
             d = out / "runs" / run.id
-            state = " [trained]" if (d / "trained.json").exists() else \
-                " [partial]" if (d / "checkpoints" / "last.ckpt").exists() else ""
+            state = (
+                " [trained]"
+                if (d / "trained.json").exists()
+                else " [partial]"
+                if (d / "checkpoints" / "last.ckpt").exists()
+                else ""
+            )
         v = run.variant
-        lines.append(f"  run {run.id}: {run.row} ({v.paper or 'full HPP'}; ablation {v.ablation}, overrides "
-                     f"{dict(v.model_overrides)}, loss {dict(v.loss)}, guidance {v.guidance}){state}")
+        lines.append(
+            f"  run {run.id}: {run.row} ({v.paper or 'full HPP'}; ablation {v.ablation}, overrides "
+            f"{dict(v.model_overrides)}, loss {dict(v.loss)}, guidance {v.guidance}){state}"
+        )
     for g in study.guidance_rows:
         lines.append(f"  guidance row {g.name}: {g.guidance} on {g.variant or study.reference_variant.name}")
     s = study.eval
-    lines.append(f"  eval: {s.max_eval_samples or 'all'} val samples, {s.closed_loop_scenarios if s.closed_loop_scenarios is not None else 'all'} "
-                 f"closed-loop scenarios at {s.replan_hz:g} Hz ({', '.join(s.closed_loop_plans)} plans), "
-                 f"{len(study.claims)} claims")
+    lines.append(
+        f"  eval: {s.max_eval_samples or 'all'} val samples, "
+        f"{s.closed_loop_scenarios if s.closed_loop_scenarios is not None else 'all'} "
+        f"closed-loop scenarios at {s.replan_hz:g} Hz ({', '.join(s.closed_loop_plans)} plans), "
+        f"{len(study.claims)} claims"
+    )
     return "\n".join(lines)

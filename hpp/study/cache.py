@@ -4,6 +4,7 @@ A cache file is ``{"key": {...}, "result": {...}}``; the key holds everything th
 depends on (the checkpoint's sha256, the samples, the settings), so a cache file is used only
 while the study still asks for exactly that evaluation.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -69,8 +70,9 @@ def cached(path: Path, key: dict, compute: Callable[[], dict]) -> tuple[dict, bo
     if result is not None:
         return result, False
     if Path(path).exists():
-        print(f"hpp study: {Path(path).name} is stale (the study or the checkpoint changed); recomputing",
-              file=sys.stderr)
+        print(
+            f"hpp study: {Path(path).name} is stale (the study or the checkpoint changed); recomputing", file=sys.stderr
+        )
     result = compute()
     write_json(path, {"key": key, "result": result})
     return result, True

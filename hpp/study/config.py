@@ -5,6 +5,7 @@ JSON file into a :class:`StudyConfig` and checks every name in it (:func:`valida
 that a typo fails before hours of training, not after. ``benchmarks/study_default.yaml`` is the
 shipped study.
 """
+
 from __future__ import annotations
 
 import json
@@ -22,9 +23,21 @@ TABLE_KEYS = ("table6", "table7", "table9", "table10", "table11")
 #: ``TrainConfig`` fields a study may set for all its runs. The others are the study's own
 #: (preset, seed, ablation, model_overrides, loss) or fixed by the protocol (epochs: the step
 #: budget ends every run; early_stop_patience: none, the same budget for everyone).
-SHARED_TRAIN_FIELDS = ("batch_size", "lr", "weight_decay", "grad_clip", "warmup_epochs", "min_lr_ratio",
-                       "num_workers", "checkpoint_every_n_steps", "train_batches_per_epoch", "anchor_samples",
-                       "every_agent_ego", "train_sample_stride", "mirror")
+SHARED_TRAIN_FIELDS = (
+    "batch_size",
+    "lr",
+    "weight_decay",
+    "grad_clip",
+    "warmup_epochs",
+    "min_lr_ratio",
+    "num_workers",
+    "checkpoint_every_n_steps",
+    "train_batches_per_epoch",
+    "anchor_samples",
+    "every_agent_ego",
+    "train_sample_stride",
+    "mirror",
+)
 REFERENCE_BASELINE = "Constant velocity"
 
 
@@ -50,6 +63,7 @@ class Variant:
             in all.
         note: one line for the tables (what the variant is).
     """
+
     name: str
     paper: str = ""
     ablation: str | None = None
@@ -74,6 +88,7 @@ class GuidanceRow:
         name: row name. guidance: as :attr:`Variant.guidance`. paper: the paper's row.
         variant: whose model (default: the study's reference variant; its first seed).
     """
+
     name: str
     guidance: str
     paper: str = ""
@@ -92,6 +107,7 @@ class Claim:
         row, reference: row names (a variant's name means its first seed).
         metric: a metric key (:func:`metric_spec`), e.g. ``refined.collision``.
     """
+
     statement: str
     paper: str
     table: str
@@ -118,6 +134,7 @@ class EvalSettings:
         bootstrap_resamples: scenario resamples per interval.
         confidence: interval coverage.
     """
+
     max_eval_samples: int | None = None
     batch_size: int = 8
     closed_loop_scenarios: int | None = None
@@ -151,6 +168,7 @@ class StudyConfig:
         variants, guidance_rows, claims: the rows and the paper's claims.
         budget_note: free text about the total budget (printed with the plan).
     """
+
     name: str
     preset: str
     steps: int
@@ -205,6 +223,7 @@ class StudyConfig:
 @dataclass(frozen=True)
 class Run:
     """One training run: ``id`` names its directory, ``row`` its table row."""
+
     id: str
     row: str
     variant: Variant
@@ -232,18 +251,29 @@ def _build(cls, values: Mapping[str, Any], where: str):
 def study_from_dict(values: Mapping[str, Any]) -> StudyConfig:
     """A :class:`StudyConfig` from the parsed study file, checked (:func:`validate_study`)."""
     if not isinstance(values, Mapping):
-        raise StudyError(f"a study file holds a mapping (name, preset, steps, data, variants, ...), "
-                         f"not a {type(values).__name__}")
+        raise StudyError(
+            f"a study file holds a mapping (name, preset, steps, data, variants, ...), not a {type(values).__name__}"
+        )
     values = dict(values)
     for section in ("variants", "guidance_rows", "claims"):
         items = values.get(section) or []
         if not isinstance(items, list) or not all(isinstance(x, Mapping) for x in items):
             raise StudyError(f"{section}: expected a list of mappings")
-    variants = tuple(_build(Variant, {**v, **({"seeds": tuple(v["seeds"])} if v.get("seeds") is not None else {}),
-                                      "tables": tuple(v.get("tables", ()))}, f"variants[{i}]")
-                     for i, v in enumerate(values.pop("variants", None) or []))
-    guidance = tuple(_build(GuidanceRow, g, f"guidance_rows[{i}]")
-                     for i, g in enumerate(values.pop("guidance_rows", None) or []))
+    variants = tuple(
+        _build(
+            Variant,
+            {
+                **v,
+                **({"seeds": tuple(v["seeds"])} if v.get("seeds") is not None else {}),
+                "tables": tuple(v.get("tables", ())),
+            },
+            f"variants[{i}]",
+        )
+        for i, v in enumerate(values.pop("variants", None) or [])
+    )
+    guidance = tuple(
+        _build(GuidanceRow, g, f"guidance_rows[{i}]") for i, g in enumerate(values.pop("guidance_rows", None) or [])
+    )
     claims = tuple(_build(Claim, c, f"claims[{i}]") for i, c in enumerate(values.pop("claims", None) or []))
     settings = dict(values.pop("eval", None) or {})
     if "closed_loop_plans" in settings:
@@ -254,8 +284,7 @@ def study_from_dict(values: Mapping[str, Any]) -> StudyConfig:
     values["data"] = tuple(str(p) for p in values.get("data") or ())
     if "seeds" in values:
         values["seeds"] = tuple(values["seeds"])
-    study = _build(StudyConfig, {**values, "variants": variants, "guidance_rows": guidance, "claims": claims},
-                   "study")
+    study = _build(StudyConfig, {**values, "variants": variants, "guidance_rows": guidance, "claims": claims}, "study")
     validate_study(study)
     return study
 
@@ -271,7 +300,9 @@ def load_study(path: str | os.PathLike) -> StudyConfig:
         try:
             import yaml
         except ImportError:  # pragma: no cover
-            raise StudyError(f"{path}: reading YAML needs PyYAML (pip install pyyaml), or give the study as JSON") from None
+            raise StudyError(
+                f"{path}: reading YAML needs PyYAML (pip install pyyaml), or give the study as JSON"
+            ) from None
         try:
             values = yaml.safe_load(text)
         except yaml.YAMLError as error:
@@ -312,8 +343,10 @@ def validate_study(study: StudyConfig) -> None:
         raise StudyError(f"train: field(s) {unknown} cannot be shared; allowed: {list(SHARED_TRAIN_FIELDS)}")
     every = int(study.train.get("checkpoint_every_n_steps", 50))
     if study.steps % every:
-        raise StudyError(f"steps ({study.steps}) must be a multiple of train.checkpoint_every_n_steps ({every}): "
-                         "the last step must write the checkpoint that is evaluated")
+        raise StudyError(
+            f"steps ({study.steps}) must be a multiple of train.checkpoint_every_n_steps ({every}): "
+            "the last step must write the checkpoint that is evaluated"
+        )
     model_fields = {f.name for f in fields(ModelConfig)}
     loss_fields = {f.name for f in fields(LossConfig)}
     bad = sorted(set(study.model_overrides) - model_fields)
@@ -354,5 +387,3 @@ def validate_study(study: StudyConfig) -> None:
         if c.table not in TABLE_KEYS:
             raise StudyError(f"claim {c.statement!r}: unknown table {c.table!r}")
         metric_spec(c.metric)  # raises on an unknown metric
-
-

@@ -1,5 +1,6 @@
 """Evaluating the study's runs on the val split: per-sample open-loop outcomes and
 per-scenario closed-loop outcomes (JSON-ready), and the cached jobs that compute them."""
+
 from __future__ import annotations
 
 import sys
@@ -25,19 +26,29 @@ class EvalData:
     @property
     def data_cfg(self):
         from hpp.presets import get_preset
+
         return get_preset(self.study.preset).data
 
     def open_loop_key(self) -> dict:
         """What the open-loop samples depend on (part of every open-loop cache key)."""
         s = self.study.eval
-        return {"preset": self.study.preset, "data": self.data, "max_eval_samples": s.max_eval_samples,
-                "batch_size": s.batch_size}
+        return {
+            "preset": self.study.preset,
+            "data": self.data,
+            "max_eval_samples": s.max_eval_samples,
+            "batch_size": s.batch_size,
+        }
 
     def closed_loop_key(self) -> dict:
         """What the closed-loop scenarios and protocol depend on."""
         s = self.study.eval
-        return {"preset": self.study.preset, "data": self.data, "closed_loop_scenarios": s.closed_loop_scenarios,
-                "closed_loop_max_steps": s.closed_loop_max_steps, "replan_hz": s.replan_hz}
+        return {
+            "preset": self.study.preset,
+            "data": self.data,
+            "closed_loop_scenarios": s.closed_loop_scenarios,
+            "closed_loop_max_steps": s.closed_loop_max_steps,
+            "replan_hz": s.replan_hz,
+        }
 
     def samples(self):
         """The open-loop samples (a ``Subset`` of the val split)."""
@@ -45,6 +56,7 @@ class EvalData:
             from torch.utils.data import Subset
 
             from hpp.data.dataset import ScenarioDataset
+
             dataset = ScenarioDataset(self.data, self.data_cfg, split="val")
             n = len(dataset)
             cap = self.study.eval.max_eval_samples
@@ -89,6 +101,7 @@ class EvalData:
 
     def log_replay_config(self):
         from hpp.sim.log_replay import LogReplayConfig
+
         return LogReplayConfig(replan_hz=self.study.eval.replan_hz, max_steps=self.study.eval.closed_loop_max_steps)
 
 
@@ -97,8 +110,17 @@ def _extend(store: dict[str, list], values: Mapping[str, np.ndarray]) -> None:
         store.setdefault(key, []).extend(float(x) for x in np.asarray(v, dtype=np.float64).reshape(-1))
 
 
-def open_loop(model, preset, samples, guidances: Sequence[str], batch_size: int, desc: str,
-              occupancy: bool = True, baseline: bool = False, progress: bool = True) -> dict:
+def open_loop(
+    model,
+    preset,
+    samples,
+    guidances: Sequence[str],
+    batch_size: int,
+    desc: str,
+    occupancy: bool = True,
+    baseline: bool = False,
+    progress: bool = True,
+) -> dict:
     """Per-sample open-loop outcomes of a model (or, ``baseline``, constant velocity).
 
     Returns ``{"samples": [scenario@current_index], "scenario_ids", "prediction": {metric:
@@ -115,14 +137,19 @@ def open_loop(model, preset, samples, guidances: Sequence[str], batch_size: int,
     from hpp.refine import refine_batch
 
     data_cfg = preset.data
-    result: dict[str, Any] = {"samples": [], "scenario_ids": [], "prediction": {},
-                              "plans": {name: {} for name in ["raw", *guidances]},
-                              "refine_fallbacks": dict.fromkeys(guidances, 0)}
+    result: dict[str, Any] = {
+        "samples": [],
+        "scenario_ids": [],
+        "prediction": {},
+        "plans": {name: {} for name in ["raw", *guidances]},
+        "refine_fallbacks": dict.fromkeys(guidances, 0),
+    }
     loader = DataLoader(samples, batch_size=batch_size, collate_fn=collate)
 
     def plan_outcomes(batch, plan):
-        return planning_outcomes(batch, plan, data_cfg.dt, l2_seconds=L2_SECONDS,
-                                 collision_seconds=COLLISION_SECONDS, ade=True)
+        return planning_outcomes(
+            batch, plan, data_cfg.dt, l2_seconds=L2_SECONDS, collision_seconds=COLLISION_SECONDS, ade=True
+        )
 
     for batch in tqdm(loader, desc=desc, unit="batch", file=sys.stderr, disable=not progress):
         result["samples"] += [f"{s}@{int(c)}" for s, c in zip(batch.scenario_id, batch.current_index)]
@@ -162,10 +189,18 @@ def closed_loop(planner, scenarios: Sequence, eval_data: EvalData, desc: str, pr
         stats = simulate_log_replay(scenario, planner, cfg, data_cfg=eval_data.data_cfg).stats
         stats["wall_seconds"] = round(time.perf_counter() - tic, 4)
         records.append(stats)
-    metrics = {name: [float("nan") if r.get(key) is None else float(r[key]) for r in records]
-               for name, key in CLOSED_LOOP_RECORD_KEYS.items()}
-    summary = summarize(records, mode="log_replay", planner=getattr(planner, "name", ""),
-                        replan_hz=cfg.replan_hz, preset=eval_data.data_cfg.name, rates_are_fractions=True)
+    metrics = {
+        name: [float("nan") if r.get(key) is None else float(r[key]) for r in records]
+        for name, key in CLOSED_LOOP_RECORD_KEYS.items()
+    }
+    summary = summarize(
+        records,
+        mode="log_replay",
+        planner=getattr(planner, "name", ""),
+        replan_hz=cfg.replan_hz,
+        preset=eval_data.data_cfg.name,
+        rates_are_fractions=True,
+    )
     return {"scenario_ids": [str(s.scenario_id) for s in scenarios], "metrics": metrics, "summary": summary}
 
 
@@ -173,6 +208,7 @@ def hpp_planner(model, preset, plan: str):
     """The closed-loop planner of a trained model: its network plan (``plan="raw"``) or that
     plan refined with guidance ``plan``, as ``hpp simulate --refine`` refines it."""
     from hpp.sim.planners import HPPPlanner, refine_with_hpp_outputs
+
     refine = None if plan == "raw" else refine_with_hpp_outputs(preset.data, preset.refine.for_guidance(plan))
     return HPPPlanner(model, preset.data, refine=refine)
 
@@ -180,11 +216,21 @@ def hpp_planner(model, preset, plan: str):
 def cv_planner(data_cfg):
     """Constant velocity over the preset's plan horizon."""
     from hpp.sim.planners import ConstantVelocityPlanner
+
     return ConstantVelocityPlanner(horizon_s=data_cfg.plan_steps * data_cfg.dt, dt=data_cfg.dt)
 
 
 def cv_open_loop(study: StudyConfig, eval_data: EvalData, progress: bool) -> dict:
     """:func:`open_loop` of the constant-velocity baseline on the study's samples."""
     from hpp.presets import get_preset
-    return open_loop(None, get_preset(study.preset), eval_data.samples(), [], study.eval.batch_size,
-                     "open loop constant velocity", baseline=True, progress=progress)
+
+    return open_loop(
+        None,
+        get_preset(study.preset),
+        eval_data.samples(),
+        [],
+        study.eval.batch_size,
+        "open loop constant velocity",
+        baseline=True,
+        progress=progress,
+    )

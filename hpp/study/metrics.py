@@ -6,6 +6,7 @@ row's refined plan), a bare prediction metric (:data:`PREDICTION_METRICS`), ``cl
 ``cl_raw.<m>`` for a closed-loop metric (:data:`CLOSED_LOOP_METRICS`; the refined or the raw
 plan driving).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -16,6 +17,7 @@ from hpp.errors import StudyError
 @dataclass(frozen=True)
 class MetricSpec:
     """How a metric is labelled, scaled for display and compared (``lower_is_better``)."""
+
     label: str
     scale: float
     digits: int
@@ -52,9 +54,15 @@ CLOSED_LOOP_METRICS = {
     "pos_err_5s": MetricSpec("Pos. err. @5 s (m)", 1.0, 2, True),
     "pos_err_8s": MetricSpec("Pos. err. @8 s (m)", 1.0, 2, True),
 }
-CLOSED_LOOP_RECORD_KEYS = {"success": "success", "collision": "collision", "off_route": "off_route",
-                   "progress": "progress_m", "pos_err_3s": "pos_err_3s", "pos_err_5s": "pos_err_5s",
-                   "pos_err_8s": "pos_err_8s"}
+CLOSED_LOOP_RECORD_KEYS = {
+    "success": "success",
+    "collision": "collision",
+    "off_route": "off_route",
+    "progress": "progress_m",
+    "pos_err_3s": "pos_err_3s",
+    "pos_err_5s": "pos_err_5s",
+    "pos_err_8s": "pos_err_8s",
+}
 #: Table 11's collision horizons (s) and the L2 horizons of all tables.
 COLLISION_SECONDS = (1.0, 2.0, 3.0)
 L2_SECONDS = (1.0, 2.0, 3.0, 5.0)
@@ -72,7 +80,7 @@ def metric_spec(key: str) -> MetricSpec:
         return PLAN_METRICS[name]
     if prefix in CLOSED_LOOP_PREFIXES and name in CLOSED_LOOP_METRICS:
         return CLOSED_LOOP_METRICS[name]
-    raise StudyError(f"unknown metric {key!r}: use raw.<m> / refined.<m> with m in {list(PLAN_METRICS)}, "
-                     f"one of {list(PREDICTION_METRICS)}, or cl.<m> / cl_raw.<m> with m in {list(CLOSED_LOOP_METRICS)}")
-
-
+    raise StudyError(
+        f"unknown metric {key!r}: use raw.<m> / refined.<m> with m in {list(PLAN_METRICS)}, "
+        f"one of {list(PREDICTION_METRICS)}, or cl.<m> / cl_raw.<m> with m in {list(CLOSED_LOOP_METRICS)}"
+    )

@@ -1,4 +1,5 @@
 """Rows, intervals, paired differences, claims, the tables and the plot of a study."""
+
 from __future__ import annotations
 
 import math
@@ -18,10 +19,11 @@ from hpp.study.metrics import CLOSED_LOOP_PREFIXES, PREDICTION_METRICS, MetricSp
 class Row:
     """One table row: a trained run, a guidance row on a run, or the constant-velocity
     baseline. ``guidance``: the guidance of its ``refined`` plan (``None``: it has none)."""
+
     name: str
-    kind: str           # "variant" | "guidance" | "baseline"
+    kind: str  # "variant" | "guidance" | "baseline"
     paper: str
-    run: str            # run id, or "constant-velocity"
+    run: str  # run id, or "constant-velocity"
     guidance: str | None
     occupancy: bool = True
     tables: tuple[str, ...] = ()
@@ -39,10 +41,30 @@ def study_rows(study: StudyConfig) -> list[Row]:
         rows.append(Row(run.row, "variant", v.paper, run.id, v.guidance, v.occupancy_trained, tables, v.note))
     for g in study.guidance_rows:
         base = study.base_run(g)
-        rows.append(Row(g.name, "guidance", g.paper, base.id, g.guidance, base.variant.occupancy_trained,
-                        ("table7", "table11"), f"{g.guidance} guidance on {base.row}"))
-    rows.append(Row(REFERENCE_BASELINE, "baseline", "", "constant-velocity", None, True, TABLE_KEYS,
-                    "keeps the current velocity; its one plan counts as raw and refined"))
+        rows.append(
+            Row(
+                g.name,
+                "guidance",
+                g.paper,
+                base.id,
+                g.guidance,
+                base.variant.occupancy_trained,
+                ("table7", "table11"),
+                f"{g.guidance} guidance on {base.row}",
+            )
+        )
+    rows.append(
+        Row(
+            REFERENCE_BASELINE,
+            "baseline",
+            "",
+            "constant-velocity",
+            None,
+            True,
+            TABLE_KEYS,
+            "keeps the current velocity; its one plan counts as raw and refined",
+        )
+    )
     return rows
 
 
@@ -114,6 +136,7 @@ class StudyResults:
     def interval(self, row: Row, metric: str) -> dict | None:
         """Mean with its scenario-bootstrap interval (:func:`scenario_bootstrap`'s dict)."""
         from hpp.metrics.bootstrap import scenario_bootstrap
+
         got = self.values(row, metric)
         if got is None:
             return None
@@ -123,12 +146,15 @@ class StudyResults:
         """Paired ``row - reference`` on ``metric`` with its scenario-bootstrap interval; the
         two must have been measured on the same samples (checked)."""
         from hpp.metrics.per_sample import paired_difference
+
         a, b = self.values(row, metric), self.values(reference, metric)
         if a is None or b is None:
             return None
         if a[2] != b[2]:
-            raise StudyError(f"{row.name} and {reference.name} were evaluated on different samples; "
-                             "delete the stale files under OUT/eval")
+            raise StudyError(
+                f"{row.name} and {reference.name} were evaluated on different samples; "
+                "delete the stale files under OUT/eval"
+            )
         return paired_difference(a[0], b[0], a[1], **self._bootstrap)
 
 
@@ -136,10 +162,12 @@ class StudyResults:
 # Tables
 # ---------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class TableSpec:
     """One paper table at small scale: ``plans`` are the metric prefixes its rows appear with
     (``raw``, ``refined``, ``cl``, ``cl_raw``), ``columns`` the metric names."""
+
     key: str
     title: str
     plans: tuple[str, ...]
@@ -148,25 +176,45 @@ class TableSpec:
 
 
 TABLES = {
-    "table6": TableSpec("table6", "Open-loop planning and prediction (paper Table 6, WOMD)", ("raw", "refined"),
-                        ("collision", "l2_1s", "l2_3s", "l2_5s", "min_ade", "min_fde"),
-                        "raw = the network plan, refined = after the hybrid-prediction refinement with the row's "
-                        "guidance. minADE/minFDE: marginal, every target agent, per sample."),
-    "table7": TableSpec("table7", "Closed loop, WOMD log replay (paper Table 7)", ("cl", "cl_raw"),
-                        ("success", "collision", "off_route", "progress", "pos_err_3s", "pos_err_5s", "pos_err_8s"),
-                        "One value per scenario; non-reactive agents replay the log."),
-    "table9": TableSpec("table9", "Modular co-design (paper Table 9; nuScenes there, WOMD here)", ("raw",),
-                        ("occ_auc", "occ_iou", "min_ade", "min_fde", "plan_ade", "collision"),
-                        "The network plan (no refinement), so only the network differs. Occupancy: Waymo AUC and "
-                        "soft IoU of the observed agents (the paper's IoU/VPQ need instance labels)."),
-    "table10": TableSpec("table10", "Multi-scale prediction-wise integration (paper Table 10)", ("raw",),
-                         ("occ_auc", "occ_iou", "min_ade", "collision"), "As Table 9."),
-    "table11": TableSpec("table11", "Hybrid-prediction guidance (paper Table 11)", ("refined",),
-                         ("collision_1s", "collision_2s", "collision_3s", "collision", "l2_1s", "l2_2s", "l2_3s",
-                          "plan_ade"),
-                         "Refined plans; the reference row is row 0 (L_col + occupancy + full motion guidance), the "
-                         "guidance rows re-run its model with another guidance (no retraining). Collision @t s: "
-                         "within the first t seconds; Collision: over the whole plan."),
+    "table6": TableSpec(
+        "table6",
+        "Open-loop planning and prediction (paper Table 6, WOMD)",
+        ("raw", "refined"),
+        ("collision", "l2_1s", "l2_3s", "l2_5s", "min_ade", "min_fde"),
+        "raw = the network plan, refined = after the hybrid-prediction refinement with the row's "
+        "guidance. minADE/minFDE: marginal, every target agent, per sample.",
+    ),
+    "table7": TableSpec(
+        "table7",
+        "Closed loop, WOMD log replay (paper Table 7)",
+        ("cl", "cl_raw"),
+        ("success", "collision", "off_route", "progress", "pos_err_3s", "pos_err_5s", "pos_err_8s"),
+        "One value per scenario; non-reactive agents replay the log.",
+    ),
+    "table9": TableSpec(
+        "table9",
+        "Modular co-design (paper Table 9; nuScenes there, WOMD here)",
+        ("raw",),
+        ("occ_auc", "occ_iou", "min_ade", "min_fde", "plan_ade", "collision"),
+        "The network plan (no refinement), so only the network differs. Occupancy: Waymo AUC and "
+        "soft IoU of the observed agents (the paper's IoU/VPQ need instance labels).",
+    ),
+    "table10": TableSpec(
+        "table10",
+        "Multi-scale prediction-wise integration (paper Table 10)",
+        ("raw",),
+        ("occ_auc", "occ_iou", "min_ade", "collision"),
+        "As Table 9.",
+    ),
+    "table11": TableSpec(
+        "table11",
+        "Hybrid-prediction guidance (paper Table 11)",
+        ("refined",),
+        ("collision_1s", "collision_2s", "collision_3s", "collision", "l2_1s", "l2_2s", "l2_3s", "plan_ade"),
+        "Refined plans; the reference row is row 0 (L_col + occupancy + full motion guidance), the "
+        "guidance rows re-run its model with another guidance (no retraining). Collision @t s: "
+        "within the first t seconds; Collision: over the whole plan.",
+    ),
 }
 
 
@@ -219,8 +267,9 @@ def build_table(results: StudyResults, key: str) -> dict:
     ref = resolve_row(study, study.reference_variant.name)
     ref_runs = {run.row for run in study.runs() if run.variant.name == study.reference_variant.name}
     ref_rows = [r for r in results.rows if r.name in ref_runs]
-    prefixes = [p for p in spec.plans if not p.startswith("cl") or
-                CLOSED_LOOP_PREFIXES[p] in study.eval.closed_loop_plans]
+    prefixes = [
+        p for p in spec.plans if not p.startswith("cl") or CLOSED_LOOP_PREFIXES[p] in study.eval.closed_loop_plans
+    ]
     multi = len(prefixes) > 1
     rows, missing = [], []
     if key == "table7" and study.eval.closed_loop_scenarios == 0:
@@ -243,10 +292,20 @@ def build_table(results: StudyResults, key: str) -> dict:
             if not present and not _evaluated(results, row, prefix):
                 missing.append(label)
                 continue
-            rows.append({"row": label, "name": row.name, "kind": row.kind, "plan": prefix, "paper": row.paper,
-                         "guidance": row.guidance if prefix in ("refined", "cl") else None, "note": row.note,
-                         "metrics": metrics, "difference_to_reference": diffs,
-                         "seed_spread": row.name in ref_runs and row != ref})
+            rows.append(
+                {
+                    "row": label,
+                    "name": row.name,
+                    "kind": row.kind,
+                    "plan": prefix,
+                    "paper": row.paper,
+                    "guidance": row.guidance if prefix in ("refined", "cl") else None,
+                    "note": row.note,
+                    "metrics": metrics,
+                    "difference_to_reference": diffs,
+                    "seed_spread": row.name in ref_runs and row != ref,
+                }
+            )
     # Measurable columns only (e.g. no L2 @5 s with a 3 s plan).
     columns = [c for c in spec.columns if any(r["metrics"][c] is not None for r in rows)] or list(spec.columns)
     for r in rows:
@@ -263,14 +322,36 @@ def build_table(results: StudyResults, key: str) -> dict:
         if len(ref_rows) > 1:
             spread = results.difference(ref_rows[1], ref_rows[0], c.metric)
         verdict = claim_verdict(diff, cspec)
-        within = (spread is not None and diff is not None and math.isfinite(diff["mean"])
-                  and math.isfinite(spread["mean"]) and abs(diff["mean"]) <= abs(spread["mean"]))
-        claims.append({**asdict(c), "row_resolved": a.name, "reference_resolved": b.name, "difference": diff,
-                       "seed_spread": spread, "within_seed_spread": within, "verdict": verdict})
+        within = (
+            spread is not None
+            and diff is not None
+            and math.isfinite(diff["mean"])
+            and math.isfinite(spread["mean"])
+            and abs(diff["mean"]) <= abs(spread["mean"])
+        )
+        claims.append(
+            {
+                **asdict(c),
+                "row_resolved": a.name,
+                "reference_resolved": b.name,
+                "difference": diff,
+                "seed_spread": spread,
+                "within_seed_spread": within,
+                "verdict": verdict,
+            }
+        )
     note = spec.note if prefixes or key != "table7" else "Closed loop switched off (eval.closed_loop_scenarios: 0)."
-    return {"key": key, "title": spec.title, "note": note, "reference": ref.name, "columns": columns,
-            "labels": {c: metric_spec(_metric_key(prefixes[0] if prefixes else "raw", c)).label for c in columns},
-            "rows": rows, "missing": missing, "claims": claims}
+    return {
+        "key": key,
+        "title": spec.title,
+        "note": note,
+        "reference": ref.name,
+        "columns": columns,
+        "labels": {c: metric_spec(_metric_key(prefixes[0] if prefixes else "raw", c)).label for c in columns},
+        "rows": rows,
+        "missing": missing,
+        "claims": claims,
+    }
 
 
 def _evaluated(results: StudyResults, row: Row, prefix: str) -> bool:
@@ -286,38 +367,62 @@ def format_table(table: dict, study: StudyConfig) -> str:
     specs = {c: metric_spec(_metric_key(table["rows"][0]["plan"] if table["rows"] else "raw", c)) for c in cols}
     conf = int(round(100 * study.eval.confidence))
     ref = study.reference_variant
-    lines = [f"### {table['title']}", "",
-             f"Study `{study.name}`: preset `{study.preset}`, {study.steps} optimiser steps per run "
-             f"(batch {study.train.get('batch_size', 8)}), seed(s) {list(study.seeds)} ({ref.name}: "
-             f"{list(study.seeds_of(ref))}); reference row `{table['reference']}`. "
-             f"Mean [{conf} % interval, scenario bootstrap].", ""]
+    lines = [
+        f"### {table['title']}",
+        "",
+        f"Study `{study.name}`: preset `{study.preset}`, {study.steps} optimiser steps per run "
+        f"(batch {study.train.get('batch_size', 8)}), seed(s) {list(study.seeds)} ({ref.name}: "
+        f"{list(study.seeds_of(ref))}); reference row `{table['reference']}`. "
+        f"Mean [{conf} % interval, scenario bootstrap].",
+        "",
+    ]
     if table["note"]:
         lines += [table["note"], ""]
     # Single-plan tables with refined plans say which guidance refined each row.
-    guidance = any(r["plan"] in ("refined", "cl") for r in table["rows"]) and \
-        len({r["plan"] for r in table["rows"]} - {"cl"}) <= 1 and table["key"] != "table6"
+    guidance = (
+        any(r["plan"] in ("refined", "cl") for r in table["rows"])
+        and len({r["plan"] for r in table["rows"]} - {"cl"}) <= 1
+        and table["key"] != "table6"
+    )
     header = ["Row", "Paper"] + (["Guidance"] if guidance else []) + [table["labels"][c] for c in cols] + ["Samples"]
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in table["rows"]:
         n = max((m["num_samples"] for m in r["metrics"].values() if m is not None), default=0)
         s = max((m["num_scenarios"] for m in r["metrics"].values() if m is not None), default=0)
         count = f"{s} scen." if r["plan"].startswith("cl") else f"{n} / {s} scen."
-        lines.append("| " + " | ".join([r["row"], r["paper"] or ""] + ([r["guidance"] or "—"] if guidance else [])
-                                       + [_fmt_interval(r["metrics"][c], specs[c]) for c in cols] + [count]) + " |")
+        lines.append(
+            "| "
+            + " | ".join(
+                [r["row"], r["paper"] or ""]
+                + ([r["guidance"] or "—"] if guidance else [])
+                + [_fmt_interval(r["metrics"][c], specs[c]) for c in cols]
+                + [count]
+            )
+            + " |"
+        )
     notes = {r["name"]: r["note"] for r in table["rows"] if r["note"]}
     if notes:
         lines += [""] + [f"- *{name}*: {note}" for name, note in notes.items()]
     diff_rows = [r for r in table["rows"] if r["name"] != table["reference"]]
     if diff_rows:
-        lines += ["", f"Paired difference to `{table['reference']}` (row minus reference, same samples / scenarios), "
-                      f"mean [{conf} % interval]; *seed spread* = the reference's other seed (training noise the "
-                      "interval does not cover):", ""]
+        lines += [
+            "",
+            f"Paired difference to `{table['reference']}` (row minus reference, same samples / scenarios), "
+            f"mean [{conf} % interval]; *seed spread* = the reference's other seed (training noise the "
+            "interval does not cover):",
+            "",
+        ]
         header = ["Row"] + [f"Δ {table['labels'][c]}" for c in cols]
         lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         for r in sorted(diff_rows, key=lambda r: not r["seed_spread"]):
             label = r["row"] + (" *(seed spread)*" if r["seed_spread"] else "")
-            lines.append("| " + " | ".join([label] + [_fmt_interval(r["difference_to_reference"][c], specs[c], signed=True)
-                                                      for c in cols]) + " |")
+            lines.append(
+                "| "
+                + " | ".join(
+                    [label] + [_fmt_interval(r["difference_to_reference"][c], specs[c], signed=True) for c in cols]
+                )
+                + " |"
+            )
     if table["missing"]:
         lines += ["", "Not evaluated yet: " + ", ".join(table["missing"]) + "."]
     if table["claims"]:
@@ -325,23 +430,33 @@ def format_table(table: dict, study: StudyConfig) -> str:
         for c in table["claims"]:
             spec = metric_spec(c["metric"])
             d = _fmt_interval(c["difference"], spec, signed=True)
-            spread = "" if c["seed_spread"] is None else \
-                f"; seed spread {_fmt_interval(c['seed_spread'], spec, signed=True)}"
-            caveat = " (but no larger than the seed spread: training noise alone could give it)" \
-                if c["within_seed_spread"] and c["verdict"] in ("reproduced", "not reproduced") else ""
-            lines.append(f"- {c['statement']} ({c['paper']}): **{c['verdict']}**{caveat}. "
-                         f"{c['row_resolved']} − {c['reference_resolved']}, {c['metric']}: {d}{spread}.")
+            spread = (
+                ""
+                if c["seed_spread"] is None
+                else f"; seed spread {_fmt_interval(c['seed_spread'], spec, signed=True)}"
+            )
+            caveat = (
+                " (but no larger than the seed spread: training noise alone could give it)"
+                if c["within_seed_spread"] and c["verdict"] in ("reproduced", "not reproduced")
+                else ""
+            )
+            lines.append(
+                f"- {c['statement']} ({c['paper']}): **{c['verdict']}**{caveat}. "
+                f"{c['row_resolved']} − {c['reference_resolved']}, {c['metric']}: {d}{spread}."
+            )
     return "\n".join(lines) + "\n"
 
 
-def plot_study(results: StudyResults, path: Path, panels: Sequence[str] | None = None,
-               differences: bool = False) -> Path:
+def plot_study(
+    results: StudyResults, path: Path, panels: Sequence[str] | None = None, differences: bool = False
+) -> Path:
     """One PNG: a panel per metric with every row's mean and its interval (error bars); the
     full-HPP seeds side by side show the seed spread. ``differences``: each row's paired
     difference to the reference instead (a line at zero; the reference's other seed is the
     seed spread). Guidance rows are left out of the prediction panels (their predictions are
     their base run's)."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -349,8 +464,7 @@ def plot_study(results: StudyResults, path: Path, panels: Sequence[str] | None =
     rows = results.rows
     ncols = min(3, len(panels))
     nrows = -(-len(panels) // ncols)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(4.2 * ncols, nrows * (0.28 * len(rows) + 1.2) + 0.6),
-                             squeeze=False)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.2 * ncols, nrows * (0.28 * len(rows) + 1.2) + 0.6), squeeze=False)
     colors = {"variant": "tab:blue", "guidance": "tab:orange", "baseline": "tab:gray"}
     ref = resolve_row(results.study, results.study.reference_variant.name)
     for ax, metric in zip(axes.flat, panels):
@@ -371,12 +485,15 @@ def plot_study(results: StudyResults, path: Path, panels: Sequence[str] | None =
         ax.set_ylim(len(rows) - 0.5, -0.5)
         ax.grid(axis="x", alpha=0.3)
         ax.tick_params(axis="x", labelsize=7)
-    for ax in list(axes.flat)[len(panels):]:
+    for ax in list(axes.flat)[len(panels) :]:
         ax.set_visible(False)
     conf = int(round(100 * results.study.eval.confidence))
     what = f"paired difference to {ref.name}" if differences else "mean"
-    fig.suptitle(f"Study {results.study.name} ({results.study.preset}, {results.study.steps} steps per run): "
-                 f"{what} and {conf} % scenario-bootstrap interval", fontsize=9)
+    fig.suptitle(
+        f"Study {results.study.name} ({results.study.preset}, {results.study.steps} steps per run): "
+        f"{what} and {conf} % scenario-bootstrap interval",
+        fontsize=9,
+    )
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

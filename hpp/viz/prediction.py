@@ -9,6 +9,7 @@
 
 Plots use the ego frame with the ego heading up (plot x = -y, plot y = x), like the rasters.
 """
+
 from __future__ import annotations
 
 import os
@@ -26,9 +27,15 @@ from hpp.data.batch import MAP_TYPES, HPPBatch  # noqa: E402
 from hpp.sim.collision import box_corners  # noqa: E402
 from hpp.viz import save_figure  # noqa: E402
 
-_MAP_STYLE = {"LANE": ("#b8c4d6", 0.8, "--"), "ROAD_LINE": ("#9a9a9a", 0.8, "-"), "ROAD_EDGE": ("#333333", 1.3, "-"),
-              "CROSSWALK": ("#e0c060", 1.0, "-"), "SPEED_BUMP": ("#c08040", 1.0, "-"),
-              "DRIVEWAY": ("#c0c0c0", 0.6, ":"), "UNKNOWN": ("#dddddd", 0.5, ":")}
+_MAP_STYLE = {
+    "LANE": ("#b8c4d6", 0.8, "--"),
+    "ROAD_LINE": ("#9a9a9a", 0.8, "-"),
+    "ROAD_EDGE": ("#333333", 1.3, "-"),
+    "CROSSWALK": ("#e0c060", 1.0, "-"),
+    "SPEED_BUMP": ("#c08040", 1.0, "-"),
+    "DRIVEWAY": ("#c0c0c0", 0.6, ":"),
+    "UNKNOWN": ("#dddddd", 0.5, ":"),
+}
 _AGENT_COLOURS = {1: "#1f77b4", 2: "#ff7f0e", 3: "#2ca02c", 4: "#8c564b"}
 
 
@@ -58,8 +65,9 @@ def _draw_agents(ax, batch: HPPBatch, i: int) -> None:
     current = _np(batch.agent_history[i, :, -1])
     valid = _np(batch.agent_valid[i])
     types = _np(batch.agent_type[i])
-    boxes = np.stack([current[:, 0], current[:, 1], np.arctan2(current[:, 3], current[:, 2]),
-                      current[:, 6], current[:, 7]], -1)
+    boxes = np.stack(
+        [current[:, 0], current[:, 1], np.arctan2(current[:, 3], current[:, 2]), current[:, 6], current[:, 7]], -1
+    )
     corners = box_corners(boxes)
     for slot in np.flatnonzero(valid):
         colour = "#d62728" if slot == 0 else _AGENT_COLOURS.get(int(types[slot]), "#7f7f7f")
@@ -74,6 +82,7 @@ def flow_image(flow: np.ndarray, max_cells: float, weight: np.ndarray | None = N
     multiplied by ``weight (H, W)`` in [0, 1] where given (e.g. the predicted occupancy: the
     flow of an empty cell means nothing)."""
     from matplotlib.colors import hsv_to_rgb
+
     motion_col, motion_row = -flow[..., 0], -flow[..., 1]
     # Angle in the picture, counter-clockwise from "right" with rows growing downwards.
     hue = (np.arctan2(-motion_row, motion_col) / (2 * np.pi)) % 1.0
@@ -83,9 +92,16 @@ def flow_image(flow: np.ndarray, max_cells: float, weight: np.ndarray | None = N
     return hsv_to_rgb(np.stack([hue, np.ones_like(hue), value], axis=-1))
 
 
-def render_prediction(batch: HPPBatch, prediction: Any, out_png: str | os.PathLike, index: int = 0,
-                      extent_m: float = 40.0, title: str | None = None,
-                      occupancy_frames: Sequence[int] | None = None, dt: float = 0.1) -> Path:
+def render_prediction(
+    batch: HPPBatch,
+    prediction: Any,
+    out_png: str | os.PathLike,
+    index: int = 0,
+    extent_m: float = 40.0,
+    title: str | None = None,
+    occupancy_frames: Sequence[int] | None = None,
+    dt: float = 0.1,
+) -> Path:
     """Write the Fig. 8-style figure of sample ``index``.
 
     Args:
@@ -124,7 +140,14 @@ def render_prediction(batch: HPPBatch, prediction: Any, out_png: str | os.PathLi
             top = scores[slot].max() if scores[slot].max() > 0 else 1.0
             for mode in range(trajectories.shape[1]):
                 px, py = _plot_xy(trajectories[slot, mode])
-                ax.plot(px, py, color="#1f77b4", lw=1.2, alpha=float(np.clip(0.15 + 0.85 * scores[slot, mode] / top, 0.0, 1.0)), zorder=3)
+                ax.plot(
+                    px,
+                    py,
+                    color="#1f77b4",
+                    lw=1.2,
+                    alpha=float(np.clip(0.15 + 0.85 * scores[slot, mode] / top, 0.0, 1.0)),
+                    zorder=3,
+                )
         px, py = _plot_xy(future[slot, future_valid[slot], :2])
         ax.plot(px, py, ":", color="k", lw=1.0, zorder=5)
     _draw_agents(ax, batch, i)
@@ -181,13 +204,20 @@ def render_prediction(batch: HPPBatch, prediction: Any, out_png: str | os.PathLi
             sub.imshow(flow_image(true_flow[frame], flow_scale), interpolation="nearest")
             sub.set_title(f"true flow at {when}", fontsize=8)
     if flow is not None:
-        fig.text(0.99, 0.005, f"flow: hue = direction of motion, brightness = length (full at "
-                 f"{flow_scale:.0f} cells)", ha="right", va="bottom", fontsize=7)
+        fig.text(
+            0.99,
+            0.005,
+            f"flow: hue = direction of motion, brightness = length (full at {flow_scale:.0f} cells)",
+            ha="right",
+            va="bottom",
+            fontsize=7,
+        )
     return save_figure(fig, out_png, dpi=90)
 
 
-def render_attention_masks(batch: HPPBatch, output: Any, out_png: str | os.PathLike, index: int = 0,
-                           frames: Sequence[int] | None = None) -> Path:
+def render_attention_masks(
+    batch: HPPBatch, output: Any, out_png: str | os.PathLike, index: int = 0, frames: Sequence[int] | None = None
+) -> Path:
     """Fig. 6: rows = attention-mask scales (coarsest first), then predicted joint occupancy, then
     ground truth; columns = occupancy frames. Masks are shown as max over valid agents of σ(M^l)."""
     i = index

@@ -3,6 +3,7 @@
 Both panels are drawn heading up (the ego's +x towards the top, its left on the left), so boxes
 in the left panel should sit on the occupancy in the right one.
 """
+
 from __future__ import annotations
 
 import os
@@ -18,17 +19,28 @@ from hpp.sim.collision import box_corners
 from hpp.viz import save_figure
 
 #: Box colours per :class:`ObjectType` (the ego is drawn in ``_EGO_COLOUR``).
-_TYPE_COLOURS = {int(ObjectType.VEHICLE): "#1f77b4", int(ObjectType.PEDESTRIAN): "#ff7f0e",
-                 int(ObjectType.CYCLIST): "#2ca02c"}
+_TYPE_COLOURS = {
+    int(ObjectType.VEHICLE): "#1f77b4",
+    int(ObjectType.PEDESTRIAN): "#ff7f0e",
+    int(ObjectType.CYCLIST): "#2ca02c",
+}
 _OTHER_COLOUR = "#7f7f7f"
 _EGO_COLOUR = "#d62728"
-_MAP_STYLE = {MapKind.LANE: dict(color="#9fb4c7", lw=0.6, ls="--"),
-              MapKind.ROAD_LINE: dict(color="#8c8c8c", lw=0.8),
-              MapKind.ROAD_EDGE: dict(color="#202020", lw=1.2)}
+_MAP_STYLE = {
+    MapKind.LANE: dict(color="#9fb4c7", lw=0.6, ls="--"),
+    MapKind.ROAD_LINE: dict(color="#8c8c8c", lw=0.8),
+    MapKind.ROAD_EDGE: dict(color="#202020", lw=1.2),
+}
 #: RGB of the raster layers in the right panel (later layers paint over earlier ones).
-_LAYER_RGB = {"lane_centers": (0.80, 0.85, 0.90), "road_lines": (0.65, 0.65, 0.65),
-              "road_edges": (0.25, 0.25, 0.25), "crosswalks": (0.98, 0.93, 0.70),
-              "occluded": (0.95, 0.45, 0.10), "now": (0.20, 0.65, 0.25), "ego": (0.84, 0.15, 0.16)}
+_LAYER_RGB = {
+    "lane_centers": (0.80, 0.85, 0.90),
+    "road_lines": (0.65, 0.65, 0.65),
+    "road_edges": (0.25, 0.25, 0.25),
+    "crosswalks": (0.98, 0.93, 0.70),
+    "occluded": (0.95, 0.45, 0.10),
+    "now": (0.20, 0.65, 0.25),
+    "ego": (0.84, 0.15, 0.16),
+}
 
 
 def _to_plot(xy: np.ndarray) -> np.ndarray:
@@ -36,8 +48,14 @@ def _to_plot(xy: np.ndarray) -> np.ndarray:
     return np.stack([-xy[..., 1], xy[..., 0]], axis=-1)
 
 
-def render_scenario(scenario: Scenario, cfg: DataConfig, current_index: int, out_png: str | os.PathLike,
-                    ego_row: int | None = None, route: np.ndarray | None = None) -> Path:
+def render_scenario(
+    scenario: Scenario,
+    cfg: DataConfig,
+    current_index: int,
+    out_png: str | os.PathLike,
+    ego_row: int | None = None,
+    route: np.ndarray | None = None,
+) -> Path:
     """Draw one sample to a PNG.
 
     Left: the scene in the ego frame at ``current_index`` (lanes dashed, road lines grey, road
@@ -63,6 +81,7 @@ def render_scenario(scenario: Scenario, cfg: DataConfig, current_index: int, out
         ValueError: ``current_index`` outside the log, or the ego not valid at it.
     """
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.collections import LineCollection, PolyCollection
@@ -70,14 +89,16 @@ def render_scenario(scenario: Scenario, cfg: DataConfig, current_index: int, out
 
     ego_row = scenario.sdc_index if ego_row is None else int(ego_row)
     if not 0 <= current_index < scenario.num_steps:
-        raise ValueError(f"step {current_index} is outside scenario {scenario.scenario_id} "
-                         f"({scenario.num_steps} steps)")
+        raise ValueError(
+            f"step {current_index} is outside scenario {scenario.scenario_id} ({scenario.num_steps} steps)"
+        )
     if not 0 <= ego_row < scenario.num_tracks or not scenario.valid[ego_row, current_index]:
-        raise ValueError(f"ego track row {ego_row} is not valid at step {current_index} of scenario "
-                         f"{scenario.scenario_id}")
+        raise ValueError(
+            f"ego track row {ego_row} is not valid at step {current_index} of scenario {scenario.scenario_id}"
+        )
     ego_state = scenario.states[ego_row, current_index]
     ego_pose = np.array([ego_state[X], ego_state[Y], ego_state[HEADING]])
-    agent_rows, _ = select_agents(scenario, current_index, ego_row, cfg.num_agents)   # as the features
+    agent_rows, _ = select_agents(scenario, current_index, ego_row, cfg.num_agents)  # as the features
     rasters = rasterize_sample(scenario, current_index, ego_pose, agent_rows, cfg)
 
     ppm = cfg.pixels_per_meter
@@ -90,16 +111,23 @@ def render_scenario(scenario: Scenario, cfg: DataConfig, current_index: int, out
 
     # --- left: the scene -------------------------------------------------------------------
     for kind, style in _MAP_STYLE.items():
-        lines = [_to_plot(world_to_ego(f.points[:, :2], ego_pose)) for f in scenario.features_of_kind(kind)
-                 if len(f.points) >= 2]
+        lines = [
+            _to_plot(world_to_ego(f.points[:, :2], ego_pose))
+            for f in scenario.features_of_kind(kind)
+            if len(f.points) >= 2
+        ]
         if lines:
             ax_map.add_collection(LineCollection(lines, zorder=1, **style))
-    walks = [_to_plot(world_to_ego(f.points[:, :2], ego_pose)) for f in scenario.features_of_kind(MapKind.CROSSWALK)
-             if len(f.points) >= 3]
+    walks = [
+        _to_plot(world_to_ego(f.points[:, :2], ego_pose))
+        for f in scenario.features_of_kind(MapKind.CROSSWALK)
+        if len(f.points) >= 3
+    ]
     if walks:
         ax_map.add_collection(PolyCollection(walks, facecolor="#f7e6a0", edgecolor="#c8b060", lw=0.5, zorder=0))
-    stops = [world_to_ego(f.points[0, :2], ego_pose) for f in scenario.features_of_kind(MapKind.STOP_SIGN)
-             if len(f.points)]
+    stops = [
+        world_to_ego(f.points[0, :2], ego_pose) for f in scenario.features_of_kind(MapKind.STOP_SIGN) if len(f.points)
+    ]
     if stops:
         stops_xy = _to_plot(np.array(stops))
         ax_map.scatter(stops_xy[:, 0], stops_xy[:, 1], marker="8", s=40, color="#c00000", zorder=2)
@@ -109,10 +137,13 @@ def render_scenario(scenario: Scenario, cfg: DataConfig, current_index: int, out
     centre = world_to_ego(state[:, [X, Y]], ego_pose)
     heading = state[:, HEADING] - ego_pose[2]
     corners = box_corners(np.stack([centre[:, 0], centre[:, 1], heading, state[:, LENGTH], state[:, WIDTH]], -1))
-    colours = [_EGO_COLOUR if row == ego_row else _TYPE_COLOURS.get(int(scenario.object_types[row]), _OTHER_COLOUR)
-               for row in now]
-    ax_map.add_collection(PolyCollection(list(_to_plot(corners)), facecolor=colours, edgecolor="black",
-                                         lw=0.5, alpha=0.8, zorder=4))
+    colours = [
+        _EGO_COLOUR if row == ego_row else _TYPE_COLOURS.get(int(scenario.object_types[row]), _OTHER_COLOUR)
+        for row in now
+    ]
+    ax_map.add_collection(
+        PolyCollection(list(_to_plot(corners)), facecolor=colours, edgecolor="black", lw=0.5, alpha=0.8, zorder=4)
+    )
     nose = centre + 0.5 * state[:, LENGTH, None] * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
     ticks = np.stack([_to_plot(centre), _to_plot(nose)], axis=1)
     ax_map.add_collection(LineCollection(list(ticks), color="black", lw=0.8, zorder=5))
@@ -128,17 +159,30 @@ def render_scenario(scenario: Scenario, cfg: DataConfig, current_index: int, out
     if route is not None and len(route):
         route = np.asarray(route, dtype=np.float64).reshape(-1, 2)
         ax_map.plot(*_to_plot(route).T, lw=2.0, color="#17becf", alpha=0.8, zorder=3, label="route")
-    ax_map.add_patch(Rectangle((left, bottom), right - left, top - bottom, fill=False, ls="--", lw=0.8,
-                               edgecolor="#555555", zorder=7))
+    ax_map.add_patch(
+        Rectangle(
+            (left, bottom), right - left, top - bottom, fill=False, ls="--", lw=0.8, edgecolor="#555555", zorder=7
+        )
+    )
     ax_map.set_xlim(left - margin, right + margin)
     ax_map.set_ylim(bottom - margin, top + margin)
     ax_map.set_aspect("equal")
     ax_map.set_xlabel("-y (m, ego frame; left is left)")
     ax_map.set_ylabel("x (m, ego heading up)")
-    handles = [Patch(color=_EGO_COLOUR, label="ego"), Patch(color=_TYPE_COLOURS[1], label="vehicle"),
-               Patch(color=_TYPE_COLOURS[2], label="pedestrian"), Patch(color=_TYPE_COLOURS[3], label="cyclist")]
-    ax_map.legend(handles=handles + ax_map.get_legend_handles_labels()[0], loc="upper center",
-                  bbox_to_anchor=(0.5, -0.08), ncol=6, fontsize=8, frameon=False)
+    handles = [
+        Patch(color=_EGO_COLOUR, label="ego"),
+        Patch(color=_TYPE_COLOURS[1], label="vehicle"),
+        Patch(color=_TYPE_COLOURS[2], label="pedestrian"),
+        Patch(color=_TYPE_COLOURS[3], label="cyclist"),
+    ]
+    ax_map.legend(
+        handles=handles + ax_map.get_legend_handles_labels()[0],
+        loc="upper center",
+        bbox_to_anchor=(0.5, -0.08),
+        ncol=6,
+        fontsize=8,
+        frameon=False,
+    )
     ax_map.set_title("scene in the ego frame at the current step\n(dashed box: the raster grid)", fontsize=9)
 
     # --- right: the rasters ------------------------------------------------------------------
@@ -157,29 +201,43 @@ def render_scenario(scenario: Scenario, cfg: DataConfig, current_index: int, out
     ax_grid.imshow(image, interpolation="nearest", origin="upper")
     flow = rasters["flow"][0]
     step = max(cfg.grid_height // 32, 2)
-    rr, cc = np.mgrid[0:cfg.grid_height:step, 0:cfg.grid_width:step]
+    rr, cc = np.mgrid[0 : cfg.grid_height : step, 0 : cfg.grid_width : step]
     moving = np.hypot(flow[rr, cc, 0], flow[rr, cc, 1]) > 0.5
     if moving.any():
-        ax_grid.quiver(cc[moving], rr[moving], flow[rr, cc, 0][moving], flow[rr, cc, 1][moving],
-                       angles="xy", scale_units="xy", scale=1.0, color="black", width=0.002, alpha=0.7)
+        ax_grid.quiver(
+            cc[moving],
+            rr[moving],
+            flow[rr, cc, 0][moving],
+            flow[rr, cc, 1][moving],
+            angles="xy",
+            scale_units="xy",
+            scale=1.0,
+            color="black",
+            width=0.002,
+            alpha=0.7,
+        )
     ax_grid.plot(cfg.ego_col, cfg.ego_row, marker="+", ms=10, color="black")
     ax_grid.set_xlim(-0.5, cfg.grid_width - 0.5)
     ax_grid.set_ylim(cfg.grid_height - 0.5, -0.5)
     ax_grid.set_xlabel("col")
     ax_grid.set_ylabel("row")
-    legend = [Patch(color=(0.10, 0.30, 0.75), label="observed (first frame)"),
-              Patch(color=(0.65, 0.80, 0.95), label="observed (last frame)"),
-              Patch(color=_LAYER_RGB["occluded"], label="occluded (any frame)"),
-              Patch(color=_LAYER_RGB["ego"], label="ego slot future"),
-              Patch(color=_LAYER_RGB["now"], label="all agents now"),
-              Patch(color=_LAYER_RGB["road_edges"], label="road edge"),
-              Patch(color=_LAYER_RGB["crosswalks"], label="crosswalk")]
-    ax_grid.legend(handles=legend, loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=4, fontsize=8,
-                   frameon=False)
+    legend = [
+        Patch(color=(0.10, 0.30, 0.75), label="observed (first frame)"),
+        Patch(color=(0.65, 0.80, 0.95), label="observed (last frame)"),
+        Patch(color=_LAYER_RGB["occluded"], label="occluded (any frame)"),
+        Patch(color=_LAYER_RGB["ego"], label="ego slot future"),
+        Patch(color=_LAYER_RGB["now"], label="all agents now"),
+        Patch(color=_LAYER_RGB["road_edges"], label="road edge"),
+        Patch(color=_LAYER_RGB["crosswalks"], label="crosswalk"),
+    ]
+    ax_grid.legend(handles=legend, loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=4, fontsize=8, frameon=False)
     steps = [current_index + f * cfg.native_stride(scenario.dt) for f in cfg.occupancy_frames]
-    ax_grid.set_title(f"rasters: {cfg.grid_height}x{cfg.grid_width} @ {ppm:g} px/m, ego (+) at "
-                      f"({cfg.ego_row}, {cfg.ego_col})\nframes at steps {steps[0]}..{steps[-1]}, "
-                      f"arrows: backward flow of frame 0", fontsize=9)
+    ax_grid.set_title(
+        f"rasters: {cfg.grid_height}x{cfg.grid_width} @ {ppm:g} px/m, ego (+) at "
+        f"({cfg.ego_row}, {cfg.ego_col})\nframes at steps {steps[0]}..{steps[-1]}, "
+        f"arrows: backward flow of frame 0",
+        fontsize=9,
+    )
 
     fig.suptitle(f"scenario {scenario.scenario_id}  step {current_index}  preset {cfg.name}")
     return save_figure(fig, out_png, dpi=110)

@@ -1,4 +1,5 @@
 """Training curves from a run's CSV log (``RUN/logs/metrics.csv`` written by `hpp train`)."""
+
 from __future__ import annotations
 
 import csv
@@ -8,8 +9,14 @@ from pathlib import Path
 from hpp.viz import save_figure
 
 LOSS_TERMS = ("loss", "imitation", "interaction", "occupancy", "attention_mask", "plan")
-VAL_KEYS = ("val/loss", "val/motion/minADE", "val/motion/minFDE", "val/planning/l2_1s", "val/planning/l2_3s",
-            "val/occupancy/auc_observed")
+VAL_KEYS = (
+    "val/loss",
+    "val/motion/minADE",
+    "val/motion/minFDE",
+    "val/planning/l2_1s",
+    "val/planning/l2_3s",
+    "val/occupancy/auc_observed",
+)
 
 
 def read_metrics(metrics_csv: str | os.PathLike) -> list[dict[str, str]]:
@@ -18,8 +25,9 @@ def read_metrics(metrics_csv: str | os.PathLike) -> list[dict[str, str]]:
     order; an earlier part's rows at or after the step its successor resumed from are dropped
     (they were logged after the checkpoint the run went on from)."""
     path = Path(metrics_csv)
-    parts = sorted(path.parent.glob("metrics_before_step*.csv"),
-                   key=lambda p: int(p.stem.removeprefix("metrics_before_step")))
+    parts = sorted(
+        path.parent.glob("metrics_before_step*.csv"), key=lambda p: int(p.stem.removeprefix("metrics_before_step"))
+    )
     rows: list[dict[str, str]] = []
     for part in parts:
         resumed_at = int(part.stem.removeprefix("metrics_before_step"))
@@ -32,12 +40,17 @@ def read_metrics(metrics_csv: str | os.PathLike) -> list[dict[str, str]]:
     return rows
 
 
-def plot_training_curves(metrics_csv: str | os.PathLike, out_png: str | os.PathLike, smooth: int = 25,
-                         baseline: dict[str, float] | None = None) -> Path:
+def plot_training_curves(
+    metrics_csv: str | os.PathLike,
+    out_png: str | os.PathLike,
+    smooth: int = 25,
+    baseline: dict[str, float] | None = None,
+) -> Path:
     """Left: every training loss term per step (moving average over ``smooth`` steps); right:
     the validation metrics per epoch, with optional constant-velocity reference lines
     (``baseline`` maps a ``VAL_KEYS`` name to its value)."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
@@ -51,7 +64,7 @@ def plot_training_curves(metrics_csv: str | os.PathLike, out_png: str | os.PathL
             continue
         steps, values = map(np.asarray, zip(*points))
         kernel = np.ones(min(smooth, len(values))) / min(smooth, len(values))
-        ax_train.plot(steps[len(kernel) - 1:], np.convolve(values, kernel, mode="valid"), label=term)
+        ax_train.plot(steps[len(kernel) - 1 :], np.convolve(values, kernel, mode="valid"), label=term)
     ax_train.set_yscale("symlog", linthresh=0.1)  # the Gaussian NLL can go negative
     ax_train.set_xlabel("step")
     ax_train.set_title(f"training losses (moving average of {smooth} steps)")
@@ -61,7 +74,7 @@ def plot_training_curves(metrics_csv: str | os.PathLike, out_png: str | os.PathL
         if not points:
             continue
         epochs, values = zip(*points)
-        line, = ax_val.plot(epochs, values, "o-", label=key.removeprefix("val/"))
+        (line,) = ax_val.plot(epochs, values, "o-", label=key.removeprefix("val/"))
         if baseline and key in baseline:
             ax_val.axhline(baseline[key], color=line.get_color(), ls=":", lw=1)
     ax_val.set_xlabel("epoch")

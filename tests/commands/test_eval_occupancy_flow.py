@@ -2,6 +2,7 @@
 Table 5 for HPP (AUC-obs., AUC-occ., EPE-f., AUC-FT and the soft-IoUs), constant velocity
 beside it (which has no occluded prediction); a model without the heads leaves the occluded
 columns empty."""
+
 from __future__ import annotations
 
 import json
@@ -18,13 +19,20 @@ def _checkpoint(tmp_path, preset: str):
     torch.manual_seed(0)
     model = build_model(get_preset(preset))
     path = tmp_path / f"{preset}.pt"
-    torch.save({"format": "hpp-checkpoint-v1", "preset": preset,
-                "train_cfg": {"preset": preset, "network_version": 2}, "state_dict": model.state_dict()}, path)
+    torch.save(
+        {
+            "format": "hpp-checkpoint-v1",
+            "preset": preset,
+            "train_cfg": {"preset": preset, "network_version": 2},
+            "state_dict": model.state_dict(),
+        },
+        path,
+    )
     return path
 
 
 def _table5_row(text: str, method: str) -> list[str]:
-    table = text[text.index("Occupancy flow (Table 5"):]
+    table = text[text.index("Occupancy flow (Table 5") :]
     line = next(line for line in table.splitlines() if line.startswith(method + " "))
     return [cell.strip() for cell in line.split("|")[1:]]
 
@@ -32,8 +40,19 @@ def _table5_row(text: str, method: str) -> list[str]:
 @pytest.mark.parametrize("preset, heads", [("womd_occflow_small", True), ("tiny", False)])
 def test_eval_fills_table5_for_a_model_with_the_heads(shared_data, tmp_path, capsys, preset, heads):
     out = tmp_path / "metrics.json"
-    code = hpp_main(["eval", "--checkpoint", str(_checkpoint(tmp_path, preset)),
-                     "--data", str(shared_data / "womd" / "scenario"), "--out", str(out), "--batch-size", "2"])
+    code = hpp_main(
+        [
+            "eval",
+            "--checkpoint",
+            str(_checkpoint(tmp_path, preset)),
+            "--data",
+            str(shared_data / "womd" / "scenario"),
+            "--out",
+            str(out),
+            "--batch-size",
+            "2",
+        ]
+    )
     assert code == 0
     results = json.loads(out.read_text())
     printed = capsys.readouterr().out

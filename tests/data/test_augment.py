@@ -1,4 +1,5 @@
 """Mirror augmentation on real WOMD scenarios: the reflection is exact in every tensor."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -56,8 +57,8 @@ def test_mirrored_sample_is_the_reflected_sample(scenario):
     assert np.array_equal(b.map_points[..., :2], a.map_points[..., :2] * np.float32([1, -1]))
     # Grid: column c <-> 2 * ego_col - c (column 0 has no partner on the even-sized grid).
     c = CFG.ego_col
-    assert np.array_equal(b.bev_raster[..., 1:], a.bev_raster[..., :, 2 * c:0:-1])
-    assert np.array_equal(b.occ_observed[..., 1:], a.occ_observed[..., :, 2 * c:0:-1])
+    assert np.array_equal(b.bev_raster[..., 1:], a.bev_raster[..., :, 2 * c : 0 : -1])
+    assert np.array_equal(b.occ_observed[..., 1:], a.occ_observed[..., :, 2 * c : 0 : -1])
     assert a.occ_observed.any(), "the sample must have occupancy for the check to mean something"
 
 

@@ -1,4 +1,5 @@
 """Sampling, splits, datasets with workers and DistributedSampler, the DataModule."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -16,8 +17,12 @@ from hpp.data.readers import read_scenarionet
 from hpp.data.sampling import candidate_steps, sample_indices
 from hpp.data.scenario import ObjectType
 
-FILES = ("sd_waymo_1a146468873b7871.pkl", "sd_waymo_1b076986122dc653.pkl", "sd_waymo_1c8f1f7b63fc6118.pkl",
-         "sd_waymo_1d71990efc3c6c0e.pkl")
+FILES = (
+    "sd_waymo_1a146468873b7871.pkl",
+    "sd_waymo_1b076986122dc653.pkl",
+    "sd_waymo_1c8f1f7b63fc6118.pkl",
+    "sd_waymo_1d71990efc3c6c0e.pkl",
+)
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +59,7 @@ def test_sampling_counts(shared_data: Path, womd_pickles):
     assert len(aug) > len(steps)
     for c, e in aug:
         assert long.valid[e, c] and long.object_types[e] == ObjectType.VEHICLE
-        assert long.valid[e, c + 1:c + 51].sum() * 2 >= 50 or e == long.sdc_index
+        assert long.valid[e, c + 1 : c + 51].sum() * 2 >= 50 or e == long.sdc_index
     # nuScenes: every 5th step (keyframes), 1 keyframe apart
     nus = read_scenarionet(shared_data / "nuscenes" / "scenarionet" / "sd_nuscenes_scene-0061.pkl")
     ncfg = DATA_PRESETS["nuscenes"]
@@ -96,13 +101,19 @@ def test_splits_partition(files):
 
 def test_distributed_sampler_partitions(files):
     dataset = ScenarioDataset(files, DATA_PRESETS["tiny"])
-    parts = [list(DistributedSampler(dataset, num_replicas=2, rank=r, shuffle=True, seed=3, drop_last=True))
-             for r in range(2)]
+    parts = [
+        list(DistributedSampler(dataset, num_replicas=2, rank=r, shuffle=True, seed=3, drop_last=True))
+        for r in range(2)
+    ]
     assert set(parts[0]).isdisjoint(parts[1])
     assert len(parts[0]) == len(parts[1]) == len(dataset) // 2
     # a rank's loader gives the samples of its indices
-    loader = DataLoader(dataset, batch_size=2, sampler=DistributedSampler(dataset, num_replicas=2, rank=1,
-                                                                          shuffle=False), collate_fn=collate)
+    loader = DataLoader(
+        dataset,
+        batch_size=2,
+        sampler=DistributedSampler(dataset, num_replicas=2, rank=1, shuffle=False),
+        collate_fn=collate,
+    )
     first = next(iter(loader))
     index = list(DistributedSampler(dataset, num_replicas=2, rank=1, shuffle=False))[:2]
     expected = [dataset.index[i][2] for i in index]
@@ -119,4 +130,5 @@ def test_datamodule(files):
     assert isinstance(batch, HPPBatch) and batch.batch_size <= 3
     assert len(module.val_dataloader().dataset) > 0
     import lightning.pytorch as pl
+
     assert isinstance(module, pl.LightningDataModule)

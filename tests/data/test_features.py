@@ -1,4 +1,5 @@
 """Sample features on real scenarios: geometry, shapes per preset, masks, no NaN."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -65,15 +66,35 @@ def _check_sample(sample, scenario, cfg):
     n_m, p, r = cfg.num_map_polylines, cfg.points_per_polyline, cfg.route_points
     t_occ, h, w = cfg.num_occupancy_frames, cfg.grid_height, cfg.grid_width
     shapes = {
-        "agent_history": (n_a, t_h, len(AGENT_FEATURES)), "agent_history_valid": (n_a, t_h),
-        "agent_valid": (n_a,), "agent_type": (n_a,), "agent_predict": (n_a,), "agent_track_index": (n_a,),
-        "agent_future": (n_a, t_f, 5), "agent_future_valid": (n_a, t_f),
-        "map_points": (n_m, p, 4), "map_point_valid": (n_m, p), "map_valid": (n_m,), "map_type": (n_m,),
-        "map_traffic_light": (n_m,), "map_speed_limit": (n_m,),
-        "route": (r, 5), "route_valid": (r,), "route_speed_limit": (r,), "route_stop_s": (),
-        "route_stop_valid": (), "goal": (2,), "ego_status": (5,), "ego_traffic_light": (),
-        "occ_agents": (t_occ, h, w, n_a), "occ_observed": (t_occ, h, w), "occ_occluded": (t_occ, h, w),
-        "flow": (t_occ, h, w, 2), "flow_origin_occupancy": (t_occ, h, w), "ego_pose": (3,), "current_index": (),
+        "agent_history": (n_a, t_h, len(AGENT_FEATURES)),
+        "agent_history_valid": (n_a, t_h),
+        "agent_valid": (n_a,),
+        "agent_type": (n_a,),
+        "agent_predict": (n_a,),
+        "agent_track_index": (n_a,),
+        "agent_future": (n_a, t_f, 5),
+        "agent_future_valid": (n_a, t_f),
+        "map_points": (n_m, p, 4),
+        "map_point_valid": (n_m, p),
+        "map_valid": (n_m,),
+        "map_type": (n_m,),
+        "map_traffic_light": (n_m,),
+        "map_speed_limit": (n_m,),
+        "route": (r, 5),
+        "route_valid": (r,),
+        "route_speed_limit": (r,),
+        "route_stop_s": (),
+        "route_stop_valid": (),
+        "goal": (2,),
+        "ego_status": (5,),
+        "ego_traffic_light": (),
+        "occ_agents": (t_occ, h, w, n_a),
+        "occ_observed": (t_occ, h, w),
+        "occ_occluded": (t_occ, h, w),
+        "flow": (t_occ, h, w, 2),
+        "flow_origin_occupancy": (t_occ, h, w),
+        "ego_pose": (3,),
+        "current_index": (),
     }
     arrays = sample.array_fields()
     for name, shape in shapes.items():
@@ -82,9 +103,20 @@ def _check_sample(sample, scenario, cfg):
     for name, value in arrays.items():
         if value.dtype.kind == "f":
             assert np.isfinite(value).all(), (cfg.name, name)
-    bools = ("agent_history_valid", "agent_valid", "agent_predict", "agent_future_valid", "map_point_valid",
-             "map_valid", "route_valid", "route_stop_valid", "occ_agents", "occ_observed", "occ_occluded",
-             "flow_origin_occupancy")
+    bools = (
+        "agent_history_valid",
+        "agent_valid",
+        "agent_predict",
+        "agent_future_valid",
+        "map_point_valid",
+        "map_valid",
+        "route_valid",
+        "route_stop_valid",
+        "occ_agents",
+        "occ_observed",
+        "occ_occluded",
+        "flow_origin_occupancy",
+    )
     for name in bools:
         assert arrays[name].dtype == np.bool_, name
     for name in ("agent_history", "agent_future", "map_points", "route", "bev_raster", "flow"):
@@ -114,7 +146,9 @@ def _check_sample(sample, scenario, cfg):
     assert sample.map_point_valid[sample.map_valid, 0].all()
     k = int(sample.map_valid.sum())
     assert sample.map_valid[:k].all() and not sample.map_valid[k:].any()
-    d = np.where(sample.map_point_valid, np.hypot(sample.map_points[..., 0], sample.map_points[..., 1]), np.inf).min(1)[:k]
+    d = np.where(sample.map_point_valid, np.hypot(sample.map_points[..., 0], sample.map_points[..., 1]), np.inf).min(1)[
+        :k
+    ]
     assert (np.diff(d) >= -1e-3).all() and (d <= cfg.map_radius_m + 1e-3).all()
     assert ((sample.map_type >= 0) & (sample.map_type < len(MAP_TYPES))).all()
     assert (sample.map_type[k:] == 0).all() and (sample.map_speed_limit[k:] == 0).all()
@@ -201,33 +235,36 @@ def test_invalid_ego_raises_naming_the_file(scenarios):
 
 
 def test_resample_polylines():
-    line = np.stack([np.linspace(0, 50, 6), np.zeros(6)], -1)          # 50 m, 6 points
-    short = np.array([[0.0, 5.0], [3.0, 5.0]])                          # 3 m, 2 points
+    line = np.stack([np.linspace(0, 50, 6), np.zeros(6)], -1)  # 50 m, 6 points
+    short = np.array([[0.0, 5.0], [3.0, 5.0]])  # 3 m, 2 points
     single = np.array([[7.0, 7.0]])
-    repeated = np.array([[1.0, 1.0], [1.0, 1.0], [2.0, 1.0]])           # a repeated point
+    repeated = np.array([[1.0, 1.0], [1.0, 1.0], [2.0, 1.0]])  # a repeated point
     pts, valid, source = resample_polylines([line, short, single, repeated], 20.0, 10)
     np.testing.assert_array_equal(source, [0, 0, 0, 1, 2, 3])
     assert pts.shape == (6, 10, 2)
     spacing = np.hypot(*np.diff(pts[:3], axis=1).transpose(2, 0, 1))
-    np.testing.assert_allclose(spacing, 50 / 3 / 9, atol=1e-9)          # even, pieces <= 20 m
+    np.testing.assert_allclose(spacing, 50 / 3 / 9, atol=1e-9)  # even, pieces <= 20 m
     np.testing.assert_allclose(pts[0, 0], [0, 0])
     np.testing.assert_allclose(pts[2, -1], [50, 0])
-    np.testing.assert_allclose(pts[3, :, 0], np.linspace(0, 3, 10))     # short piece: all P points
+    np.testing.assert_allclose(pts[3, :, 0], np.linspace(0, 3, 10))  # short piece: all P points
     assert valid[:4].all() and valid[5].all()
     assert valid[4, 0] and not valid[4, 1:].any() and (pts[4] == [7, 7]).all()
     np.testing.assert_allclose(pts[5, :, 0], np.linspace(1, 2, 10))
 
 
 def test_map_type_mapping():
-    cases = {(MapKind.ROAD_LINE, "ROAD_LINE_BROKEN_SINGLE_WHITE"): "ROAD_LINE_BROKEN_WHITE",
-             (MapKind.ROAD_LINE, "ROAD_LINE_SOLID_DOUBLE_WHITE"): "ROAD_LINE_SOLID_WHITE",
-             (MapKind.ROAD_LINE, "ROAD_LINE_BROKEN_DOUBLE_YELLOW"): "ROAD_LINE_BROKEN_YELLOW",
-             (MapKind.ROAD_LINE, "ROAD_LINE_PASSING_DOUBLE_YELLOW"): "ROAD_LINE_SOLID_YELLOW",
-             (MapKind.ROAD_LINE, "UNKNOWN_LINE"): "ROAD_LINE_UNKNOWN",
-             (MapKind.LANE, "LANE_SURFACE_STREET"): "LANE_SURFACE_STREET",
-             (MapKind.LANE, "LANE_UNKNOWN"): "LANE_UNKNOWN",
-             (MapKind.ROAD_EDGE, "ROAD_EDGE_MEDIAN"): "ROAD_EDGE_MEDIAN",
-             (MapKind.CROSSWALK, "CROSSWALK"): "CROSSWALK", (MapKind.UNKNOWN, "UNKNOWN"): "UNKNOWN"}
+    cases = {
+        (MapKind.ROAD_LINE, "ROAD_LINE_BROKEN_SINGLE_WHITE"): "ROAD_LINE_BROKEN_WHITE",
+        (MapKind.ROAD_LINE, "ROAD_LINE_SOLID_DOUBLE_WHITE"): "ROAD_LINE_SOLID_WHITE",
+        (MapKind.ROAD_LINE, "ROAD_LINE_BROKEN_DOUBLE_YELLOW"): "ROAD_LINE_BROKEN_YELLOW",
+        (MapKind.ROAD_LINE, "ROAD_LINE_PASSING_DOUBLE_YELLOW"): "ROAD_LINE_SOLID_YELLOW",
+        (MapKind.ROAD_LINE, "UNKNOWN_LINE"): "ROAD_LINE_UNKNOWN",
+        (MapKind.LANE, "LANE_SURFACE_STREET"): "LANE_SURFACE_STREET",
+        (MapKind.LANE, "LANE_UNKNOWN"): "LANE_UNKNOWN",
+        (MapKind.ROAD_EDGE, "ROAD_EDGE_MEDIAN"): "ROAD_EDGE_MEDIAN",
+        (MapKind.CROSSWALK, "CROSSWALK"): "CROSSWALK",
+        (MapKind.UNKNOWN, "UNKNOWN"): "UNKNOWN",
+    }
     for (kind, name), expected in cases.items():
         assert MAP_TYPES[map_type_index(kind, name)] == expected
 

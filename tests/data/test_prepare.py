@@ -1,4 +1,5 @@
 """`hpp prepare` → shards → ShardDataset; resume, --shard, bad inputs."""
+
 from __future__ import annotations
 
 import collections
@@ -34,8 +35,21 @@ def prepared(tmp_path_factory, inputs):
     foreign = bad_dir / "foreign.pkl"
     foreign.write_bytes(pickle.dumps(collections.OrderedDict(tracks={}, metadata={})))  # a foreign class
     out = tmp_path_factory.mktemp("prepared")
-    code = main(["prepare", "--preset", PRESET, "--data", *map(str, inputs), str(bad_dir), "--out", str(out),
-                 "--workers", "2", "--no-progress"])
+    code = main(
+        [
+            "prepare",
+            "--preset",
+            PRESET,
+            "--data",
+            *map(str, inputs),
+            str(bad_dir),
+            "--out",
+            str(out),
+            "--workers",
+            "2",
+            "--no-progress",
+        ]
+    )
     return out, code, truncated, foreign
 
 
@@ -101,8 +115,20 @@ def test_shard_cli_partition(tmp_path, inputs):
     outs = []
     for k in range(2):
         out = tmp_path / f"k{k}"
-        main(["prepare", "--preset", PRESET, "--data", *map(str, inputs[:2]), "--out", str(out),
-              "--shard", f"{k}/2", "--no-progress"])
+        main(
+            [
+                "prepare",
+                "--preset",
+                PRESET,
+                "--data",
+                *map(str, inputs[:2]),
+                "--out",
+                str(out),
+                "--shard",
+                f"{k}/2",
+                "--no-progress",
+            ]
+        )
         outs.append({s.name for s in finished_shards(out)})
     assert len(outs[0]) == len(outs[1]) == 1 and outs[0].isdisjoint(outs[1])
 

@@ -1,4 +1,5 @@
 """BEV rasters: geometry of the grid, the Waymo occupancy/flow definition, real scenarios."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -24,8 +25,9 @@ from hpp.data.scenario import HEADING, MapFeature, MapKind, ObjectType, Scenario
 # ---------------------------------------------------------------------------------------------
 
 
-def synthetic(tracks: list[dict], num_steps: int = 91, current_index: int = 10,
-              map_features: tuple[MapFeature, ...] = ()) -> Scenario:
+def synthetic(
+    tracks: list[dict], num_steps: int = 91, current_index: int = 10, map_features: tuple[MapFeature, ...] = ()
+) -> Scenario:
     """A controlled scenario: each track is ``{x, y, heading, length, width, type, valid}`` with
     per-step arrays (or scalars) for x/y/heading and a (T,) bool ``valid``."""
     n = len(tracks)
@@ -42,11 +44,22 @@ def synthetic(tracks: list[dict], num_steps: int = 91, current_index: int = 10,
         valid[i] = tr.get("valid", np.ones(num_steps, bool))
         types[i] = tr.get("type", int(ObjectType.VEHICLE))
     return Scenario(
-        scenario_id="synthetic", dataset="synthetic", source="", timestamps=np.arange(num_steps) * 0.1,
-        dt=0.1, current_index=current_index, sdc_index=0, track_ids=tuple(str(i) for i in range(n)),
-        object_types=types, states=states, valid=valid, tracks_to_predict=np.zeros(0, np.int64),
-        objects_of_interest=np.zeros(0, np.int64), map_features=map_features,
-        traffic_lights=TrafficLights.empty(num_steps))
+        scenario_id="synthetic",
+        dataset="synthetic",
+        source="",
+        timestamps=np.arange(num_steps) * 0.1,
+        dt=0.1,
+        current_index=current_index,
+        sdc_index=0,
+        track_ids=tuple(str(i) for i in range(n)),
+        object_types=types,
+        states=states,
+        valid=valid,
+        tracks_to_predict=np.zeros(0, np.int64),
+        objects_of_interest=np.zeros(0, np.int64),
+        map_features=map_features,
+        traffic_lights=TrafficLights.empty(num_steps),
+    )
 
 
 def ego_pose_of(scenario: Scenario, row: int, t: int) -> np.ndarray:
@@ -56,7 +69,7 @@ def ego_pose_of(scenario: Scenario, row: int, t: int) -> np.ndarray:
 
 def slots(cfg, *rows: int) -> np.ndarray:
     out = np.full(cfg.num_agents, -1, np.int64)
-    out[:len(rows)] = rows
+    out[: len(rows)] = rows
     return out
 
 
@@ -65,7 +78,7 @@ def nearest_rows(scenario: Scenario, t: int, cfg) -> np.ndarray:
     dist = np.hypot(*(scenario.states[:, t, :2] - scenario.states[ego, t, :2]).T)
     dist[~scenario.valid[:, t]] = np.inf
     dist[ego] = np.inf
-    order = [int(i) for i in np.argsort(dist)[:cfg.num_agents - 1] if np.isfinite(dist[i])]
+    order = [int(i) for i in np.argsort(dist)[: cfg.num_agents - 1] if np.isfinite(dist[i])]
     return slots(cfg, ego, *order)
 
 
@@ -154,8 +167,7 @@ def test_agent_ahead_lands_in_the_right_cell():
     cfg = PLAN
     # Ego at world (50, -20) heading +y; the other vehicle 10 m ahead of it, same heading.
     ego_pose = np.array([50.0, -20.0, np.pi / 2])
-    scenario = synthetic([{"x": 50.0, "y": -20.0, "heading": np.pi / 2},
-                          {"x": 50.0, "y": -10.0, "heading": np.pi / 2}])
+    scenario = synthetic([{"x": 50.0, "y": -20.0, "heading": np.pi / 2}, {"x": 50.0, "y": -10.0, "heading": np.pi / 2}])
     out = rasterize_sample(scenario, 10, ego_pose, slots(cfg, 0, 1), cfg)
     occ = out["occ_observed"][0]
     assert occ[cfg.ego_row - int(10 * cfg.pixels_per_meter), cfg.ego_col]
@@ -169,11 +181,11 @@ def test_agent_ahead_lands_in_the_right_cell():
 
 
 def test_ego_sits_at_the_ego_cell_heading_up():
-    cfg = get_data_config("womd_occflow")            # includes the ego in the ground truth
+    cfg = get_data_config("womd_occflow")  # includes the ego in the ground truth
     heading = 0.7
     scenario = synthetic([{"x": 5.0, "y": 7.0, "heading": heading}])
     out = rasterize_sample(scenario, 10, np.array([5.0, 7.0, heading]), slots(cfg, 0), cfg)
-    now = out["flow_origin_occupancy"][0]            # the current step
+    now = out["flow_origin_occupancy"][0]  # the current step
     rows, cols = np.nonzero(now)
     np.testing.assert_allclose([rows.mean(), cols.mean()], [cfg.ego_row, cfg.ego_col], atol=0.5)
     assert np.ptp(rows) + 1 == pytest.approx(4.5 * cfg.pixels_per_meter, abs=1.5)
@@ -187,7 +199,7 @@ def test_ego_sits_at_the_ego_cell_heading_up():
 def test_observed_occluded_split():
     num_steps = 91
     late = np.zeros(num_steps, bool)
-    late[30:] = True                                   # appears 2 s after the current step
+    late[30:] = True  # appears 2 s after the current step
     scenario = synthetic([{}, {"x": 10.0}, {"x": -10.0, "y": 8.0, "valid": late}])
     cfg = PLAN
     out = rasterize_sample(scenario, 10, np.zeros(3), slots(cfg, 0, 1, 2), cfg)
@@ -208,7 +220,7 @@ def test_observed_occluded_split():
 
 def test_flow_of_a_straight_moving_agent():
     # Ego parked at the origin facing +x; the other agent drives +x at 10 m/s from x = -20 m.
-    cfg = PLAN                                        # ppm 2, flow interval 5 steps = 0.5 s
+    cfg = PLAN  # ppm 2, flow interval 5 steps = 0.5 s
     t = np.arange(91) * 0.1
     scenario = synthetic([{}, {"x": -20.0 + 10.0 * (t - 1.0), "y": 6.0}])
     out = rasterize_sample(scenario, 10, np.zeros(3), slots(cfg, 0, 1), cfg)
@@ -264,8 +276,13 @@ def test_input_raster_excludes_the_ego_and_draws_the_map():
     lane = MapFeature("1", MapKind.LANE, "LANE_SURFACE_STREET", np.array([[-50.0, 0.0, 0], [50.0, 0.0, 0]]))
     edge = MapFeature("2", MapKind.ROAD_EDGE, "ROAD_EDGE_BOUNDARY", np.array([[-50.0, 6.0, 0], [50.0, 6.0, 0]]))
     line = MapFeature("3", MapKind.ROAD_LINE, "ROAD_LINE_BROKEN_WHITE", np.array([[0.0, -3.0, 0], [20.0, -3.0, 0]]))
-    walk = MapFeature("4", MapKind.CROSSWALK, "CROSSWALK",
-                      np.array([[10.0, -5.0, 0], [14.0, -5.0, 0], [14.0, 5.0, 0], [10.0, 5.0, 0]]), is_polygon=True)
+    walk = MapFeature(
+        "4",
+        MapKind.CROSSWALK,
+        "CROSSWALK",
+        np.array([[10.0, -5.0, 0], [14.0, -5.0, 0], [14.0, 5.0, 0], [10.0, 5.0, 0]]),
+        is_polygon=True,
+    )
     scenario = synthetic([{}, {"x": -10.0}], map_features=(lane, edge, line, walk))
     out = rasterize_sample(scenario, 10, np.zeros(3), slots(cfg, 0, 1), cfg)
     bev = out["bev_raster"]
@@ -278,7 +295,7 @@ def test_input_raster_excludes_the_ego_and_draws_the_map():
     edges = bev[names.index("road_edges")]
     assert edges[:, cfg.ego_col - 12].all() and edges.sum() == cfg.grid_height
     lines = bev[names.index("road_lines")]
-    assert lines[cfg.ego_row - 40:cfg.ego_row + 1, cfg.ego_col + 6].all() and lines.sum() == 41
+    assert lines[cfg.ego_row - 40 : cfg.ego_row + 1, cfg.ego_col + 6].all() and lines.sum() == 41
     walks = bev[names.index("crosswalks")]
     # A 4 x 10 m rectangle: (8+1) x (20+1) cells with the outline.
     assert walks.sum() == 9 * 21
@@ -305,8 +322,14 @@ def test_malformed_inputs_raise():
 # Real scenarios.
 # ---------------------------------------------------------------------------------------------
 
-EXPECTED_DTYPES = {"bev_raster": np.float32, "occ_agents": np.bool_, "occ_observed": np.bool_,
-                   "occ_occluded": np.bool_, "flow": np.float32, "flow_origin_occupancy": np.bool_}
+EXPECTED_DTYPES = {
+    "bev_raster": np.float32,
+    "occ_agents": np.bool_,
+    "occ_observed": np.bool_,
+    "occ_occluded": np.bool_,
+    "flow": np.float32,
+    "flow_origin_occupancy": np.bool_,
+}
 
 
 @pytest.mark.parametrize("preset", sorted(DATA_PRESETS))
@@ -314,8 +337,14 @@ def test_shapes_dtypes_per_preset_on_real_data(womd_pickles, preset):
     cfg = get_data_config(preset)
     scenario, t, rows, out = real_sample(womd_pickles[1], cfg)
     h, w, f, a = cfg.grid_height, cfg.grid_width, cfg.num_occupancy_frames, cfg.num_agents
-    shapes = {"bev_raster": (bev_channels(cfg), h, w), "occ_agents": (f, h, w, a), "occ_observed": (f, h, w),
-              "occ_occluded": (f, h, w), "flow": (f, h, w, 2), "flow_origin_occupancy": (f, h, w)}
+    shapes = {
+        "bev_raster": (bev_channels(cfg), h, w),
+        "occ_agents": (f, h, w, a),
+        "occ_observed": (f, h, w),
+        "occ_occluded": (f, h, w),
+        "flow": (f, h, w, 2),
+        "flow_origin_occupancy": (f, h, w),
+    }
     assert set(out) == set(shapes)
     for key, shape in shapes.items():
         assert out[key].shape == shape, key
@@ -349,9 +378,9 @@ def test_real_vehicle_areas_and_positions(womd_pickles):
             r, c = ego_to_grid(centre, cfg)
             margin = 0.5 * np.hypot(length, width) * cfg.pixels_per_meter + 1
             if not (margin <= r < cfg.grid_height - margin and margin <= c < cfg.grid_width - margin):
-                continue                                # cut by the grid edge
+                continue  # cut by the grid edge
             inst = out["occ_agents"][0, :, :, slot]
-            assert inst[r, c], (path.name, slot)          # the centre cell is covered
+            assert inst[r, c], (path.name, slot)  # the centre cell is covered
             heading = scenario.states[row, step, HEADING] - pose[2]
             low, high = cell_bounds(length, width, heading, cfg.pixels_per_meter)
             assert low <= inst.sum() <= high, (path.name, slot, inst.sum(), low, high)
@@ -365,8 +394,14 @@ def test_real_ego_is_at_its_cell(womd_pickles):
     scenario, t, rows, out = real_sample(womd_pickles[0], cfg)
     now = out["flow_origin_occupancy"][0]
     assert now[cfg.ego_row, cfg.ego_col]
-    ego_box = box_points(np.zeros((1, 2)), np.zeros(1), scenario.states[rows[0], t, 3],
-                         scenario.states[rows[0], t, 4], cfg.box_points_length, cfg.box_points_width)
+    ego_box = box_points(
+        np.zeros((1, 2)),
+        np.zeros(1),
+        scenario.states[rows[0], t, 3],
+        scenario.states[rows[0], t, 4],
+        cfg.box_points_length,
+        cfg.box_points_width,
+    )
     r, c = ego_to_grid(ego_box[0], cfg)
     assert now[r, c].all()
     # The ego's future is its own slot; the real ego drives forward: frame 0 is mostly ahead.
@@ -385,20 +420,25 @@ def reference_rasters(scenario: Scenario, t: int, pose: np.ndarray, rows: np.nda
             return None
         s = scenario.states[track, step]
         centre = world_to_ego(s[:2], pose)[None]
-        pts = box_points(centre, np.array([s[HEADING] - pose[2]]), s[3], s[4],
-                         cfg.box_points_length, cfg.box_points_width)[0]
+        pts = box_points(
+            centre, np.array([s[HEADING] - pose[2]]), s[3], s[4], cfg.box_points_length, cfg.box_points_width
+        )[0]
         return ego_to_grid(pts, cfg)
 
-    out = {"occ_observed": np.zeros((nf, h, w), bool), "occ_occluded": np.zeros((nf, h, w), bool),
-           "flow_origin_occupancy": np.zeros((nf, h, w), bool),
-           "occ_agents": np.zeros((nf, h, w, cfg.num_agents), bool)}
+    out = {
+        "occ_observed": np.zeros((nf, h, w), bool),
+        "occ_occluded": np.zeros((nf, h, w), bool),
+        "flow_origin_occupancy": np.zeros((nf, h, w), bool),
+        "occ_agents": np.zeros((nf, h, w, cfg.num_agents), bool),
+    }
     flow_sum, flow_n = np.zeros((nf, h, w, 2)), np.zeros((nf, h, w))
     for k, frame in enumerate(cfg.occupancy_frames):
         step = t + frame * cfg.step_stride
         origin = step - cfg.flow_interval * cfg.step_stride
         for track in range(scenario.num_tracks):
             gt = int(scenario.object_types[track]) in cfg.occupancy_types and (
-                cfg.occupancy_include_ego or track != ego)
+                cfg.occupancy_include_ego or track != ego
+            )
             now = cells(track, step)
             slot = np.nonzero(rows == track)[0]
             if now is not None:

@@ -1,4 +1,5 @@
 """Readers on the real shared data, and every bad-input case the issue names."""
+
 from __future__ import annotations
 
 import json
@@ -93,7 +94,7 @@ def test_length_crc_corruption(womd_tfrecords, tmp_path):
 def test_truncated_record(womd_tfrecords, tmp_path, cut):
     src = womd_tfrecords[0].read_bytes()
     path = tmp_path / "cut.tfrecord"
-    path.write_bytes(src[:cut] if cut > 0 else src[:len(src) + cut])
+    path.write_bytes(src[:cut] if cut > 0 else src[: len(src) + cut])
     with pytest.raises(RecordFramingError, match="truncated") as info:
         list(read_scenarios(path))
     assert info.value.record == 0 and info.value.offset == 0 and str(path) in str(info.value)
@@ -148,6 +149,7 @@ def test_missing_sdc(womd_pickles, tmp_path):
     def edit(d):
         d["metadata"]["sdc_id"] = "no-such-track"
         d["metadata"].pop("sdc_track_index", None)
+
     path = _rewrite(womd_pickles[0], tmp_path / "nosdc.pkl", edit)
     with pytest.raises(ScenarioContentError, match="missing sdc") as info:
         read_scenarionet(path)
@@ -159,6 +161,7 @@ def test_nan_state(womd_pickles, tmp_path):
         track = next(iter(d["tracks"].values()))
         step = int(np.flatnonzero(track["state"]["valid"])[0])
         track["state"]["position"][step, 0] = np.nan
+
     path = _rewrite(womd_pickles[0], tmp_path / "nan.pkl", edit)
     with pytest.raises(ScenarioContentError, match="non-finite"):
         read_scenarionet(path)
@@ -173,8 +176,17 @@ def test_empty_map(womd_pickles, tmp_path):
 def test_inspect_json_keys(womd_tfrecords, capsys):
     assert hpp_main(["inspect", "--json", str(womd_tfrecords[0])]) == 0
     records = json.loads(capsys.readouterr().out)
-    assert set(records[0]) == {"scenario_id", "dataset", "num_tracks", "num_steps", "dt", "current_index",
-                               "sdc_index", "map_feature_counts", "num_traffic_light_steps"}
+    assert set(records[0]) == {
+        "scenario_id",
+        "dataset",
+        "num_tracks",
+        "num_steps",
+        "dt",
+        "current_index",
+        "sdc_index",
+        "map_feature_counts",
+        "num_traffic_light_steps",
+    }
     assert records[0]["num_tracks"] == 83 and records[0]["num_traffic_light_steps"] == 91
 
 
@@ -192,7 +204,17 @@ def test_descriptor_matches_proto(tmp_path):
     pytest.importorskip("grpc_tools")
     proto_dir = REPO / "hpp" / "data" / "proto"
     out = tmp_path / "fresh.desc"
-    subprocess.run([sys.executable, "-m", "grpc_tools.protoc", f"-I{proto_dir}", f"--descriptor_set_out={out}",
-                    str(proto_dir / "womd_scenario.proto")], check=True)
-    assert out.read_bytes() == (proto_dir / "womd_scenario.desc").read_bytes(), \
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "grpc_tools.protoc",
+            f"-I{proto_dir}",
+            f"--descriptor_set_out={out}",
+            str(proto_dir / "womd_scenario.proto"),
+        ],
+        check=True,
+    )
+    assert out.read_bytes() == (proto_dir / "womd_scenario.desc").read_bytes(), (
         "womd_scenario.desc is stale: regenerate it (see hpp/data/proto/__init__.py)"
+    )

@@ -1,4 +1,5 @@
 """The resumable sampler/loader used by training (mid-epoch resume, rank partitions)."""
+
 from __future__ import annotations
 
 import torch

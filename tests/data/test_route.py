@@ -1,4 +1,5 @@
 """Reference route, goal and ego status on real WOMD scenarios."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -84,8 +85,9 @@ def test_goal_and_ego_status(routes):
 def test_fallback_without_lanes(womd_pickles):
     scenario = read_scenarionet(womd_pickles[8])
     c, e = sample_indices(scenario, CFG)[0]
-    no_lanes = dataclasses.replace(scenario, map_features=tuple(
-        f for f in scenario.map_features if f.kind != MapKind.LANE))
+    no_lanes = dataclasses.replace(
+        scenario, map_features=tuple(f for f in scenario.map_features if f.kind != MapKind.LANE)
+    )
     reset_route_source_counts()
     route = build_route(no_lanes, c, e, CFG)
     assert route.source == "trajectory" and route_source_counts()["trajectory"] == 1

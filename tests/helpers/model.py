@@ -2,6 +2,7 @@
 ``build_sample`` + ``collate``, sample 0 from a scenario with fewer tracks than agent slots, so
 padding is present) and ``random_batch`` (same contract, random values, for tests that vary sizes
 freely); ``shared_state`` copies weights between two configs of one network."""
+
 from __future__ import annotations
 
 import math
@@ -23,7 +24,7 @@ def random_batch(data_cfg: DataConfig, batch_size: int, seed: int) -> HPPBatch:
     f32 = np.float32
 
     n_valid = g.integers(max(2, N // 2), N + 1, size=B)
-    n_valid[0] = N - 1 if N > 2 else N          # sample 0: exactly one padded agent slot
+    n_valid[0] = N - 1 if N > 2 else N  # sample 0: exactly one padded agent slot
     agent_valid = np.arange(N)[None] < n_valid[:, None]
     agent_type = np.where(agent_valid, g.integers(1, NUM_AGENT_TYPES - 1, size=(B, N)), 0)
     agent_type[:, 0] = 1
@@ -99,27 +100,52 @@ def random_batch(data_cfg: DataConfig, batch_size: int, seed: int) -> HPPBatch:
 
     t = torch.from_numpy
     return HPPBatch(
-        agent_history=t(hist), agent_history_valid=t(hist_valid), agent_valid=t(agent_valid),
-        agent_type=t(agent_type.astype(np.int64)), agent_predict=t(agent_valid.copy()),
+        agent_history=t(hist),
+        agent_history_valid=t(hist_valid),
+        agent_valid=t(agent_valid),
+        agent_type=t(agent_type.astype(np.int64)),
+        agent_predict=t(agent_valid.copy()),
         agent_track_index=t(np.where(agent_valid, np.arange(N)[None], -1).astype(np.int64)),
-        agent_future=t(fut), agent_future_valid=t(fut_valid),
-        map_points=t(pts), map_point_valid=t(pt_valid), map_valid=t(map_valid),
-        map_type=t(map_type.astype(np.int64)), map_traffic_light=t(map_tl.astype(np.int64)),
-        map_speed_limit=t(map_speed), route=t(route), route_valid=t(r_valid),
-        route_speed_limit=t(route_speed), route_stop_s=t(stop_s), route_stop_valid=t(stop_valid),
-        goal=t(goal), ego_status=t(ego_status),
+        agent_future=t(fut),
+        agent_future_valid=t(fut_valid),
+        map_points=t(pts),
+        map_point_valid=t(pt_valid),
+        map_valid=t(map_valid),
+        map_type=t(map_type.astype(np.int64)),
+        map_traffic_light=t(map_tl.astype(np.int64)),
+        map_speed_limit=t(map_speed),
+        route=t(route),
+        route_valid=t(r_valid),
+        route_speed_limit=t(route_speed),
+        route_stop_s=t(stop_s),
+        route_stop_valid=t(stop_valid),
+        goal=t(goal),
+        ego_status=t(ego_status),
         ego_traffic_light=t(g.integers(0, len(TRAFFIC_LIGHT_STATES), size=B).astype(np.int64)),
-        bev_raster=t(bev), occ_agents=t(occ_agents), occ_observed=t(occ_observed),
-        occ_occluded=t(occ_occluded), flow=t(flow), flow_origin_occupancy=t(occ_observed.copy()),
-        ego_pose=t(np.zeros((B, 3))), current_index=t(np.full(B, 10, dtype=np.int64)),
-        scenario_id=[f"random-{seed}-{i}" for i in range(B)]).validate(data_cfg)
+        bev_raster=t(bev),
+        occ_agents=t(occ_agents),
+        occ_observed=t(occ_observed),
+        occ_occluded=t(occ_occluded),
+        flow=t(flow),
+        flow_origin_occupancy=t(occ_observed.copy()),
+        ego_pose=t(np.zeros((B, 3))),
+        current_index=t(np.full(B, 10, dtype=np.int64)),
+        scenario_id=[f"random-{seed}-{i}" for i in range(B)],
+    ).validate(data_cfg)
 
 
 #: A 5-track scenario (padding for every preset) and varied real scenes for the other samples.
 SMALL_SCENARIO = "sd_waymo_tfrecord-00001-of-01000_49.pkl"
-REAL_SCENARIOS = ("sd_waymo_2a1e44d405a6833f.pkl", "sd_waymo_1d71990efc3c6c0e.pkl", "sd_waymo_a3bb37c25ce56418.pkl",
-                  "sd_waymo_8a346109094cd5aa.pkl", "sd_waymo_1b076986122dc653.pkl", "sd_waymo_c403d5992cab9e0.pkl",
-                  "sd_waymo_4b60f9400a30ceaf.pkl", "sd_waymo_84fbf34a8b342c84.pkl")
+REAL_SCENARIOS = (
+    "sd_waymo_2a1e44d405a6833f.pkl",
+    "sd_waymo_1d71990efc3c6c0e.pkl",
+    "sd_waymo_a3bb37c25ce56418.pkl",
+    "sd_waymo_8a346109094cd5aa.pkl",
+    "sd_waymo_1b076986122dc653.pkl",
+    "sd_waymo_c403d5992cab9e0.pkl",
+    "sd_waymo_4b60f9400a30ceaf.pkl",
+    "sd_waymo_84fbf34a8b342c84.pkl",
+)
 
 
 def real_batch(root, data_cfg: DataConfig, batch_size: int, seed: int) -> HPPBatch:
@@ -127,6 +153,7 @@ def real_batch(root, data_cfg: DataConfig, batch_size: int, seed: int) -> HPPBat
     from hpp.data.features import build_sample
     from hpp.data.readers import read_scenarionet
     from hpp.data.sampling import sample_indices
+
     names = [SMALL_SCENARIO] + [REAL_SCENARIOS[(seed + i) % len(REAL_SCENARIOS)] for i in range(batch_size - 1)]
     samples = []
     for name in names:
@@ -141,5 +168,6 @@ def shared_state(src: torch.nn.Module, dst: torch.nn.Module) -> None:
     """Copy into ``dst`` every parameter/buffer of ``src`` with the same name and shape (the
     rest of ``dst`` keeps its init): two configs of one network compared with equal weights."""
     own = dst.state_dict()
-    dst.load_state_dict({k: v for k, v in src.state_dict().items()
-                         if k in own and own[k].shape == v.shape}, strict=False)
+    dst.load_state_dict(
+        {k: v for k, v in src.state_dict().items() if k in own and own[k].shape == v.shape}, strict=False
+    )

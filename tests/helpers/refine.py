@@ -1,4 +1,5 @@
 """Shared scenes for the refinement tests and benchmarks (small, fast, deterministic)."""
+
 from __future__ import annotations
 
 from dataclasses import fields
@@ -11,17 +12,26 @@ from hpp.refine import RefineContext, refine_plan
 CONTEXT_FIELDS = {f.name for f in fields(RefineContext)}
 
 
-def straight_scene(B: int = 1, T: int = 30, dt: float = 0.1, ego_speed: float = 10.0,
-                   lead_x0: float = 12.0, lead_speed: float = 4.0, lead_y: float = 0.4,
-                   num_agents: int = 3, num_modes: int = 6, route_points: int = 80,
-                   dtype=torch.float32) -> dict:
+def straight_scene(
+    B: int = 1,
+    T: int = 30,
+    dt: float = 0.1,
+    ego_speed: float = 10.0,
+    lead_x0: float = 12.0,
+    lead_speed: float = 4.0,
+    lead_y: float = 0.4,
+    num_agents: int = 3,
+    num_modes: int = 6,
+    route_points: int = 80,
+    dtype=torch.float32,
+) -> dict:
     """A straight road along +x: the ego plan drives on at ``ego_speed`` through a slower
     predicted vehicle ahead in the lane (agent 1); agent 2 is far away. Returns refine_plan
     keyword arguments."""
     t = torch.arange(1, T + 1, dtype=dtype) * dt
     plan = torch.stack((ego_speed * t, torch.zeros_like(t)), -1)[None].repeat(B, 1, 1)
     pred = torch.zeros(B, num_agents, num_modes, T, 2, dtype=dtype)
-    pred[:, 0, :, :, 0] = ego_speed * t                        # the ego's own prediction
+    pred[:, 0, :, :, 0] = ego_speed * t  # the ego's own prediction
     pred[:, 1, :, :, 0] = lead_x0 + lead_speed * t
     pred[:, 1, :, :, 1] = lead_y
     pred[:, 2:, :, :, 0] = -60.0
@@ -33,10 +43,16 @@ def straight_scene(B: int = 1, T: int = 30, dt: float = 0.1, ego_speed: float = 
     route[..., 4] = rx
     route_valid = torch.ones(B, route_points, dtype=torch.bool)
     ego_status = torch.tensor([[ego_speed, 0.0, ego_speed, 0.0, 0.0]], dtype=dtype).repeat(B, 1)
-    return dict(plan=plan, predictions=pred, scores=scores, agent_valid=agent_valid,
-                route=route, route_valid=route_valid,
-                route_speed_limit=torch.full((B, route_points), ego_speed, dtype=dtype),
-                ego_status=ego_status)
+    return dict(
+        plan=plan,
+        predictions=pred,
+        scores=scores,
+        agent_valid=agent_valid,
+        route=route,
+        route_valid=route_valid,
+        route_speed_limit=torch.full((B, route_points), ego_speed, dtype=dtype),
+        ego_status=ego_status,
+    )
 
 
 def scene_context(scene: dict) -> RefineContext:
@@ -54,10 +70,9 @@ def refine_scene(scene: dict, **kwargs):
     return refine_plan(plan, context, **rest)
 
 
-def min_distance_to_agent(plan: torch.Tensor, predictions: torch.Tensor, agent: int = 1
-                          ) -> torch.Tensor:
+def min_distance_to_agent(plan: torch.Tensor, predictions: torch.Tensor, agent: int = 1) -> torch.Tensor:
     """``(B,)`` smallest same-step distance between the plan and any mode of ``agent``."""
     T = plan.shape[1]
-    modes = predictions[:, agent, :, :T]                       # (B, M, T, 2)
+    modes = predictions[:, agent, :, :T]  # (B, M, T, 2)
     d = (plan[:, None, :, :2] - modes).norm(dim=-1)
     return d.flatten(1).min(dim=1).values

@@ -1,4 +1,5 @@
 """Tests of the HPP building blocks."""
+
 from __future__ import annotations
 
 import torch
@@ -28,11 +29,11 @@ def test_window_cell_mask_plain_and_shifted():
     plain = window_cell_mask(8, 8, 4, 0)
     assert plain.shape == (4, 16, 16) and plain.all()
     shifted = window_cell_mask(8, 8, 4, 2)
-    assert shifted[0].all()                       # the interior window is one region
-    assert not shifted[-1].all()                  # the wrapped corner window is split
-    padded = window_cell_mask(6, 6, 4, 0)         # padded to 8x8; padded cells are never keys
+    assert shifted[0].all()  # the interior window is one region
+    assert not shifted[-1].all()  # the wrapped corner window is split
+    padded = window_cell_mask(6, 6, 4, 0)  # padded to 8x8; padded cells are never keys
     assert padded.shape == (4, 16, 16)
-    assert padded[3].sum(-1).max() == 4           # bottom-right window: 2x2 real cells
+    assert padded[3].sum(-1).max() == 4  # bottom-right window: 2x2 real cells
 
 
 def test_mha_fully_masked_rows_are_zero_and_keys_masked():
@@ -97,9 +98,9 @@ def test_deformable_attention_samples_near_reference():
     ref = torch.zeros(1, 3, 2, 2)
     base = att(q, value, ref)
     value2 = value.clone()
-    value2[..., 0, 0] = 5.0                      # far from the centre reference: no effect
+    value2[..., 0, 0] = 5.0  # far from the centre reference: no effect
     torch.testing.assert_close(att(q, value2, ref), base)
-    value2[..., 7:9, 7:9] = 5.0                  # at the centre: changes the output
+    value2[..., 7:9, 7:9] = 5.0  # at the centre: changes the output
     assert not torch.allclose(att(q, value2, ref), base)
     (att(q, value2, ref + 0.1).sum()).backward()
     assert att.offsets.weight.grad is None or torch.isfinite(att.offsets.weight.grad).all()

@@ -1,4 +1,5 @@
 """Each loss term against a hand computation, with masked steps and padded agents."""
+
 from __future__ import annotations
 
 import math
@@ -115,12 +116,12 @@ def test_occupancy_loss_per_frame_mask_drops_exactly_those_masks():
     logits = torch.randn(1, 2, 4, 4, 2)
     target = torch.zeros(1, 2, 4, 4, 2, dtype=torch.bool)
     target[0, :, 1, 1, :] = True
-    frame_valid = torch.tensor([[[True, True], [True, False]]])        # agent 1 unknown at frame 1
+    frame_valid = torch.tensor([[[True, True], [True, False]]])  # agent 1 unknown at frame 1
     loss = OccupancyLoss()(logits, target, frame_valid)
     changed = logits.clone()
-    changed[0, 1, :, :, 1] = 100.0                                      # the dropped mask
+    changed[0, 1, :, :, 1] = 100.0  # the dropped mask
     assert torch.allclose(loss, OccupancyLoss()(changed, target, frame_valid))
-    rows = [(0, 0), (0, 1), (1, 0)]                                     # (frame, agent) kept
+    rows = [(0, 0), (0, 1), (1, 0)]  # (frame, agent) kept
     flat_logits = torch.stack([logits[0, f, :, :, a].flatten() for f, a in rows])
     flat_target = torch.stack([target[0, f, :, :, a].flatten() for f, a in rows])
     keep = torch.ones(3, dtype=torch.bool)
@@ -130,10 +131,12 @@ def test_occupancy_loss_per_frame_mask_drops_exactly_those_masks():
 
 def test_hpp_loss_skips_occupancy_frames_whose_state_is_unknown():
     future_valid = torch.ones(1, 3, 6, dtype=torch.bool)
-    future_valid[0, 1, 3] = False                 # agent 1 unknown at future step 4 (frame 1)
-    batch = SimpleNamespace(agent_valid=torch.tensor([[True, True, False]]),
-                            agent_future_valid=future_valid,
-                            occ_agents=torch.zeros(1, 3, 4, 4, 3, dtype=torch.bool))
+    future_valid[0, 1, 3] = False  # agent 1 unknown at future step 4 (frame 1)
+    batch = SimpleNamespace(
+        agent_valid=torch.tensor([[True, True, False]]),
+        agent_future_valid=future_valid,
+        occ_agents=torch.zeros(1, 3, 4, 4, 3, dtype=torch.bool),
+    )
     mask = HPPLoss(occupancy_frames=(2, 4, 6))._occupancy_mask(batch)
     expected = torch.tensor([[[True, True, False], [True, False, False], [True, True, False]]])
     assert torch.equal(mask, expected)
@@ -173,10 +176,9 @@ def test_interaction_loss_equals_its_all_pairs_definition_with_its_gradient():
         previous = torch.randn(3, 7, 4, 9, 2, generator=g) * 4
         mask = torch.rand(3, 7, generator=g) > 0.3
         mask[0] = False
-        mask[0, 0] = True                                             # a sample with one agent
+        mask[0, 0] = True  # a sample with one agent
         ours = InteractionLoss()(current, previous, mask)
         reference = _all_pairs_interaction(current, previous, mask)
         torch.testing.assert_close(ours, reference)
         assert float(ours.detach()) > 0
-        torch.testing.assert_close(torch.autograd.grad(ours, current)[0],
-                                   torch.autograd.grad(reference, current)[0])
+        torch.testing.assert_close(torch.autograd.grad(ours, current)[0], torch.autograd.grad(reference, current)[0])

@@ -1,5 +1,6 @@
 """The reference environment (Waymo's official code on TensorFlow, ``.venv-ref``) for the
 cross-check tests: outside CI its absence skips them, in CI (CI=true) it fails them."""
+
 from __future__ import annotations
 
 import os

@@ -1,4 +1,5 @@
 """Scenario-level bootstrap: intervals reflect the number of scenarios, not of samples."""
+
 import numpy as np
 import pytest
 
@@ -19,12 +20,12 @@ def test_clustered_samples_give_the_width_of_their_scenarios():
 def test_many_independent_scenarios_and_nans():
     rng = np.random.default_rng(0)
     values = rng.normal(1.0, 1.0, 400)
-    values[::50] = np.nan                                      # not measured
+    values[::50] = np.nan  # not measured
     ids = [f"s{i}" for i in range(400)]
     out = scenario_bootstrap(values, ids)
     assert out["num_samples"] == 392
     assert out["low"] < np.nanmean(values) < out["high"]
-    assert 0.1 < out["high"] - out["low"] < 0.3                # ~ 4 / sqrt(392)
+    assert 0.1 < out["high"] - out["low"] < 0.3  # ~ 4 / sqrt(392)
     with pytest.raises(ValueError):
         scenario_bootstrap(values[:3], ids)
     empty = scenario_bootstrap([np.nan], ["x"])

@@ -1,4 +1,5 @@
 """Motion metrics: marginal vs joint, masks, ties, WOMD miss-threshold scaling, mAP, overlap."""
+
 from __future__ import annotations
 
 import math
@@ -129,8 +130,9 @@ def test_miss_threshold_scaling(speed, scale):
     for mode, expected_miss in ((0, 0.0), (1, 1.0)):
         scores = np.array([[1.0, 0.5]]) if mode == 0 else np.array([[0.5, 1.0]])
         p = pred[:, [mode]]
-        res = waymo_motion_metrics(p, scores[:, [mode]], gt, heading, valid, speed_arr, None,
-                                   measure_steps=[t - 1], thresholds=[(1.0, 2.0)])
+        res = waymo_motion_metrics(
+            p, scores[:, [mode]], gt, heading, valid, speed_arr, None, measure_steps=[t - 1], thresholds=[(1.0, 2.0)]
+        )
         assert res["miss_rate"][0] == expected_miss
 
 
@@ -141,16 +143,26 @@ def test_joint_miss_needs_all_agents():
     valid = np.ones((1, 2, t), bool)
     pred = np.zeros((1, 1, 2, t, 2))
     pred[0, 0, 1, :, 0] = 10.0  # second agent far off
-    res = waymo_motion_metrics(pred, np.ones((1, 1)), gt, heading, valid, np.full((1, 2), 20.0), None,
-                               measure_steps=[t - 1], thresholds=[(1.0, 2.0)])
+    res = waymo_motion_metrics(
+        pred,
+        np.ones((1, 1)),
+        gt,
+        heading,
+        valid,
+        np.full((1, 2), 20.0),
+        None,
+        measure_steps=[t - 1],
+        thresholds=[(1.0, 2.0)],
+    )
     assert res["miss_rate"] == [1.0]
     assert res["minFDE"] == [pytest.approx(5.0)]
 
 
 def test_map_first_match_true_positive_and_ties():
     # two objects; object A: modes (0.6 match, 0.4 match) -> TP then FP; object B: (0.7 miss)
-    assert average_precision(torch.tensor([0.6, 0.4, 0.7]), torch.tensor([True, False, False]), 2) \
-        == pytest.approx(0.5 * 0.5)
+    assert average_precision(torch.tensor([0.6, 0.4, 0.7]), torch.tensor([True, False, False]), 2) == pytest.approx(
+        0.5 * 0.5
+    )
     # tie: FP sorted before TP -> precision at the TP is 1/2
     assert average_precision(torch.tensor([0.5, 0.5]), torch.tensor([True, False]), 1) == pytest.approx(0.5)
     assert math.isnan(average_precision(torch.tensor([]), torch.tensor([], dtype=torch.bool), 0))
@@ -166,10 +178,24 @@ def test_map_dataset_accumulation_and_soft():
     scores = np.array([[0.8, 0.2], [0.6, 0.4]])
     types = torch.tensor([1, 1])
     m = WaymoMotionMetrics(measure_steps=[t - 1], thresholds=[(1.0, 2.0)])
-    m.update(torch.tensor(pred[:1]), torch.tensor(scores[:1]), torch.tensor(gt[:1]), torch.tensor(heading[:1]),
-             torch.tensor(valid[:1]), torch.full((1, 1), 5.0), types[:1])
-    m.update(torch.tensor(pred[1:]), torch.tensor(scores[1:]), torch.tensor(gt[1:]), torch.tensor(heading[1:]),
-             torch.tensor(valid[1:]), torch.full((1, 1), 5.0), types[1:])
+    m.update(
+        torch.tensor(pred[:1]),
+        torch.tensor(scores[:1]),
+        torch.tensor(gt[:1]),
+        torch.tensor(heading[:1]),
+        torch.tensor(valid[:1]),
+        torch.full((1, 1), 5.0),
+        types[:1],
+    )
+    m.update(
+        torch.tensor(pred[1:]),
+        torch.tensor(scores[1:]),
+        torch.tensor(gt[1:]),
+        torch.tensor(heading[1:]),
+        torch.tensor(valid[1:]),
+        torch.full((1, 1), 5.0),
+        types[1:],
+    )
     out = m.compute()
     # samples sorted 0.8 TP, 0.6 TP, 0.4 FP, 0.2 FP -> AP 1; soft mAP ignores the later matches
     assert float(out["mAP"].reshape(-1)[0]) == pytest.approx(1.0)
@@ -178,8 +204,15 @@ def test_map_dataset_accumulation_and_soft():
     pred2 = pred.copy()
     pred2[1, 1, 0, :, 1] += 10
     m.reset()
-    m.update(torch.tensor(pred2), torch.tensor(scores2), torch.tensor(gt), torch.tensor(heading),
-             torch.tensor(valid), torch.full((2, 1), 5.0), types)
+    m.update(
+        torch.tensor(pred2),
+        torch.tensor(scores2),
+        torch.tensor(gt),
+        torch.tensor(heading),
+        torch.tensor(valid),
+        torch.full((2, 1), 5.0),
+        types,
+    )
     out = m.compute()
     # normalised scores: 0.9 FP, 0.8 TP, 0.2 FP, 0.1 TP -> precisions 0, .5, .33, .5 -> monotone .5 .5 .5 .5
     assert float(out["mAP"].reshape(-1)[0]) == pytest.approx(0.5)
@@ -218,8 +251,10 @@ def test_official_waymo_motion_metrics(reference_env, tmp_path):
     breakdown (more cases in test_metrics_waymo_reference.py)."""
     from hpp.metrics.reference import motion_case, official_motion_table, run_reference
     from hpp.metrics.womd import WaymoMotionConfig, WaymoMotionInputs, womd_motion_metrics
-    config = WaymoMotionConfig(prediction_steps_per_second=10, track_future_samples=30,
-                               step_configurations=((14, 1.0, 2.0), (29, 1.0, 2.0)))
+
+    config = WaymoMotionConfig(
+        prediction_steps_per_second=10, track_future_samples=30, step_configurations=((14, 1.0, 2.0), (29, 1.0, 2.0))
+    )
     rng = np.random.default_rng(11)
     tg = config.num_track_steps
     gt = np.zeros((1, 2, tg, 7), np.float32)
@@ -231,12 +266,20 @@ def test_official_waymo_motion_metrics(reference_env, tmp_path):
     valid[0, 1, -3:] = False  # agent 1 not measurable at 3 s
     fut = gt[0][:, config.prediction_track_steps(), :2]  # (2, 30, 2)
     pred = fut[None, :, None, None] + rng.normal(0, 1.2, (1, 2, 3, 1, 30, 2)).cumsum(-2) * 0.1
-    inputs = WaymoMotionInputs.from_numpy(dict(
-        prediction_trajectory=pred.astype(np.float32), prediction_score=np.array([[[0.5, 0.3, 0.2]] * 2], np.float32),
-        ground_truth_trajectory=gt, ground_truth_is_valid=valid,
-        prediction_ground_truth_indices=np.array([[[0], [1]]]), prediction_ground_truth_indices_mask=np.ones((1, 2, 1), bool),
-        object_type=np.array([[1, 3]])))
-    official = official_motion_table(run_reference([motion_case("toy", inputs, config, tmp_path)], tmp_path)["toy"], config)
+    inputs = WaymoMotionInputs.from_numpy(
+        dict(
+            prediction_trajectory=pred.astype(np.float32),
+            prediction_score=np.array([[[0.5, 0.3, 0.2]] * 2], np.float32),
+            ground_truth_trajectory=gt,
+            ground_truth_is_valid=valid,
+            prediction_ground_truth_indices=np.array([[[0], [1]]]),
+            prediction_ground_truth_indices_mask=np.ones((1, 2, 1), bool),
+            object_type=np.array([[1, 3]]),
+        )
+    )
+    official = official_motion_table(
+        run_reference([motion_case("toy", inputs, config, tmp_path)], tmp_path)["toy"], config
+    )
     ours = womd_motion_metrics(inputs, config)
     assert set(ours) == set(official)
     for key, value in official.items():

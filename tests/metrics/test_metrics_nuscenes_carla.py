@@ -1,4 +1,5 @@
 """nuScenes planning (UniAD vs ST-P3/VAD), FIERY IoU/VPQ, ViP3D motion, CARLA driving score."""
+
 from __future__ import annotations
 
 import math
@@ -24,8 +25,13 @@ from hpp.metrics import (
 )
 
 CFG = get_data_config("nuscenes")
-GRID = dict(grid_height=CFG.grid_height, grid_width=CFG.grid_width, pixels_per_meter=CFG.pixels_per_meter,
-            ego_row=CFG.ego_row, ego_col=CFG.ego_col)
+GRID = dict(
+    grid_height=CFG.grid_height,
+    grid_width=CFG.grid_width,
+    pixels_per_meter=CFG.pixels_per_meter,
+    ego_row=CFG.ego_row,
+    ego_col=CFG.ego_col,
+)
 
 
 def test_uniad_vs_stp3_l2():
@@ -41,8 +47,9 @@ def test_uniad_vs_stp3_l2():
     # masked steps count 0 but stay in the denominator (UniAD)
     mask = np.ones((2, 6))
     mask[1] = 0
-    both = nuscenes_planning(np.concatenate([pred, pred]), np.concatenate([gt, gt]), mask,
-                             np.zeros((2, 6, 200, 200), bool), GRID, "uniad")
+    both = nuscenes_planning(
+        np.concatenate([pred, pred]), np.concatenate([gt, gt]), mask, np.zeros((2, 6, 200, 200), bool), GRID, "uniad"
+    )
     assert both["l2"] == pytest.approx([0.1, 0.2, 0.3])
 
 
@@ -151,8 +158,13 @@ def test_vip3d_motion_hungarian_and_epa():
     pred[1, :] = gt_xy[1] + np.array([0.0, 3.0])  # 3 m off: a miss
     pred_centre = np.array([[0.1, 0.0], [10.5, 0.0], [50.0, 50.0]])  # third is unmatched
     m = ViP3DMotion()
-    m.update(torch.tensor(pred), torch.tensor(pred_centre), torch.tensor(gt_xy), torch.tensor(gt_valid),
-             torch.tensor(gt_centre))
+    m.update(
+        torch.tensor(pred),
+        torch.tensor(pred_centre),
+        torch.tensor(gt_xy),
+        torch.tensor(gt_valid),
+        torch.tensor(gt_centre),
+    )
     out = m.compute()
     assert float(out["minADE"]) == pytest.approx(1.5)
     assert float(out["minFDE"]) == pytest.approx(1.5)

@@ -1,4 +1,5 @@
 """Waymo occupancy-flow metrics: Keras PR-AUC, soft IoU, EPE, warp, waypoint skipping."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -21,8 +22,9 @@ def keras_pr_auc_reference(pred: np.ndarray, true: np.ndarray, num_thresholds: i
     """Independent numpy port: explicit thresholds (``pred > thr``) and the Keras
     ``interpolate_pr_auc`` closed form, written from the formula (no bucketing)."""
     eps = 1e-7
-    thr = np.array([-eps] + [i / (num_thresholds - 1) for i in range(1, num_thresholds - 1)] + [1 + eps],
-                   dtype=np.float32)
+    thr = np.array(
+        [-eps] + [i / (num_thresholds - 1) for i in range(1, num_thresholds - 1)] + [1 + eps], dtype=np.float32
+    )
     p = np.clip(pred.astype(np.float32).ravel(), 0, 1)
     y = true.ravel() != 0
     above = p[None, :] > thr[:, None]
@@ -70,6 +72,7 @@ def test_auc_hand_values():
 
 def test_auc_is_not_sklearn_average_precision():
     from sklearn.metrics import average_precision_score, roc_auc_score
+
     rng = np.random.default_rng(3)
     true = rng.random(200) > 0.8
     pred = np.clip(true * 0.2 + rng.random(200) * 0.8, 0, 1)
@@ -112,8 +115,7 @@ def test_warp_matches_scipy_grid_constant(scale):
     origin = (rng.random((24, 20)) > 0.6).astype(float)
     flow = rng.normal(0, scale, (24, 20, 2))
     rows, cols = np.meshgrid(np.arange(24), np.arange(20), indexing="ij")
-    ref = map_coordinates(origin, [rows + flow[..., 1], cols + flow[..., 0]], order=1,
-                          mode="grid-constant", cval=0.0)
+    ref = map_coordinates(origin, [rows + flow[..., 1], cols + flow[..., 0]], order=1, mode="grid-constant", cval=0.0)
     assert np.abs(flow_warp(origin, flow).numpy() - ref).max() < 1e-9
 
 
@@ -141,8 +143,9 @@ def _scenario(k=3, h=8, w=8):
 def test_waypoint_skipping_and_mean():
     true_obs, true_occ, flow, origin = _scenario()
     pred = true_obs.astype(float)
-    res = occupancy_flow_metrics(pred, true_obs, true_occ, flow, origin,
-                                 pred_occluded=true_occ.astype(float), pred_flow=flow)
+    res = occupancy_flow_metrics(
+        pred, true_obs, true_occ, flow, origin, pred_occluded=true_occ.astype(float), pred_flow=flow
+    )
     # observed GT present at waypoints 0 and 2 only; a perfect prediction scores 1 on both
     assert res["num_waypoints_auc_observed"] == 2
     assert res["auc_observed"] == pytest.approx(1.0)
@@ -189,8 +192,13 @@ def test_metric_class_per_scenario_mean():
     empty = np.zeros_like(true_obs)
     for count_empty, expected in ((True, 0.5), (False, 1.0)):
         m = OccupancyFlowMetrics(count_empty_scenarios=count_empty)
-        m.update(torch.tensor(np.stack([true_obs, empty])), t(true_occ), t(flow), t(origin),
-                 torch.tensor(np.stack([true_obs, empty]).astype(float)))
+        m.update(
+            torch.tensor(np.stack([true_obs, empty])),
+            t(true_occ),
+            t(flow),
+            t(origin),
+            torch.tensor(np.stack([true_obs, empty]).astype(float)),
+        )
         assert float(m.compute()["auc_observed"]) == pytest.approx(expected)
 
 
@@ -199,20 +207,38 @@ def test_official_waymo_occupancy_metrics(reference_env, tmp_path):
     flow warp restated, see hpp/metrics/reference/waymo_official.py) on two random scenarios:
     ours per scenario, averaged, agrees to 1e-6 (more in test_metrics_waymo_reference.py)."""
     from hpp.metrics.reference import OCC_FIELD_KEYS, occupancy_case, run_reference
+
     rng = np.random.default_rng(7)
     shape = (2, 3, 16, 16)
     true_obs, true_occ = rng.random(shape) > 0.8, rng.random(shape) > 0.95
     true_obs[1, 1] = False  # one empty waypoint
     flow = rng.normal(0, 2, shape + (2,)) * true_obs[..., None]
     origin = rng.random(shape) > 0.7
-    arrays = dict(true_observed=true_obs, true_occluded=true_occ, true_flow=flow, flow_origin=origin,
-                  pred_observed=rng.random(shape), pred_occluded=rng.random(shape) * 0.3,
-                  pred_flow=flow + rng.normal(0, 0.5, flow.shape))
+    arrays = dict(
+        true_observed=true_obs,
+        true_occluded=true_occ,
+        true_flow=flow,
+        flow_origin=origin,
+        pred_observed=rng.random(shape),
+        pred_occluded=rng.random(shape) * 0.3,
+        pred_flow=flow + rng.normal(0, 0.5, flow.shape),
+    )
     official = run_reference([occupancy_case("occ", tmp_path, **arrays)], tmp_path)["occ"]["values"]
     m = OccupancyFlowMetrics()
-    m.update(*(torch.tensor(arrays[k], dtype=torch.float32) for k in ("true_observed", "true_occluded", "true_flow",
-                                                                       "flow_origin", "pred_observed",
-                                                                       "pred_occluded", "pred_flow")))
+    m.update(
+        *(
+            torch.tensor(arrays[k], dtype=torch.float32)
+            for k in (
+                "true_observed",
+                "true_occluded",
+                "true_flow",
+                "flow_origin",
+                "pred_observed",
+                "pred_occluded",
+                "pred_flow",
+            )
+        )
+    )
     ours = m.compute()
     for field, key in OCC_FIELD_KEYS.items():
         assert float(ours[key]) == pytest.approx(np.mean(official[field]), rel=1e-6, abs=1e-7), key

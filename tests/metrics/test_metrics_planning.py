@@ -1,4 +1,5 @@
 """Open-loop planning metrics (GameFormer / DIPP / OPGP) and closed-loop statistics."""
+
 from __future__ import annotations
 
 import math
@@ -32,8 +33,9 @@ def _straight(t=50, speed=10.0, dt=0.1, y=0.0):
 
 def test_circle_counts_by_length():
     xyh = torch.zeros(3, 1, 3, dtype=torch.float64)
-    centres, mask = circle_centres(xyh, torch.tensor([3.0, 5.0, 10.0], dtype=torch.float64),
-                                   torch.tensor([2.0, 2.0, 2.0], dtype=torch.float64))
+    centres, mask = circle_centres(
+        xyh, torch.tensor([3.0, 5.0, 10.0], dtype=torch.float64), torch.tensor([2.0, 2.0, 2.0], dtype=torch.float64)
+    )
     assert mask.sum(-1).tolist() == [2, 3, 5]
     # 10 m bus: centres at 0, +-(l-w)/2 = +-4, +-(l-w)/4 = +-2
     xs = sorted(centres[2, 0, mask[2], 0].tolist())
@@ -60,8 +62,13 @@ def test_collision_rate_metric():
     ego = torch.tensor(np.stack([_straight(), _straight()]))
     other = torch.tensor(np.stack([_straight(y=1.0), _straight(y=10.0)]))[:, None]
     m = CollisionRate()
-    m.update(ego, torch.tensor([[4.5, 2.0]] * 2), other, torch.tensor([[[4.5, 2.0]]] * 2),
-             torch.ones(2, 1, 50, dtype=torch.bool))
+    m.update(
+        ego,
+        torch.tensor([[4.5, 2.0]] * 2),
+        other,
+        torch.tensor([[[4.5, 2.0]]] * 2),
+        torch.ones(2, 1, 50, dtype=torch.bool),
+    )
     assert float(m.compute()) == pytest.approx(0.5)
 
 
@@ -103,12 +110,17 @@ def test_heading_from_plan():
 
 def test_occupancy_collision_raster():
     cfg = get_data_config("womd_planning")
-    grid = dict(grid_height=cfg.grid_height, grid_width=cfg.grid_width, pixels_per_meter=cfg.pixels_per_meter,
-                ego_row=cfg.ego_row, ego_col=cfg.ego_col)
+    grid = dict(
+        grid_height=cfg.grid_height,
+        grid_width=cfg.grid_width,
+        pixels_per_meter=cfg.pixels_per_meter,
+        ego_row=cfg.ego_row,
+        ego_col=cfg.ego_col,
+    )
     occ = torch.zeros(1, cfg.grid_height, cfg.grid_width, dtype=torch.bool)
     pose = torch.tensor([[10.0, 0.0, 0.0]])
     row = cfg.ego_row - 20  # x = 10 m
-    occ[0, row, cfg.ego_col:cfg.ego_col + 3] = True  # 3 cells: not more than 3
+    occ[0, row, cfg.ego_col : cfg.ego_col + 3] = True  # 3 cells: not more than 3
     assert not bool(occupancy_collision(pose, torch.tensor([4.5, 2.0]), occ, grid))
     occ[0, row, cfg.ego_col - 1] = True  # 4 cells inside the enlarged box
     assert bool(occupancy_collision(pose, torch.tensor([4.5, 2.0]), occ, grid))
@@ -132,7 +144,7 @@ def test_route_checks():
 def test_dynamics_hand():
     dt = 0.1
     t = np.arange(20) * dt
-    x = 0.5 * 2.0 * t ** 2  # constant acceleration 2 m/s^2 along x
+    x = 0.5 * 2.0 * t**2  # constant acceleration 2 m/s^2 along x
     traj = np.stack([x, np.zeros(20), np.zeros(20)], -1)
     d = dynamics(traj, dt)
     assert float(d["acc"]) == pytest.approx(2.0, abs=1e-6)

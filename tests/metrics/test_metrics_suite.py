@@ -1,4 +1,5 @@
 """EvalSuite on hand-built batches, and the paper-style table."""
+
 from __future__ import annotations
 
 import math
@@ -38,16 +39,38 @@ def test_cv_on_cv_world_is_perfect():
     res = suite.compute()
     assert res["num_samples"] == 2
     assert set(res["planning"]) == {"collision_rate", "miss_rate", "l2_1s", "l2_3s", "l2_5s"}
-    womd = {f"{m}@{sec}s{t}" for m in ("minADE", "minFDE", "miss_rate", "overlap_rate", "mAP")
-            for sec in (3, 5) for t in ("", "/VEHICLE", "/PEDESTRIAN", "/CYCLIST")}
-    assert set(res["motion"]) == womd | {"minADE", "minFDE", "miss_rate", "overlap_rate", "mAP",
-                                          "minFDE_last_valid", "minADE_all_steps", "JADE", "JFDE_last_valid"}
+    womd = {
+        f"{m}@{sec}s{t}"
+        for m in ("minADE", "minFDE", "miss_rate", "overlap_rate", "mAP")
+        for sec in (3, 5)
+        for t in ("", "/VEHICLE", "/PEDESTRIAN", "/CYCLIST")
+    }
+    assert set(res["motion"]) == womd | {
+        "minADE",
+        "minFDE",
+        "miss_rate",
+        "overlap_rate",
+        "mAP",
+        "minFDE_last_valid",
+        "minADE_all_steps",
+        "JADE",
+        "JFDE_last_valid",
+    }
     assert "occupancy" not in res
     assert res["planning"]["collision_rate"] == 0.0 and res["planning"]["miss_rate"] == 0.0
     for key in ("l2_1s", "l2_3s", "l2_5s"):
         assert res["planning"][key] == pytest.approx(0.0, abs=1e-5)
-    for key in ("minADE", "minFDE", "miss_rate", "overlap_rate", "minFDE_last_valid", "JADE",
-                "JFDE_last_valid", "minADE@3s", "miss_rate@5s/VEHICLE"):
+    for key in (
+        "minADE",
+        "minFDE",
+        "miss_rate",
+        "overlap_rate",
+        "minFDE_last_valid",
+        "JADE",
+        "JFDE_last_valid",
+        "minADE@3s",
+        "miss_rate@5s/VEHICLE",
+    ):
         assert res["motion"][key] == pytest.approx(0.0, abs=1e-5), key
     assert res["motion"]["minFDE"] == res["motion"]["minFDE@5s"]  # the largest step of a 5 s horizon
     assert res["motion"]["mAP"] == pytest.approx(1.0)  # every first mode is a hit
@@ -117,8 +140,7 @@ def test_occupancy_perfect_and_keys():
     suite = EvalSuite(cfg)
     suite.update(b, None, None, None, occ, None, flow)
     res = suite.compute()["occupancy"]
-    assert set(res) == {"auc_observed", "soft_iou_observed", "epe", "flow_grounded_auc",
-                        "flow_grounded_soft_iou"}
+    assert set(res) == {"auc_observed", "soft_iou_observed", "epe", "flow_grounded_auc", "flow_grounded_soft_iou"}
     assert res["auc_observed"] == pytest.approx(1.0)
     assert res["soft_iou_observed"] == pytest.approx(1.0)
     assert res["epe"] == pytest.approx(0.0)
@@ -160,7 +182,7 @@ def test_per_sample_planning_outcomes_add_up_to_the_suite():
     b = _batch()
     t = torch.arange(1, CFG.plan_steps + 1, dtype=torch.float32) * CFG.dt
     plan = torch.zeros(2, CFG.plan_steps, 2)
-    plan[0, :, 0] = 30.0 * t                                     # catches the car 20 m ahead
+    plan[0, :, 0] = 30.0 * t  # catches the car 20 m ahead
     plan[1, :, 0] = 9.0 * t
     suite = EvalSuite(CFG)
     suite.update(b, None, None, plan)

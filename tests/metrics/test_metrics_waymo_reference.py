@@ -4,6 +4,7 @@ reference environment ``.venv-ref`` as a subprocess on saved arrays (``hpp.metri
 Every case goes to one reference process (module fixture, ~10 s of TensorFlow start-up and ops).
 Outside CI a missing reference environment skips these tests; in CI (CI=true) it fails them.
 """
+
 from __future__ import annotations
 
 import math
@@ -31,8 +32,9 @@ from hpp.metrics.womd import (
 )
 
 CHALLENGE = WaymoMotionConfig()  # 2 Hz predictions, 8 s, steps 5 / 9 / 15
-CHALLENGE_10HZ = WaymoMotionConfig(prediction_steps_per_second=10,
-                                   step_configurations=((29, 1.0, 2.0), (49, 1.8, 3.6), (79, 3.0, 6.0)))
+CHALLENGE_10HZ = WaymoMotionConfig(
+    prediction_steps_per_second=10, step_configurations=((29, 1.0, 2.0), (49, 1.8, 3.6), (79, 3.0, 6.0))
+)
 SIZES = {1: (4.6, 2.0), 2: (0.9, 0.9), 3: (1.9, 0.8), 4: (2.0, 1.5)}
 REL, ABS = 1e-6, 1e-7
 
@@ -51,11 +53,18 @@ def synthetic_tracks(rng: np.random.Generator, b: int, a: int, config: WaymoMoti
     heading = heading0[..., None] + yaw_rate[..., None] * t
     x0 = rng.uniform(-15, 15, (b, a, 2))
     step_xy = np.stack([np.cos(heading), np.sin(heading)], -1) * (v * dt)[..., None]
-    xy = x0[:, :, None] + np.cumsum(step_xy, 2) - np.cumsum(step_xy, 2)[:, :, h:h + 1]
+    xy = x0[:, :, None] + np.cumsum(step_xy, 2) - np.cumsum(step_xy, 2)[:, :, h : h + 1]
     obj_type = rng.choice([1, 1, 1, 2, 2, 3, 3, 4], size=(b, a))
     size = np.array([SIZES[int(o)] for o in obj_type.ravel()]).reshape(b, a, 2)
-    track = np.concatenate([xy, np.broadcast_to(size[:, :, None], (b, a, tg, 2)), heading[..., None],
-                            (np.stack([np.cos(heading), np.sin(heading)], -1) * v[..., None])], -1)
+    track = np.concatenate(
+        [
+            xy,
+            np.broadcast_to(size[:, :, None], (b, a, tg, 2)),
+            heading[..., None],
+            (np.stack([np.cos(heading), np.sin(heading)], -1) * v[..., None]),
+        ],
+        -1,
+    )
     valid = rng.random((b, a, tg)) > 0.08
     valid[:, :, h] = True
     ends = rng.random((b, a)) < 0.25  # tracks ending between 2 s and 7 s
@@ -95,10 +104,17 @@ def synthetic_inputs(seed: int, config: WaymoMotionConfig, joint: bool) -> Waymo
         indices = np.stack([rng.permutation(a)[:3] for _ in range(b)])[:, :, None]  # (B, 3, 1)
         indices[:, 0, 0] = 0  # always one of the agents valid now
     pred, score = synthetic_predictions(rng, track, valid, indices, config)
-    return WaymoMotionInputs.from_numpy(dict(
-        prediction_trajectory=pred, prediction_score=score, ground_truth_trajectory=track,
-        ground_truth_is_valid=valid, prediction_ground_truth_indices=indices.astype(np.int64),
-        prediction_ground_truth_indices_mask=np.ones(indices.shape, bool), object_type=obj_type))
+    return WaymoMotionInputs.from_numpy(
+        dict(
+            prediction_trajectory=pred,
+            prediction_score=score,
+            ground_truth_trajectory=track,
+            ground_truth_is_valid=valid,
+            prediction_ground_truth_indices=indices.astype(np.int64),
+            prediction_ground_truth_indices_mask=np.ones(indices.shape, bool),
+            object_type=obj_type,
+        )
+    )
 
 
 def _real_batches(shared_data, n_samples=48):
@@ -108,6 +124,7 @@ def _real_batches(shared_data, n_samples=48):
     from hpp.data.dataset import ScenarioDataset
     from hpp.inference import constant_velocity, load_checkpoint, predict
     from hpp.paths import TINY_CHECKPOINT
+
     model, preset = load_checkpoint(TINY_CHECKPOINT)
     dataset = ScenarioDataset(shared_data / "womd", preset.data, split="val")
     loader = DataLoader(Subset(dataset, range(n_samples)), batch_size=16, collate_fn=collate)
@@ -126,6 +143,7 @@ def _cat_inputs(parts: list[WaymoMotionInputs]) -> WaymoMotionInputs:
 def reference(reference_env, tmp_path_factory, shared_data):
     """Builds every case, runs the official code once, and returns (ours, official) per case."""
     from hpp.metrics.suite import EvalSuite, motion_targets
+
     folder = tmp_path_factory.mktemp("waymo_reference")
     cases, ours = [], {}
 
@@ -144,8 +162,18 @@ def reference(reference_env, tmp_path_factory, shared_data):
     config = WaymoMotionConfig.for_horizon(cfg.dt, cfg.history_steps, cfg.future_steps)
     config_10hz = WaymoMotionConfig.for_horizon(cfg.dt, cfg.history_steps, cfg.future_steps, 10)
     marginal, marginal_10hz, joint = [], [], []
-    occ = {k: [] for k in ("true_observed", "true_occluded", "true_flow", "flow_origin", "pred_observed",
-                           "pred_occluded", "pred_flow")}
+    occ = {
+        k: []
+        for k in (
+            "true_observed",
+            "true_occluded",
+            "true_flow",
+            "flow_origin",
+            "pred_observed",
+            "pred_occluded",
+            "pred_flow",
+        )
+    }
     occ_ours = OccupancyFlowMetrics()
     for batch, pred, cv in batches:
         suite.update(batch, pred.trajectories, pred.scores, pred.final_plan, pred.occupancy, None, pred.flow)
@@ -157,13 +185,26 @@ def reference(reference_env, tmp_path_factory, shared_data):
         # Occupancy: the model's observed occupancy with the constant-velocity flow (the tiny
         # model predicts no flow), a non-trivial occluded channel.
         pred_occ = torch.clamp(cv.occupancy * 0.5 + 0.1 * torch.rand_like(cv.occupancy), 0, 1)
-        arrays = dict(true_observed=batch.occ_observed, true_occluded=batch.occ_occluded, true_flow=batch.flow,
-                      flow_origin=batch.flow_origin_occupancy, pred_observed=pred.occupancy,
-                      pred_occluded=pred_occ, pred_flow=cv.flow)
+        arrays = dict(
+            true_observed=batch.occ_observed,
+            true_occluded=batch.occ_occluded,
+            true_flow=batch.flow,
+            flow_origin=batch.flow_origin_occupancy,
+            pred_observed=pred.occupancy,
+            pred_occluded=pred_occ,
+            pred_flow=cv.flow,
+        )
         for key, value in arrays.items():
             occ[key].append(value.to(torch.float32))
-        occ_ours.update(batch.occ_observed, batch.occ_occluded, batch.flow, batch.flow_origin_occupancy,
-                        pred.occupancy, pred_occ, cv.flow)
+        occ_ours.update(
+            batch.occ_observed,
+            batch.occ_occluded,
+            batch.flow,
+            batch.flow_origin_occupancy,
+            pred.occupancy,
+            pred_occ,
+            cv.flow,
+        )
     add_motion("real_marginal_2hz", _cat_inputs(marginal), config)
     add_motion("real_marginal_10hz", _cat_inputs(marginal_10hz), config_10hz)
     add_motion("real_joint_2hz", _cat_inputs(joint), config)
@@ -173,9 +214,20 @@ def reference(reference_env, tmp_path_factory, shared_data):
     syn = synthetic_occupancy(np.random.default_rng(9))
     cases.append(occupancy_case("synthetic_occupancy", folder, **syn))
     syn_ours = OccupancyFlowMetrics()
-    syn_ours.update(*(torch.tensor(syn[k]) for k in ("true_observed", "true_occluded", "true_flow",
-                                                      "flow_origin", "pred_observed", "pred_occluded",
-                                                      "pred_flow")))
+    syn_ours.update(
+        *(
+            torch.tensor(syn[k])
+            for k in (
+                "true_observed",
+                "true_occluded",
+                "true_flow",
+                "flow_origin",
+                "pred_observed",
+                "pred_occluded",
+                "pred_flow",
+            )
+        )
+    )
     ours["synthetic_occupancy"] = {k: float(v) for k, v in syn_ours.compute().items()}
     try:
         official = run_reference(cases, folder)
@@ -196,11 +248,11 @@ def synthetic_occupancy(rng, s=4, k=4, h=40, w=48):
                 continue  # empty observed waypoint
             for _ in range(3):
                 r, c = rng.integers(0, h - 6), rng.integers(0, w - 8)
-                true_obs[i, j, r:r + 5, c:c + 7] = True
-                flow[i, j, r:r + 5, c:c + 7] = rng.normal(0, 3, 2)
+                true_obs[i, j, r : r + 5, c : c + 7] = True
+                flow[i, j, r : r + 5, c : c + 7] = rng.normal(0, 3, 2)
             if rng.random() < 0.6:
                 r, c = rng.integers(0, h - 3), rng.integers(0, w - 3)
-                true_occ[i, j, r:r + 3, c:c + 3] = True
+                true_occ[i, j, r : r + 3, c : c + 3] = True
     origin = np.roll(true_obs | true_occ, 2, axis=-1)
     origin[:, 0] |= true_obs[:, 0]
     pred_obs = np.clip(true_obs * 0.6 + rng.random(true_obs.shape) * 0.5, 0, 1)
@@ -208,8 +260,15 @@ def synthetic_occupancy(rng, s=4, k=4, h=40, w=48):
     pred_occ = np.clip(true_occ * 0.4 + rng.random(true_occ.shape) * 0.3, 0, 1)
     pred_flow = flow + rng.normal(0, 0.7, flow.shape)
     pred_flow[2, :, :4] = -8.0  # samples beyond the border
-    return dict(true_observed=true_obs, true_occluded=true_occ, true_flow=flow, flow_origin=origin,
-                pred_observed=pred_obs, pred_occluded=pred_occ, pred_flow=pred_flow.astype(np.float32))
+    return dict(
+        true_observed=true_obs,
+        true_occluded=true_occ,
+        true_flow=flow,
+        flow_origin=origin,
+        pred_observed=pred_obs,
+        pred_occluded=pred_occ,
+        pred_flow=pred_flow.astype(np.float32),
+    )
 
 
 def _assert_tables_match(ours: dict, official: dict, label: str) -> int:
@@ -228,8 +287,9 @@ def _assert_tables_match(ours: dict, official: dict, label: str) -> int:
     return compared
 
 
-@pytest.mark.parametrize("case", ["synthetic_marginal_2hz", "synthetic_marginal_10hz",
-                                  "synthetic_joint_2hz", "synthetic_joint_10hz"])
+@pytest.mark.parametrize(
+    "case", ["synthetic_marginal_2hz", "synthetic_marginal_10hz", "synthetic_joint_2hz", "synthetic_joint_10hz"]
+)
 def test_motion_synthetic_8s_matches_official(reference, case):
     ours, official, _, _ = reference
     table, config = ours[case]
@@ -280,5 +340,6 @@ def test_occupancy_flow_matches_official(reference, case):
         assert abs(a - theirs) <= REL * max(abs(a), abs(theirs)) + ABS, (case, key, a, theirs)
     assert sum(values["num_waypoints_with_flow"]) > 0
     if case == "synthetic_occupancy":
-        assert 1 in values["num_waypoints_with_observed_occupancy"] or \
-            3 in values["num_waypoints_with_observed_occupancy"]  # the empty waypoint was skipped
+        assert (
+            1 in values["num_waypoints_with_observed_occupancy"] or 3 in values["num_waypoints_with_observed_occupancy"]
+        )  # the empty waypoint was skipped

@@ -1,6 +1,7 @@
 """hpp.metrics.womd without TensorFlow: config per horizon, the op's rules on hand-built
 scenes (first K modes by index, exclusion at the measured step, overlap objects), DDP merging
 and empty updates. The comparison with Waymo's op itself is test_metrics_waymo_reference.py."""
+
 from __future__ import annotations
 
 import math
@@ -18,17 +19,22 @@ from hpp.metrics.womd import (
     womd_motion_metrics,
 )
 
-CONFIG = WaymoMotionConfig(prediction_steps_per_second=10, track_future_samples=30,
-                           step_configurations=((14, 1.0, 2.0), (29, 1.0, 2.0)))
+CONFIG = WaymoMotionConfig(
+    prediction_steps_per_second=10, track_future_samples=30, step_configurations=((14, 1.0, 2.0), (29, 1.0, 2.0))
+)
 
 
 def test_config_per_horizon():
     def cfg(name):
         d = get_data_config(name)
         return WaymoMotionConfig.for_horizon(d.dt, d.history_steps, d.future_steps)
+
     tiny = cfg("tiny")
-    assert (tiny.prediction_steps_per_second, tiny.num_prediction_steps, tiny.step_configurations) == \
-        (2, 6, ((5, 1.0, 2.0),))
+    assert (tiny.prediction_steps_per_second, tiny.num_prediction_steps, tiny.step_configurations) == (
+        2,
+        6,
+        ((5, 1.0, 2.0),),
+    )
     assert tiny.prediction_track_steps() == [15, 20, 25, 30, 35, 40]  # 3 s is track step 40
     assert cfg("womd_occflow").measure_seconds == (3.0, 5.0, 8.0)
     assert cfg("womd_occflow").step_configurations == WaymoMotionConfig().step_configurations
@@ -62,9 +68,15 @@ def _scene(k=8, target_valid_at_end=True):
     pred[0, 0, :, 0, :, 1] += 10.0  # every mode 10 m off laterally ...
     pred[0, 0, k - 1, 0, :, 1] -= 10.0  # ... but the last one, which is perfect
     score = np.arange(1, k + 1, dtype=np.float32)[None, None]  # the perfect mode scores highest
-    return dict(prediction_trajectory=pred.astype(np.float32), prediction_score=score, ground_truth_trajectory=gt,
-                ground_truth_is_valid=valid, prediction_ground_truth_indices=np.zeros((1, 1, 1), np.int64),
-                prediction_ground_truth_indices_mask=np.ones((1, 1, 1), bool), object_type=np.array([[1, 1, 1]]))
+    return dict(
+        prediction_trajectory=pred.astype(np.float32),
+        prediction_score=score,
+        ground_truth_trajectory=gt,
+        ground_truth_is_valid=valid,
+        prediction_ground_truth_indices=np.zeros((1, 1, 1), np.int64),
+        prediction_ground_truth_indices_mask=np.ones((1, 1, 1), bool),
+        object_type=np.array([[1, 1, 1]]),
+    )
 
 
 def test_only_the_first_max_predictions_modes_count():
@@ -105,11 +117,17 @@ def test_states_merge_like_ddp_and_empty_update():
     scenes = []
     for i in range(4):
         s = _scene(k=6, target_valid_at_end=bool(i % 2))
-        s["prediction_trajectory"] = s["prediction_trajectory"] + rng.normal(0, 1.5, s["prediction_trajectory"].shape).astype(np.float32)
+        s["prediction_trajectory"] = s["prediction_trajectory"] + rng.normal(
+            0, 1.5, s["prediction_trajectory"].shape
+        ).astype(np.float32)
         s["object_type"] = np.array([[1 + i % 3, 1, 1]])
         scenes.append(WaymoMotionInputs.from_numpy(s))
-    cat = lambda xs: WaymoMotionInputs(**{f: torch.cat([getattr(x, f) for x in xs])  # noqa: E731
-                                          for f in WaymoMotionInputs.__dataclass_fields__})
+
+    def cat(xs):
+        return WaymoMotionInputs(
+            **{f: torch.cat([getattr(x, f) for x in xs]) for f in WaymoMotionInputs.__dataclass_fields__}
+        )
+
     full = womd_motion_metrics(cat(scenes), CONFIG)
     a, b = WaymoMotionChallengeMetrics(CONFIG), WaymoMotionChallengeMetrics(CONFIG)
     a.update(cat(scenes[:1]))

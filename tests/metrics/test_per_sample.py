@@ -1,5 +1,6 @@
 """Per-sample outcomes (hpp.metrics.per_sample): they average to EvalSuite's numbers, NaN
 where nothing is measurable, and paired differences are exact."""
+
 from __future__ import annotations
 
 import math
@@ -20,9 +21,9 @@ CFG = get_data_config("womd_planning")
 def _batch():
     b = empty_batch(CFG, batch_size=2)
     for i in range(2):
-        set_agent(b, i, 0, 0.0, 0.0, 10.0, 0.0, dt=CFG.dt)   # ego
+        set_agent(b, i, 0, 0.0, 0.0, 10.0, 0.0, dt=CFG.dt)  # ego
         set_agent(b, i, 1, 20.0, 0.0, 10.0, 0.0, dt=CFG.dt)  # ahead, same speed
-        set_agent(b, i, 2, 0.0, 30.0, 0.0, 0.0, dt=CFG.dt)   # parked
+        set_agent(b, i, 2, 0.0, 30.0, 0.0, 0.0, dt=CFG.dt)  # parked
     return b
 
 
@@ -56,10 +57,10 @@ def test_planning_outcomes_average_to_the_suite_and_grow_with_the_horizon():
 
 
 def test_planning_outcomes_leave_out_horizons_beyond_the_plan_and_invalid_steps():
-    b, plan = _batch(), _plans()[:, :20]                      # a 2 s plan
-    b.agent_future_valid[1, 0, 9] = False                     # sample 1's log has a hole at 1 s
+    b, plan = _batch(), _plans()[:, :20]  # a 2 s plan
+    b.agent_future_valid[1, 0, 9] = False  # sample 1's log has a hole at 1 s
     out = planning_outcomes(b, plan, CFG.dt, l2_seconds=(1, 3), collision_seconds=(1, 3))
-    assert "l2_3s" not in out and "collision_3s" not in out   # absent, not NaN
+    assert "l2_3s" not in out and "collision_3s" not in out  # absent, not NaN
     assert math.isnan(out["l2_1s"][1]) and not math.isnan(out["l2_1s"][0])
 
 
@@ -69,8 +70,8 @@ def test_motion_outcomes_are_each_samples_mean_over_its_targets():
     out = motion_outcomes(b, pred)
     assert out["min_ade"] == pytest.approx([0.0, 0.0], abs=1e-6)
     shifted = pred.clone()
-    shifted[0, :, 0, :, 0] += 1.0                             # sample 0: best mode 1 m off...
-    shifted[0, :, 1, :, 0] += 3.0                             # ... the other 3 m
+    shifted[0, :, 0, :, 0] += 1.0  # sample 0: best mode 1 m off...
+    shifted[0, :, 1, :, 0] += 3.0  # ... the other 3 m
     out = motion_outcomes(b, shifted)
     assert out["min_ade"] == pytest.approx([1.0, 0.0], abs=1e-5)
     assert out["min_fde"] == pytest.approx([1.0, 0.0], abs=1e-5)
@@ -78,7 +79,7 @@ def test_motion_outcomes_are_each_samples_mean_over_its_targets():
     suite.update(b, shifted, None, None)
     # Both samples have two targets, so the sample mean equals the suite's agent mean.
     assert out["min_ade"].mean() == pytest.approx(suite.compute()["motion"]["minADE_all_steps"], rel=1e-6)
-    b.agent_valid[1, 1:] = False                              # sample 1: no target left
+    b.agent_valid[1, 1:] = False  # sample 1: no target left
     assert math.isnan(motion_outcomes(b, shifted)["min_ade"][1])
 
 
@@ -95,7 +96,7 @@ def test_paired_difference_is_exact_and_checks_the_samples():
     ids = ["a", "a", "b", "c", "c"]
     same = paired_difference(values, values, ids)
     assert (same["mean"], same["low"], same["high"]) == (0.0, 0.0, 0.0)
-    assert same["num_samples"] == 4                            # NaN left out
+    assert same["num_samples"] == 4  # NaN left out
     shifted = paired_difference(values + 2.0, values, ids)
     assert shifted["mean"] == pytest.approx(2.0) and shifted["low"] == pytest.approx(2.0)
     with pytest.raises(ValueError, match="not the same samples"):

@@ -7,6 +7,7 @@ agent slots, so padding is present. ``random_batch`` (same contract, random valu
 the operation-count test, which must vary sizes freely. The builders are in
 :mod:`tests.helpers.model`.
 """
+
 from __future__ import annotations
 
 import pytest
@@ -19,8 +20,10 @@ from tests.helpers.model import random_batch, real_batch
 @pytest.fixture
 def make_batch(shared_data):
     """``make_batch(data_cfg, batch_size, seed) -> HPPBatch`` of real WOMD samples."""
+
     def _make(data_cfg: DataConfig, batch_size: int = 2, seed: int = 0) -> HPPBatch:
         return real_batch(shared_data, data_cfg, batch_size, seed)
+
     return _make
 
 

@@ -1,4 +1,5 @@
 """Checkpoints of earlier network versions load with the defaults they were built with."""
+
 import torch
 
 from hpp.inference import load_checkpoint
@@ -9,11 +10,19 @@ def test_checkpoint_of_network_version_1_loads_with_its_defaults(tmp_path, make_
     """A checkpoint saved before network versions were recorded was built with ego status (all
     five columns) and H_occ from the decode-grid logits: it loads so, with identical outputs."""
     from hpp.model.config import NETWORK_VERSION_DEFAULTS
+
     legacy = NETWORK_VERSION_DEFAULTS[1]
     old = build_model(get_preset("tiny", **legacy)).eval()
     path = tmp_path / "v1.pt"
-    torch.save({"format": "hpp-checkpoint-v1", "preset": "tiny", "train_cfg": {"preset": "tiny"},
-                "state_dict": old.state_dict()}, path)
+    torch.save(
+        {
+            "format": "hpp-checkpoint-v1",
+            "preset": "tiny",
+            "train_cfg": {"preset": "tiny"},
+            "state_dict": old.state_dict(),
+        },
+        path,
+    )
     model, preset = load_checkpoint(path)
     assert preset.model.planner_ego_status and preset.model.h_occ_source == "decode"
     assert preset.model.ego_status_features == legacy["ego_status_features"]

@@ -1,4 +1,5 @@
 """Tests of the HPP network on real WOMD batches (``conftest.make_batch``) with the paper's losses."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -40,7 +41,7 @@ def check_shapes(out: HPPOutput, cfg, b: int):
         assert torch.isfinite(getattr(out, name)).all(), name
     assert out.occ_joint_logits.min() >= -1.0e4
     for m in out.attention_mask_logits:
-        assert torch.isfinite(m).all() and m.abs().max() <= 14.0   # logit(1e-6) ~ 13.8
+        assert torch.isfinite(m).all() and m.abs().max() <= 14.0  # logit(1e-6) ~ 13.8
 
 
 def test_tiny_shapes_and_ranges(make_batch):
@@ -58,6 +59,7 @@ def test_modules_hand_each_other_typed_values(make_batch):
     reasoning layers get a frozen SceneContext (H_occ only after MS-OccFormer); the network's
     output is assembled from them."""
     from hpp.model.outputs import LevelOutput, OccFormerOutput, SceneContext
+
     model, dc = build()
     batch = make_batch(dc, 2, 0)
     seen = {"levels": [], "contexts": []}
@@ -68,6 +70,7 @@ def test_modules_hand_each_other_typed_values(make_batch):
         out = level(k, q, ctx, base, prev)
         seen["levels"].append(out)
         return out
+
     model.gtformer.level = spy
     model.occformer.register_forward_hook(lambda module, args, out: seen.setdefault("occ", out))
     with torch.no_grad():
@@ -88,8 +91,15 @@ def test_modules_hand_each_other_typed_values(make_batch):
 def test_big_preset_shapes(make_batch, name):
     model, dc = build(name)
     cfg = model.cfg
-    assert (cfg.d_model, cfg.num_heads, cfg.dropout, cfg.num_modes, cfg.num_levels,
-            cfg.occ_scales, cfg.planner_layers) == (256, 8, 0.1, 6, 3, 3, 3)
+    assert (
+        cfg.d_model,
+        cfg.num_heads,
+        cfg.dropout,
+        cfg.num_modes,
+        cfg.num_levels,
+        cfg.occ_scales,
+        cfg.planner_layers,
+    ) == (256, 8, 0.1, 6, 3, 3, 3)
     with torch.inference_mode():
         out = model.eval()(make_batch(dc, 1, 0))
     check_shapes(out, cfg, 1)
@@ -107,10 +117,13 @@ def _valid_views(out: HPPOutput, valid: torch.Tensor):
     """Outputs restricted to valid agent slots (flattened), plus agent-independent outputs."""
     sel = valid
     return {
-        "traj": out.trajectories[:, sel], "sigma": out.log_sigma[:, sel], "scores": out.scores[:, sel],
+        "traj": out.trajectories[:, sel],
+        "sigma": out.log_sigma[:, sel],
+        "scores": out.scores[:, sel],
         "occ_agent": out.occ_agent_logits.permute(0, 4, 1, 2, 3)[sel],
         "masks": [m.permute(0, 4, 1, 2, 3)[sel] for m in out.attention_mask_logits],
-        "joint": out.occ_joint_logits, "plan": out.plan,
+        "joint": out.occ_joint_logits,
+        "plan": out.plan,
     }
 
 
@@ -137,8 +150,9 @@ def test_padding_has_no_influence(make_batch):
     noisy.agent_type = torch.where(av, batch.agent_type, torch.randint(0, NUM_AGENT_TYPES, av.shape, generator=g))
     mv = batch.map_valid
     pv = batch.map_point_valid & mv[..., None]
-    noisy.map_points = torch.where(pv[..., None], batch.map_points,
-                                   torch.randn(batch.map_points.shape, generator=g) * 30)
+    noisy.map_points = torch.where(
+        pv[..., None], batch.map_points, torch.randn(batch.map_points.shape, generator=g) * 30
+    )
     noisy.map_type = torch.where(mv, batch.map_type, torch.randint(0, 10, mv.shape, generator=g))
     noisy.map_traffic_light = torch.where(mv, batch.map_traffic_light, torch.randint(0, 4, mv.shape, generator=g))
     noisy.map_speed_limit = torch.where(mv, batch.map_speed_limit, torch.rand(mv.shape, generator=g) * 30)
@@ -156,7 +170,9 @@ def test_agent_permutation_equivariance(make_batch):
     model.eval()
     batch = make_batch(dc, 2, 2)
     n = dc.num_agents
-    perm = torch.cat((torch.zeros(1, dtype=torch.long), torch.randperm(n - 1, generator=torch.Generator().manual_seed(3)) + 1))
+    perm = torch.cat(
+        (torch.zeros(1, dtype=torch.long), torch.randperm(n - 1, generator=torch.Generator().manual_seed(3)) + 1)
+    )
     permuted = dataclasses.replace(batch)
     for name in ("agent_history", "agent_history_valid", "agent_valid", "agent_type"):
         setattr(permuted, name, getattr(batch, name)[:, perm])
@@ -203,9 +219,14 @@ def test_mask_heads_are_what_the_blended_masks_are_made_of_and_what_the_loss_sup
     assert not torch.allclose(literal, on_heads)
 
 
-@pytest.mark.parametrize("changes", [{}, {"occ_flow_head": True, "occ_occluded_head": True},
-                                     {"occ_flow_head": True, "occ_occluded_head": True,
-                                      "occ_full_resolution": False}])
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {},
+        {"occ_flow_head": True, "occ_occluded_head": True},
+        {"occ_flow_head": True, "occ_occluded_head": True, "occ_full_resolution": False},
+    ],
+)
 def test_every_parameter_gets_gradient(make_batch, changes):
     model, dc = build(**changes)
     model.train()
@@ -217,13 +238,22 @@ def test_every_parameter_gets_gradient(make_batch, changes):
     loss.backward()
     # The last bias of a score head is shared by all M modes and the scores only enter through a
     # softmax, which is invariant to it: its gradient is zero up to rounding.
-    invariant = {n for n, _ in model.named_parameters() if ".score.net." in n and n.endswith(".bias")
-                 and n.split(".score.net.")[1].startswith(str(len(model.gtformer.decoders[0].score.net) - 1))}
+    invariant = {
+        n
+        for n, _ in model.named_parameters()
+        if ".score.net." in n
+        and n.endswith(".bias")
+        and n.split(".score.net.")[1].startswith(str(len(model.gtformer.decoders[0].score.net) - 1))
+    }
     # The flow head's output layer starts at zero (the flow starts at the modes' flow), so its
     # hidden layer gets no gradient before that layer has moved: checked after one step below.
     hidden = {n for n, _ in model.named_parameters() if n.startswith("occformer.flow_head.net.0.")}
-    missing = [n for n, p in model.named_parameters() if n not in invariant | hidden and
-               (p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0)]
+    missing = [
+        n
+        for n, p in model.named_parameters()
+        if n not in invariant | hidden
+        and (p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0)
+    ]
     assert not missing, missing
     if hidden:
         torch.optim.SGD(model.parameters(), lr=1e-3).step()
@@ -243,8 +273,11 @@ def test_ablation_switch_changes_computation(make_batch, switch):
     batch = make_batch(dc, 1, 4)
     with torch.no_grad():
         a, b = full.eval()(batch), ablated.eval()(batch)
-    diffs = [not torch.allclose(a.trajectories, b.trajectories), not torch.allclose(a.plan, b.plan),
-             not torch.allclose(a.occ_joint_logits, b.occ_joint_logits)]
+    diffs = [
+        not torch.allclose(a.trajectories, b.trajectories),
+        not torch.allclose(a.plan, b.plan),
+        not torch.allclose(a.occ_joint_logits, b.occ_joint_logits),
+    ]
     assert any(diffs), switch
 
 
@@ -285,8 +318,9 @@ def _op_count(make_batch, data_cfg, **model_changes) -> int:
     return c.count
 
 
-@pytest.mark.parametrize("changes", [{}, {"occ_flow_head": True, "occ_occluded_head": True,
-                                          "occ_full_resolution": False}])
+@pytest.mark.parametrize(
+    "changes", [{}, {"occ_flow_head": True, "occ_occluded_head": True, "occ_full_resolution": False}]
+)
 def test_no_python_loop_over_agents_or_modes(make_batch, changes):
     """The number of dispatched ops does not depend on N_A, M or N_M (nor with the occupancy-flow
     heads and the decode-grid O^A)."""

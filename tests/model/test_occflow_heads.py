@@ -1,5 +1,6 @@
 """MS-OccFormer's occupancy-flow heads (occluded occupancy, backward flow), the decode-grid
 variant for large grids (``occ_full_resolution`` off) and the ``womd_occflow_small`` preset."""
+
 from __future__ import annotations
 
 import pytest
@@ -102,8 +103,9 @@ def test_ground_truth_flow_warps_the_previous_frame_onto_the_current_one(make_ba
         for k in range(dc.num_occupancy_frames):
             flow = batch.flow[i, k]
             row, col = rows + flow[..., 1], cols + flow[..., 0]
-            moving = (flow != 0).any(-1) & (row >= 0) & (row <= dc.grid_height - 1) \
-                & (col >= 0) & (col <= dc.grid_width - 1)
+            moving = (
+                (flow != 0).any(-1) & (row >= 0) & (row <= dc.grid_height - 1) & (col >= 0) & (col <= dc.grid_width - 1)
+            )
             for sign in hits:
                 warped = flow_warp(batch.flow_origin_occupancy[i, k], sign * flow)
                 hits[sign].append((warped[moving] > 0.5).float())
@@ -123,16 +125,15 @@ def test_flow_prior_of_the_logged_futures_reproduces_the_ground_truth_flow(make_
     batch = make_batch(dc, 3, 0)
     frames = torch.tensor(dc.occupancy_frames) - 1
     future, future_valid = batch.agent_future[..., :2], batch.agent_future_valid
-    traj = future.index_select(2, frames)[:, :, None]                                   # (B, N, 1, T, 2)
-    origin_steps = torch.tensor(dc.occupancy_frames) - dc.flow_interval                 # 0 = now
+    traj = future.index_select(2, frames)[:, :, None]  # (B, N, 1, T, 2)
+    origin_steps = torch.tensor(dc.occupancy_frames) - dc.flow_interval  # 0 = now
     everything = torch.cat((batch.agent_history[:, :, -1:, :2], future), dim=2)
     origin = everything.index_select(2, origin_steps)[:, :, None]
     everything_valid = torch.cat((batch.agent_valid[..., None], future_valid), dim=2)
     known = future_valid.index_select(2, frames) & everything_valid.index_select(2, origin_steps)
     row, col = occ.mixture_factors(traj, torch.zeros(traj.shape[:3]), batch.agent_history[:, :, -1, 6:8])
     counted = batch.agent_valid & (batch.agent_type == 1)
-    fields = occ.joint_fields(row * known[:, :, :, None, None], col, counted,
-                              occ.flow_displacement(traj, origin))
+    fields = occ.joint_fields(row * known[:, :, :, None, None], col, counted, occ.flow_displacement(traj, origin))
     prior = fields[..., 1:3] / (fields[..., 0:1] + 1e-4)
     cells = (batch.flow != 0).any(-1) & (batch.occ_agents & counted[:, None, None, None]).any(-1)
     assert int(cells.sum()) > 1000
@@ -164,7 +165,7 @@ def test_decode_grid_priors_are_the_max_pooled_mixture():
     for modes in (1, cfg.num_modes):
         traj = torch.randn(b, n, modes, t, 2, generator=g) * 12
         scores = torch.randn(b, n, modes, generator=g)
-        full = occ.trajectory_mixture(traj, scores, size)                                 # (B, T, N, H, W)
+        full = occ.trajectory_mixture(traj, scores, size)  # (B, T, N, H, W)
         factors = occ.mixture_factors(traj, scores, size)
         for hw in occ.hw:
             pooled = occ.pooled_mixture(*factors, hw)

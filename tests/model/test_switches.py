@@ -1,4 +1,5 @@
 """Each paper switch changes the computation its table row names, and nothing else leaks in."""
+
 from __future__ import annotations
 
 import pytest
@@ -26,8 +27,7 @@ def test_h_occ_is_built_from_the_scored_joint_occupancy(make_batch):
     batch = make_batch(dc, 2, 0)
     seen = {}
     original = model.occ_fusion.forward
-    model.occ_fusion.forward = lambda prob, *a: seen.setdefault("prob", prob) is not None and \
-        original(prob, *a)
+    model.occ_fusion.forward = lambda prob, *a: seen.setdefault("prob", prob) is not None and original(prob, *a)
     with torch.no_grad():
         out = model(batch)
     expected = F.adaptive_max_pool2d(torch.sigmoid(out.occ_joint_logits), model.cfg.decode_hw)
@@ -57,7 +57,8 @@ def test_table9_rows_remove_trajectories_from_the_occupancy_path(make_batch, row
             original = model.occformer.forward
             # The same network, but every trajectory handed to MS-OccFormer moved by 3 m.
             model.occformer.forward = lambda q_b, q_a, av, jv, qm, traj, *rest: original(
-                q_b, q_a, av, jv, qm, traj + 3.0, *rest)
+                q_b, q_a, av, jv, qm, traj + 3.0, *rest
+            )
             b = model(batch).occ_joint_logits
             del model.occformer.forward
         assert torch.allclose(a, b) != uses_trajectories, row
@@ -73,9 +74,9 @@ def test_plain_hpp_has_no_ego_status_and_hpp_ego_uses_only_speed_and_heading(mak
     assert ego.planner.status_columns.numel() == 2
     with torch.no_grad():
         before = ego(batch).plan
-        batch.ego_status[:, 3:5] += torch.tensor([2.0, 0.3])          # acceleration, yaw rate
+        batch.ego_status[:, 3:5] += torch.tensor([2.0, 0.3])  # acceleration, yaw rate
         assert torch.equal(ego(batch).plan, before)
-        batch.ego_status[:, 2] += 3.0                                 # speed
+        batch.ego_status[:, 2] += 3.0  # speed
         assert not torch.allclose(ego(batch).plan, before)
     assert get_preset("tiny", ablation="HPP-ego").model.planner_ego_status
 
@@ -89,8 +90,12 @@ def test_table11_switches_reach_the_loss_and_the_refinement():
     for row, weight in (("T11-0", 1.0), ("T11-1", 0.0), ("T11-2", 1.0)):
         module = HPPLightningModule(TrainConfig(preset="tiny", ablation=row))
         assert module.criterion.cfg.collision_weight == weight, row
-    for row, occupancy, motion in (("T11-0", True, "full"), ("T11-1", False, "none"),
-                                   ("T11-3", False, "most_likely"), ("T11-5", True, "none"),
-                                   ("T11-6", True, "most_likely")):
+    for row, occupancy, motion in (
+        ("T11-0", True, "full"),
+        ("T11-1", False, "none"),
+        ("T11-3", False, "most_likely"),
+        ("T11-5", True, "none"),
+        ("T11-6", True, "most_likely"),
+    ):
         refine = get_preset("tiny", ablation=row).refine
         assert (refine.use_occupancy, refine.motion_guidance) == (occupancy, motion), row

@@ -1,4 +1,5 @@
 """Refinement tests run single-threaded; their scenes are in :mod:`tests.helpers.refine`."""
+
 from __future__ import annotations
 
 import pytest

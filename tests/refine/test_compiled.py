@@ -1,5 +1,6 @@
 """The compiled (numba) motion solver against the torch one: the same normal equations, the same
 iterations and optimum, and refine_plan gives the same plan with either backend."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -14,8 +15,15 @@ from tests.helpers.refine import min_distance_to_agent, refine_scene, scene_cont
 pytestmark = pytest.mark.skipif(not compiled.available(), reason="numba is not installed")
 
 GRID = GridGeometry(occupancy_frames=(10, 20, 30), pixels_per_meter=1.0, ego_row=20, ego_col=20)
-SOLVER = dict(max_iterations=25, tolerance=1e-9, damping_init=1e-3, damping_min=1e-7,
-              damping_max=1e7, damping_up=10.0, damping_down=0.3)
+SOLVER = dict(
+    max_iterations=25,
+    tolerance=1e-9,
+    damping_init=1e-3,
+    damping_min=1e-7,
+    damping_max=1e7,
+    damping_up=10.0,
+    damping_down=0.3,
+)
 
 
 def mixed_batch(seed: int = 0) -> dict:
@@ -24,15 +32,14 @@ def mixed_batch(seed: int = 0) -> dict:
     standstill (3, the reflected speed), occupancy and mode sources everywhere."""
     g = torch.Generator().manual_seed(seed)
     scene = straight_scene(B=4, T=30, dtype=torch.float64)
-    scene["predictions"][:, 1] += 0.4 * torch.randn(scene["predictions"][:, 1].shape, generator=g,
-                                                    dtype=torch.float64)
+    scene["predictions"][:, 1] += 0.4 * torch.randn(scene["predictions"][:, 1].shape, generator=g, dtype=torch.float64)
     scene["scores"] = torch.softmax(torch.randn(4, 3, 6, generator=g, dtype=torch.float64), -1)
     # A gently curving route (so the Frenet patches blend), with a gap in sample 1.
     route = scene["route"]
     route[..., 1] = 0.002 * route[..., 0].clamp_min(0) ** 2
     scene["route_valid"][1, 40:44] = False
     scene["route_valid"][2] = False
-    scene["route_speed_limit"][:, 50:] = 0.0                  # unknown limit further on
+    scene["route_speed_limit"][:, 50:] = 0.0  # unknown limit further on
     scene["route_stop_s"] = torch.tensor([18.0, 0.0, 0.0, 0.0], dtype=torch.float64)
     scene["route_stop_valid"] = torch.tensor([True, False, False, False])
     scene["ego_status"][3] = torch.tensor([1.0, 0.0, 1.0, -2.0, 0.0], dtype=torch.float64)
@@ -54,7 +61,7 @@ def _points(problem, g: torch.Generator) -> list[torch.Tensor]:
     brake = x0.clone()
     brake[:, 0::2] = -6.0
     stand = brake.clone()
-    stand[:, 2 * 12::2] = 0.0
+    stand[:, 2 * 12 :: 2] = 0.0
     return [x0, x0 + 0.1 * torch.randn(x0.shape, generator=g, dtype=x0.dtype), brake, stand]
 
 
@@ -66,7 +73,7 @@ def test_normal_equations_equal_the_torch_ones(case):
     if case == "no_route":
         scene["route"] = None
     problem = _problem(scene)
-    if case == "mixed":   # the branches mixed_batch is meant to reach
+    if case == "mixed":  # the branches mixed_batch is meant to reach
         assert bool(problem.ctx.stop_valid[0]) and not problem.ctx.frenet._gapless
         assert problem.ctx.frenet.has_route.tolist() == [True, True, False, True]
         assert problem.sources.num_sources > 0
@@ -91,8 +98,7 @@ def test_the_brake_point_really_reflects_the_speed():
 def test_solves_equal_the_torch_solver():
     problem = _problem(mixed_batch())
     x0 = problem.initial_variables()
-    ref = levenberg_marquardt_normal(problem.normal_equations, x0, lower=problem.lower,
-                                     upper=problem.upper, **SOLVER)
+    ref = levenberg_marquardt_normal(problem.normal_equations, x0, lower=problem.lower, upper=problem.upper, **SOLVER)
     out = compiled.solve_motion(problem, x0, **SOLVER)
     assert torch.equal(out.iterations, ref.iterations) and torch.equal(out.converged, ref.converged)
     assert torch.allclose(out.cost, ref.cost, rtol=1e-9)
@@ -121,8 +127,10 @@ def test_refine_plan_is_the_same_with_either_backend():
     assert torch.allclose(torch_run.final_cost, compiled_run.final_cost, rtol=1e-3)
     assert not bool(compiled_run.fallback.any())
     # Still the avoidance the field asks for (the unrefined plan drives through the lead car).
-    assert float(min_distance_to_agent(compiled_run.plan, scene["predictions"])) > \
-        float(min_distance_to_agent(scene["plan"], scene["predictions"])) + 1.0
+    assert (
+        float(min_distance_to_agent(compiled_run.plan, scene["predictions"]))
+        > float(min_distance_to_agent(scene["plan"], scene["predictions"])) + 1.0
+    )
 
 
 def test_auto_picks_the_compiled_backend_on_cpu_for_the_motion_problem():
@@ -145,8 +153,7 @@ def test_the_kernel_reads_the_problem_through_its_public_interface_only():
     import re
 
     source = inspect.getsource(compiled)
-    imported = {node.module for node in ast.walk(ast.parse(source))
-                if isinstance(node, ast.ImportFrom) and node.module}
+    imported = {node.module for node in ast.walk(ast.parse(source)) if isinstance(node, ast.ImportFrom) and node.module}
     assert "hpp.refine.refine" not in imported
     assert not re.search(r"(problem|frenet|ctx)\._[a-z]", source)
     constants = _problem(mixed_batch()).kernel_constants()

@@ -1,4 +1,5 @@
 """Frenet frame and kinematic bicycle model: round trips and analytic derivatives."""
+
 from __future__ import annotations
 
 import math
@@ -17,8 +18,7 @@ def curved_route(B: int = 2, R: int = 90, radius: float = 30.0, dtype=torch.floa
     for b in range(B):
         sign = 1.0 if b % 2 == 0 else -1.0
         x = torch.where(s < 20, s, 20 + radius * torch.sin((s - 20) / radius))
-        y = torch.where(s < 20, torch.zeros_like(s),
-                        sign * radius * (1 - torch.cos((s - 20) / radius)))
+        y = torch.where(s < 20, torch.zeros_like(s), sign * radius * (1 - torch.cos((s - 20) / radius)))
         pts.append(torch.stack((x - 5.0, y), -1))
     xy = torch.stack(pts)
     route = torch.zeros(B, R, 5, dtype=dtype)
@@ -31,8 +31,13 @@ def test_frenet_round_trips_curved_route():
     route, valid = curved_route()
     frame = FrenetFrame(route, valid)
     g = torch.Generator().manual_seed(0)
-    sd = torch.stack((torch.rand(2, 200, generator=g, dtype=torch.float64) * 75 - 3,
-                      torch.rand(2, 200, generator=g, dtype=torch.float64) * 8 - 4), -1)
+    sd = torch.stack(
+        (
+            torch.rand(2, 200, generator=g, dtype=torch.float64) * 75 - 3,
+            torch.rand(2, 200, generator=g, dtype=torch.float64) * 8 - 4,
+        ),
+        -1,
+    )
     xy = frame.to_cartesian(sd)
     back = frame.to_frenet(xy)
     assert torch.allclose(back, sd, atol=1e-9), (back - sd).abs().max()
@@ -61,12 +66,16 @@ def test_frenet_derivatives_match_autograd():
     route, valid = curved_route()
     frame = FrenetFrame(route, valid)
     g = torch.Generator().manual_seed(1)
-    sd = torch.stack((torch.rand(2, 40, generator=g, dtype=torch.float64) * 60 + 2,
-                      torch.rand(2, 40, generator=g, dtype=torch.float64) * 6 - 3), -1)
+    sd = torch.stack(
+        (
+            torch.rand(2, 40, generator=g, dtype=torch.float64) * 60 + 2,
+            torch.rand(2, 40, generator=g, dtype=torch.float64) * 6 - 3,
+        ),
+        -1,
+    )
     xy = frame.to_cartesian(sd).requires_grad_(True)
     proj = frame.project(xy)
-    for value, analytic in ((proj.s, proj.ds_dxy), (proj.d, proj.dd_dxy),
-                            (proj.heading, proj.dheading_dxy)):
+    for value, analytic in ((proj.s, proj.ds_dxy), (proj.d, proj.dd_dxy), (proj.heading, proj.dheading_dxy)):
         auto = torch.autograd.grad(value.sum(), xy, retain_graph=True)[0]
         assert torch.allclose(auto, analytic, atol=1e-8), (auto - analytic).abs().max()
 
@@ -76,7 +85,7 @@ def test_frenet_degenerate_routes_give_zeros(R):
     route = torch.zeros(2, R, 5)
     valid = torch.zeros(2, R, dtype=torch.bool)
     if R == 5:
-        valid[1, 2] = True          # a single valid point is no route either
+        valid[1, 2] = True  # a single valid point is no route either
     frame = FrenetFrame(route, valid)
     assert not frame.has_route.any()
     proj = frame.project(torch.randn(2, 7, 2))
@@ -96,7 +105,7 @@ def test_bicycle_inverse_of_forward_is_identity():
     u = random_controls(B, T, g)
     x0 = torch.tensor([[0.0, 0.0, 0.1, 8.0]], dtype=torch.float64).repeat(B, 1)
     states = bicycle.rollout(x0, u, dt, L)
-    assert (states[..., 3] > 0).all()           # no clamp active in this test
+    assert (states[..., 3] > 0).all()  # no clamp active in this test
     u_back = bicycle.inverse_dynamics(states, x0, dt, L)
     assert (u_back - u).abs().max() < 1e-5
     # Forward of the controls recovered from positions only reproduces the positions.
@@ -111,18 +120,18 @@ def test_bicycle_speed_never_negative_and_jacobian_matches_autograd():
     g = torch.Generator().manual_seed(3)
     B, T, dt, L = 2, 20, 0.1, 2.8
     u = random_controls(B, T, g)
-    u[0, 3:9, 0] = -6.0                          # brake to a standstill, then accelerate
+    u[0, 3:9, 0] = -6.0  # brake to a standstill, then accelerate
     x0 = torch.tensor([[0.0, 0.0, 0.0, 2.0], [1.0, -1.0, 0.3, 5.0]], dtype=torch.float64)
     states = bicycle.rollout(x0, u, dt, L)
     assert (states[..., 3] >= 0).all()
-    assert (states[0, :, 3] == 0).any()          # the reflection really happened
+    assert (states[0, :, 3] == 0).any()  # the reflection really happened
     v = x0[0, 3]
-    for t in range(T):                           # reference: the plain recursion
+    for t in range(T):  # reference: the plain recursion
         v = torch.clamp(v + u[0, t, 0] * dt, min=0.0)
         assert abs(float(v - states[0, t, 3])) < 1e-12
     analytic = bicycle.rollout_jacobian(x0, u, states, dt, L)
     auto = torch.autograd.functional.jacobian(lambda uu: bicycle.rollout(x0, uu, dt, L), u)
-    auto = torch.stack([auto[b, :, :, b] for b in range(B)])   # (B, T, 4, T, 2)
+    auto = torch.stack([auto[b, :, :, b] for b in range(B)])  # (B, T, 4, T, 2)
     assert torch.allclose(analytic, auto, atol=1e-10), (analytic - auto).abs().max()
 
 
@@ -137,23 +146,28 @@ def test_frenet_route_with_a_gap_and_invalid_tail():
     """Invalid points inside the route (a gap) and after it: points near valid segments still
     round-trip, and everything stays finite."""
     route, valid = curved_route(B=2, R=90, radius=40.0)
-    valid[0, 45] = False              # a gap: segments 44 and 45 are invalid
-    valid[1, 70:] = False             # padding after the end
+    valid[0, 45] = False  # a gap: segments 44 and 45 are invalid
+    valid[1, 70:] = False  # padding after the end
     frame = FrenetFrame(route, valid)
     assert not frame._gapless
     g = torch.Generator().manual_seed(4)
-    s = torch.cat((torch.rand(2, 60, generator=g, dtype=torch.float64) * 35 + 2,
-                   torch.rand(2, 60, generator=g, dtype=torch.float64) * 20 + 44), 1)
+    s = torch.cat(
+        (
+            torch.rand(2, 60, generator=g, dtype=torch.float64) * 35 + 2,
+            torch.rand(2, 60, generator=g, dtype=torch.float64) * 20 + 44,
+        ),
+        1,
+    )
     sd = torch.stack((s, torch.rand(2, 120, generator=g, dtype=torch.float64) * 4 - 2), -1)
     xy = frame.to_cartesian(sd)
     back = frame.to_frenet(xy)
     assert torch.isfinite(back).all()
-    near_gap = (sd[..., 0] > 36.0) & (sd[..., 0] < 43.0)        # around sample 0's gap
+    near_gap = (sd[..., 0] > 36.0) & (sd[..., 0] < 43.0)  # around sample 0's gap
     ok = torch.ones_like(near_gap)
     ok[0] = ~near_gap[0]
-    ok[1] = sd[1, :, 0] < 60.0                                  # sample 1 ends at s = 64
+    ok[1] = sd[1, :, 0] < 60.0  # sample 1 ends at s = 64
     assert torch.allclose(back[ok], sd[ok], atol=1e-9), (back[ok] - sd[ok]).abs().max()
     proj = frame.project(xy)
-    assert frame.seg_valid.gather(1, proj.segment).all()        # never an invalid segment
+    assert frame.seg_valid.gather(1, proj.segment).all()  # never an invalid segment
     for v in (proj.ds_dxy, proj.dd_dxy, proj.dheading_dxy):
         assert torch.isfinite(v).all()

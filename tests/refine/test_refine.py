@@ -1,4 +1,5 @@
 """End-to-end refinement: avoidance, ablation switches, never-worse, garbage in."""
+
 from __future__ import annotations
 
 import pytest
@@ -15,7 +16,7 @@ CLEARANCE_M = 2.0
 def test_avoids_predicted_vehicle_ahead(problem):
     scene = straight_scene()
     before = min_distance_to_agent(scene["plan"], scene["predictions"])
-    assert float(before) < 0.5                                   # the network plan collides
+    assert float(before) < 0.5  # the network plan collides
     res = refine_scene(scene, cfg=RefineConfig(problem=problem))
     after = min_distance_to_agent(res.plan, scene["predictions"])
     assert not res.fallback.any()
@@ -44,12 +45,11 @@ def test_guidance_off_changes_nothing():
 
 def test_occupancy_guidance_and_switch():
     scene = straight_scene()
-    scene["predictions"][:, 1:, :, :, 0] = -60.0                 # no marginal threat
-    grid = GridGeometry(occupancy_frames=(10, 20, 30), pixels_per_meter=2.0, ego_row=64,
-                        ego_col=64)
+    scene["predictions"][:, 1:, :, :, 0] = -60.0  # no marginal threat
+    grid = GridGeometry(occupancy_frames=(10, 20, 30), pixels_per_meter=2.0, ego_row=64, ego_col=64)
     occ = torch.zeros(1, 3, 128, 128)
     # A static blob 15 m ahead, 0.5 m left: rows 64 - 30, cols 64 - 1.
-    occ[:, :, 64 - 32:64 - 28, 64 - 2:64 + 1] = 0.9
+    occ[:, :, 64 - 32 : 64 - 28, 64 - 2 : 64 + 1] = 0.9
     kw = dict(scene, occupancy=occ, grid=grid)
     on = refine_scene(kw, cfg=RefineConfig(problem="path"))
     off = refine_scene(kw, cfg=RefineConfig(problem="path", use_occupancy=False))
@@ -65,17 +65,18 @@ def test_most_likely_mode_vs_full_guidance():
     scene["predictions"][:, 1, 0, :, 1] = 8.0
     scene["scores"][:, 1] = torch.tensor([0.5, 0.1, 0.1, 0.1, 0.1, 0.1])
     full = refine_scene(scene, cfg=RefineConfig(problem="path", motion_guidance="full"))
-    likely = refine_scene(scene, cfg=RefineConfig(problem="path",
-                                                   motion_guidance="most_likely"))
-    assert (full.plan - scene["plan"]).abs().max() > 0.5          # in-lane modes are avoided
-    assert torch.allclose(likely.plan, scene["plan"], atol=1e-5)   # mode 0 is out of reach
+    likely = refine_scene(scene, cfg=RefineConfig(problem="path", motion_guidance="most_likely"))
+    assert (full.plan - scene["plan"]).abs().max() > 0.5  # in-lane modes are avoided
+    assert torch.allclose(likely.plan, scene["plan"], atol=1e-5)  # mode 0 is out of reach
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_batch_is_independent_and_never_worse(dtype):
     g = torch.Generator().manual_seed(0)
-    scenes = [straight_scene(lead_y=float(y), lead_x0=float(x), dtype=dtype) for y, x in
-              zip(torch.rand(6, generator=g) * 2 - 1, torch.rand(6, generator=g) * 10 + 5)]
+    scenes = [
+        straight_scene(lead_y=float(y), lead_x0=float(x), dtype=dtype)
+        for y, x in zip(torch.rand(6, generator=g) * 2 - 1, torch.rand(6, generator=g) * 10 + 5)
+    ]
     batched = {k: torch.cat([s[k] for s in scenes]) for k in scenes[0]}
     # float64: the same answer. float32: rounding differs with the batch size (vectorised
     # kernels treat a row differently depending on where it falls), and the stopping test
@@ -111,16 +112,20 @@ def test_garbage_inputs_never_give_nan():
     assert torch.isfinite(res.plan).all() and torch.isfinite(res.final_cost).all()
     assert res.sanitized.tolist() == [True, True]
     # Empty occupancy, empty agents and a zero-length route.
-    empty = RefineContext(predictions=scene["predictions"][:, :1], scores=scene["scores"][:, :1],
-                          agent_valid=scene["agent_valid"][:, :1],
-                          occupancy=torch.zeros(2, 3, 64, 64), route=torch.zeros(2, 0, 5),
-                          route_valid=torch.zeros(2, 0, dtype=torch.bool))
-    res = refine_plan(scene["plan"], empty, cfg=RefineConfig(),
-                      grid=GridGeometry((10, 20, 30), 1.0, 32, 32), counter=counter)
+    empty = RefineContext(
+        predictions=scene["predictions"][:, :1],
+        scores=scene["scores"][:, :1],
+        agent_valid=scene["agent_valid"][:, :1],
+        occupancy=torch.zeros(2, 3, 64, 64),
+        route=torch.zeros(2, 0, 5),
+        route_valid=torch.zeros(2, 0, dtype=torch.bool),
+    )
+    res = refine_plan(
+        scene["plan"], empty, cfg=RefineConfig(), grid=GridGeometry((10, 20, 30), 1.0, 32, 32), counter=counter
+    )
     assert torch.isfinite(res.plan).all() and not res.fallback.any()
     # A non-finite weight makes the cost non-finite: counted fallback to the network plan.
-    res = refine_scene(scene, cfg=RefineConfig(), weights={"safety": float("nan")},
-                      counter=counter)
+    res = refine_scene(scene, cfg=RefineConfig(), weights={"safety": float("nan")}, counter=counter)
     assert res.fallback.all() and res.num_fallback == 2
     assert torch.equal(res.plan, scene["plan"])
     assert counter.calls == 3 and counter.fallbacks == 2 and counter.samples == 6
@@ -148,17 +153,20 @@ def test_refine_batch_reads_an_hpp_batch():
     col = AGENT_FEATURES.index
     history[..., col("cos_heading")] = 1.0
     history[..., col("length")], history[..., col("width")] = 4.5, 2.0
-    history[0, 1, 0, col("x")], history[0, 1, 0, col("y")] = 12.0, 0.4      # the lead car now
-    batch = SimpleNamespace(agent_history=history, agent_history_valid=torch.ones(1, 3, 1, dtype=torch.bool),
-                            agent_type=torch.ones(1, 3, dtype=torch.long),
-                            agent_valid=scene["agent_valid"], route=scene["route"],
-                            route_valid=scene["route_valid"],
-                            route_speed_limit=scene["route_speed_limit"],
-                            route_stop_s=torch.tensor([100.0]),
-                            route_stop_valid=torch.tensor([False]),
-                            ego_status=scene["ego_status"])
-    out = {"predictions": scene["predictions"], "scores": scene["scores"],
-           "occupancy": torch.zeros(1, 10, 128, 128)}
+    history[0, 1, 0, col("x")], history[0, 1, 0, col("y")] = 12.0, 0.4  # the lead car now
+    batch = SimpleNamespace(
+        agent_history=history,
+        agent_history_valid=torch.ones(1, 3, 1, dtype=torch.bool),
+        agent_type=torch.ones(1, 3, dtype=torch.long),
+        agent_valid=scene["agent_valid"],
+        route=scene["route"],
+        route_valid=scene["route_valid"],
+        route_speed_limit=scene["route_speed_limit"],
+        route_stop_s=torch.tensor([100.0]),
+        route_stop_valid=torch.tensor([False]),
+        ego_status=scene["ego_status"],
+    )
+    out = {"predictions": scene["predictions"], "scores": scene["scores"], "occupancy": torch.zeros(1, 10, 128, 128)}
     res = refine_batch(scene["plan"], out, batch, data_cfg)
     assert float(min_distance_to_agent(res.plan, scene["predictions"])) >= CLEARANCE_M
 
@@ -166,8 +174,9 @@ def test_refine_batch_reads_an_hpp_batch():
 def test_red_light_stop_line_is_respected():
     scene = straight_scene()
     scene["predictions"][:, 1:, :, :, 0] = -60.0
-    res = refine_scene(scene, route_stop_s=torch.tensor([15.0]),
-                      route_stop_valid=torch.tensor([True]), cfg=RefineConfig())
+    res = refine_scene(
+        scene, route_stop_s=torch.tensor([15.0]), route_stop_valid=torch.tensor([True]), cfg=RefineConfig()
+    )
     # Without the stop line the plan reaches x = 30 m; with it the ego stays near the line.
     assert float(res.plan[0, :, 0].max()) < 15.0
 
@@ -176,7 +185,7 @@ def test_occupied_cells_are_those_above_threshold_and_garbage_is_ignored():
     from hpp.refine.fields import _occupied_cells
 
     g = torch.Generator().manual_seed(3)
-    occ = torch.rand(2, 3, 16, 16, generator=g) ** 4                     # mostly small values
+    occ = torch.rand(2, 3, 16, 16, generator=g) ** 4  # mostly small values
     occ[1, 2, 0, :5] = torch.tensor([float("nan"), float("inf"), -float("inf"), 2.0, -1.0])
     index, prob, sanitized = _occupied_cells(occ, threshold=0.3, max_cells=4096)
     assert sanitized.tolist() == [False, True]
@@ -192,8 +201,7 @@ def test_occupied_cells_are_those_above_threshold_and_garbage_is_ignored():
     assert capped.shape[-1] == 5 and torch.equal(capped, prob[..., :5])
     # End to end: non-finite occupancy is flagged and never reaches the plan.
     scene = straight_scene(B=2)
-    grid = GridGeometry(occupancy_frames=(10, 20, 30), pixels_per_meter=2.0, ego_row=8,
-                        ego_col=8)
+    grid = GridGeometry(occupancy_frames=(10, 20, 30), pixels_per_meter=2.0, ego_row=8, ego_col=8)
     res = refine_scene(scene, occupancy=occ, grid=grid, cfg=RefineConfig())
     assert res.sanitized.tolist() == [False, True]
     assert torch.isfinite(res.plan).all() and not res.fallback.any()
@@ -203,10 +211,13 @@ def test_occupied_cells_are_those_above_threshold_and_garbage_is_ignored():
 @pytest.mark.parametrize("problem", ["path", "motion"])
 def test_tiny_horizons_without_route_or_sources(T, problem):
     scene = straight_scene(B=2, T=T)
-    no_route = {k: v for k, v in scene.items()
-                if k not in ("route", "route_valid", "route_speed_limit")}
-    no_sources = dict(scene, predictions=scene["predictions"][:, :1],
-                      scores=scene["scores"][:, :1], agent_valid=scene["agent_valid"][:, :1])
+    no_route = {k: v for k, v in scene.items() if k not in ("route", "route_valid", "route_speed_limit")}
+    no_sources = dict(
+        scene,
+        predictions=scene["predictions"][:, :1],
+        scores=scene["scores"][:, :1],
+        agent_valid=scene["agent_valid"][:, :1],
+    )
     for kw in (scene, no_route, no_sources):
         res = refine_scene(kw, cfg=RefineConfig(problem=problem))
         assert res.plan.shape == (2, T, 2) and torch.isfinite(res.plan).all()

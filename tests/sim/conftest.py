@@ -1,5 +1,6 @@
 """Sim tests: single-threaded torch (the follower's tiny solves are 10x slower with thread
 contention on shared cores); the scenario builders are in :mod:`tests.helpers.sim`."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -8,11 +8,15 @@ from hpp.sim.collision import box_corners, boxes_overlap
 
 def test_axis_aligned_overlap_and_separation():
     a = np.array([0.0, 0.0, 0.0, 4.0, 2.0])
-    b = np.array([[3.9, 0.0, 0.0, 4.0, 2.0],    # overlaps by 0.1 m
-                  [4.1, 0.0, 0.0, 4.0, 2.0],    # 0.1 m gap
-                  [0.0, 1.9, 0.0, 4.0, 2.0],    # overlaps laterally
-                  [0.0, 2.0, 0.0, 4.0, 2.0],    # touching: no overlap
-                  [0.0, 0.0, 0.0, 0.0, 0.0]])   # a point inside
+    b = np.array(
+        [
+            [3.9, 0.0, 0.0, 4.0, 2.0],  # overlaps by 0.1 m
+            [4.1, 0.0, 0.0, 4.0, 2.0],  # 0.1 m gap
+            [0.0, 1.9, 0.0, 4.0, 2.0],  # overlaps laterally
+            [0.0, 2.0, 0.0, 4.0, 2.0],  # touching: no overlap
+            [0.0, 0.0, 0.0, 0.0, 0.0],
+        ]
+    )  # a point inside
     assert boxes_overlap(a, b).tolist() == [True, False, True, False, True]
 
 
@@ -32,11 +36,12 @@ def test_rotated_boxes_need_all_four_axes():
 
 def test_broadcasting_torch_and_corners():
     rng = np.random.default_rng(0)
-    boxes = np.concatenate([rng.uniform(-5, 5, (7, 6, 2)), rng.uniform(-3, 3, (7, 6, 1)),
-                            rng.uniform(1, 5, (7, 6, 2))], -1)
-    ego = boxes[:, 0]                                   # (7, 5)
-    out = boxes_overlap(ego, boxes)                     # (7, 6)
-    assert out.shape == (7, 6) and out[:, 0].all()      # a box overlaps itself
+    boxes = np.concatenate(
+        [rng.uniform(-5, 5, (7, 6, 2)), rng.uniform(-3, 3, (7, 6, 1)), rng.uniform(1, 5, (7, 6, 2))], -1
+    )
+    ego = boxes[:, 0]  # (7, 5)
+    out = boxes_overlap(ego, boxes)  # (7, 6)
+    assert out.shape == (7, 6) and out[:, 0].all()  # a box overlaps itself
     out_t = boxes_overlap(torch.from_numpy(ego), torch.from_numpy(boxes))
     assert isinstance(out_t, torch.Tensor) and out_t.numpy().tolist() == out.tolist()
     # Brute-force cross-check with corner containment / edge intersection via shapely-free test:

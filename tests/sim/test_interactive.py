@@ -26,7 +26,7 @@ def test_adapter_produces_valid_batches(scene):
             env.step(np.zeros((10, 3)) + np.r_[env.ego_state()[:2], 0.0], env.ego_state(), 0)
         sc = env.observe()
         assert sc.sdc_index == 0 and sc.current_index == CFG.history_steps - 1
-        assert sc.valid[0, sc.current_index - 3:sc.current_index + 1].all()
+        assert sc.valid[0, sc.current_index - 3 : sc.current_index + 1].all()
         assert sc.num_tracks >= 2 and sc.valid[1:, sc.current_index].any()
         kinds = sc.map_feature_counts()
         assert kinds.get(MapKind.LANE.value, 0) >= 1

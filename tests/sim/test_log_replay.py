@@ -15,6 +15,7 @@ from tests.helpers.sim import make_scenario, track
 
 class Counting:
     """Wraps a planner and records the steps it was called at."""
+
     def __init__(self, inner):
         self.inner, self.name, self.dt = inner, inner.name, inner.dt
         self.exact_execution = getattr(inner, "exact_execution", False)
@@ -54,8 +55,9 @@ def test_expert_log_replay_is_perfect(womd, hz):
 
 def test_bicycle_follower_tracks_the_expert_closely(womd):
     s = womd[0]
-    r = simulate_log_replay(s, LogPlanner(), LogReplayConfig(replan_hz=2.0, max_steps=50),
-                            follower=BicycleFollower()).stats
+    r = simulate_log_replay(
+        s, LogPlanner(), LogReplayConfig(replan_hz=2.0, max_steps=50), follower=BicycleFollower()
+    ).stats
     assert r["success"] == 1.0 and r["follower"] == "bicycle"
     assert r["pos_err_3s"] < 0.3 and r["pos_err_5s"] < 0.3
 
@@ -79,8 +81,9 @@ def test_constant_velocity_rear_ends_a_braking_lead(lead_braking_scenario):
     # Ego front reaches the stopped lead's rear (36.25 - 2.4 m) at ~3.1 s after t = 0.
     assert 28 <= cv["collision_step"] <= 34
     for follower in (None, BicycleFollower()):
-        log = simulate_log_replay(lead_braking_scenario, LogPlanner(), LogReplayConfig(replan_hz=2.0),
-                                  follower=follower).stats
+        log = simulate_log_replay(
+            lead_braking_scenario, LogPlanner(), LogReplayConfig(replan_hz=2.0), follower=follower
+        ).stats
         assert log["collision"] == 0.0 and log["success"] == 1.0 and log["end_reason"] == "end_of_log"
         assert log["pos_err_8s"] < (1e-6 if follower is None else 0.2)
     summary = summarize([cv])
@@ -96,8 +99,9 @@ def test_background_collision_counts_only_in_the_all_agents_variant(lead_braking
     side = track(10.0 * t + 1.0, 2.5)
     scenario = make_scenario([s.states[0], s.states[1], side], scenario_id="background")
     cfg = get_data_config("womd_planning").with_(num_agents=2)
-    r = simulate_log_replay(scenario, ConstantVelocityPlanner(), LogReplayConfig(replan_hz=10.0, max_steps=22),
-                            data_cfg=cfg).stats
+    r = simulate_log_replay(
+        scenario, ConstantVelocityPlanner(), LogReplayConfig(replan_hz=10.0, max_steps=22), data_cfg=cfg
+    ).stats
     assert r["collision"] == 1.0 and r["collided_with"] == "t1"
     assert r["collision_predicted"] == 0.0 and r["success_predicted"] == 1.0
 
@@ -115,6 +119,6 @@ def test_rear_end_by_a_logged_vehicle_is_not_at_fault():
 def test_summary_keys(womd):
     rec = simulate_log_replay(womd[0], ConstantVelocityPlanner(), LogReplayConfig(max_steps=20)).stats
     summary = summarize([rec, rec])
-    assert list(summary)[:len(SUMMARY_KEYS) - 1] == list(SUMMARY_KEYS[:-1])
+    assert list(summary)[: len(SUMMARY_KEYS) - 1] == list(SUMMARY_KEYS[:-1])
     assert summary["num_scenarios"] == 2 and len(summary["per_scenario"]) == 2
     json.dumps(summary, allow_nan=False)  # strict JSON (NaN -> null)

@@ -1,6 +1,7 @@
 """MetaDrive ScenarioEnv closed loop on real WOMD pickles (skipped where metadrive-simulator is not
 installed; `make install` installs it). One env per test (MetaDrive's engine is a process-wide
 singleton); every episode is capped to a few seconds to keep the module around 30 s."""
+
 from __future__ import annotations
 
 import json
@@ -59,8 +60,9 @@ def test_real_womd_scenario_resets_and_steps(cache, womd_file, traffic):
     route completes, and (replay traffic) the observation built from MetaDrive's objects puts
     every simulated agent on its logged position."""
     scenario = next(read_scenarios(womd_file))
-    with MetaDriveSimulator([womd_file], MetaDriveConfig(traffic=traffic, max_steps=30, cache_dir=str(cache)),
-                            quiet=True) as sim:
+    with MetaDriveSimulator(
+        [womd_file], MetaDriveConfig(traffic=traffic, max_steps=30, cache_dir=str(cache)), quiet=True
+    ) as sim:
         ep = sim.run_episode(0, LogPlanner(horizon_s=3.0), scenario=scenario)
         s = ep.stats
         assert s["end_reason"] == "max_steps" and s["end_index"] == s["start_index"] + 30
@@ -72,17 +74,17 @@ def test_real_womd_scenario_resets_and_steps(cache, womd_file, traffic):
         seen = obs.valid[:, k].copy()
         seen[scenario.sdc_index] = False
         assert seen.sum() >= 10  # MetaDrive simulates the scene's agents, converted back
-        assert not obs.valid[seen, k + 1:].any()  # no peeking at others' futures
+        assert not obs.valid[seen, k + 1 :].any()  # no peeking at others' futures
         err = np.hypot(*(obs.states[seen, k, :2] - scenario.states[seen, k, :2]).T)
         if traffic == "replay":
             assert err.max() < 0.05
-        assert np.allclose(obs.states[scenario.sdc_index, k, :2], scenario.states[scenario.sdc_index, k, :2],
-                           atol=1e-3)
+        assert np.allclose(obs.states[scenario.sdc_index, k, :2], scenario.states[scenario.sdc_index, k, :2], atol=1e-3)
 
 
 class ArcPlanner:
     """A fixed world-frame arc (constant speed, constant yaw rate) from the scenario's start
     state, re-expressed in the ego frame at every call: a feasible plan to follow."""
+
     name, dt = "arc", 0.1
 
     def __init__(self, scenario, start: int, yaw_rate: float = 0.08, steps: int = 120):
@@ -96,8 +98,9 @@ class ArcPlanner:
 
     def plan(self, scenario, current_index, ego_row):
         from hpp.data.features import ego_pose_of
+
         i = current_index - self.start  # plan point i is the pose at step start + i + 1
-        pts = self.world[i:i + 50]
+        pts = self.world[i : i + 50]
         pose = ego_pose_of(scenario, current_index, ego_row)
         return np.concatenate([world_to_ego(pts[:, :2], pose), wrap_angle(pts[:, 2:] - pose[2])], -1)
 
@@ -107,8 +110,9 @@ def test_ego_follows_a_given_plan(cache, womd_file):
     follower at 10 Hz replanning, replay traffic); it is placed exactly (1e-3 m) on the
     follower's rollout."""
     scenario = next(read_scenarios(womd_file))
-    with MetaDriveSimulator([womd_file], MetaDriveConfig(replan_hz=10.0, max_steps=40, cache_dir=str(cache)),
-                            quiet=True) as sim:
+    with MetaDriveSimulator(
+        [womd_file], MetaDriveConfig(replan_hz=10.0, max_steps=40, cache_dir=str(cache)), quiet=True
+    ) as sim:
         start = 10
         planner = ArcPlanner(scenario, start)
         ep = sim.run_episode(0, planner, scenario=scenario)
@@ -116,7 +120,7 @@ def test_ego_follows_a_given_plan(cache, womd_file):
         assert n >= 20, ep.stats
         planned = planner.world[:n, :2]
         assert np.hypot(*(ep.executed[1:, :2] - planned).T).max() < 0.05
-        ego_md = np.array([snap[rows == scenario.sdc_index][0, :2] for rows, snap in sim._snapshots[start + 1:]])
+        ego_md = np.array([snap[rows == scenario.sdc_index][0, :2] for rows, snap in sim._snapshots[start + 1 :]])
         assert np.hypot(*(ego_md - ep.executed[1:, :2]).T).max() < 1e-3
 
 
@@ -130,13 +134,33 @@ def test_unbuildable_map_is_skipped_by_name(cache, womd_file, tmp_path):
     broken = tmp_path / "sd_broken_map.pkl"
     broken.write_bytes(pickle.dumps(data, protocol=3))
     out = tmp_path / "md.json"
-    rc = main(["simulate", "--sim", "metadrive", "--data", str(broken), str(womd_file), "--planner", "log",
-               "--max-steps", "10", "--cache-dir", str(cache), "--out", str(out), "--quiet"])
+    rc = main(
+        [
+            "simulate",
+            "--sim",
+            "metadrive",
+            "--data",
+            str(broken),
+            str(womd_file),
+            "--planner",
+            "log",
+            "--max-steps",
+            "10",
+            "--cache-dir",
+            str(cache),
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     summary = json.loads(out.read_text())
     assert summary["num_scenarios"] == 1 and summary["per_scenario"][0]["source"] == str(womd_file)
-    assert [s for s in summary["skipped"] if "sd_broken_map.pkl" in s["source"]
-            and "MetaDrive could not build" in s["reason"]]
+    assert [
+        s
+        for s in summary["skipped"]
+        if "sd_broken_map.pkl" in s["source"] and "MetaDrive could not build" in s["reason"]
+    ]
     with pytest.raises(MetaDriveScenarioError, match="sd_broken_map.pkl"):
         with MetaDriveSimulator([broken], MetaDriveConfig(max_steps=5, cache_dir=str(cache)), quiet=True) as sim:
             sim.run_episode(0, LogPlanner())
@@ -153,7 +177,7 @@ def test_physics_ego_tracks_the_log(cache, womd_file):
     s = ep.stats
     assert s["ego_control"] == "physics" and s["follower"] == "pure-pursuit"
     ego, start = scenario.sdc_index, s["start_index"]
-    log = scenario.states[ego, start:start + len(ep.executed), :2]
+    log = scenario.states[ego, start : start + len(ep.executed), :2]
     err = np.hypot(*(ep.executed[:, :2] - log).T)
     assert err.mean() < 0.2 and err.max() < 0.5, err
     assert s["collision"] == 0.0 and s["out_of_road"] == 0.0

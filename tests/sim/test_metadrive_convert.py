@@ -1,5 +1,6 @@
 """Scenario -> ScenarioNet copies for MetaDrive (no MetaDrive needed): 2 Hz -> 10 Hz resampling and
 a round trip through our own ScenarioNet reader."""
+
 from __future__ import annotations
 
 import dataclasses

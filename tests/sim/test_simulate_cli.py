@@ -11,8 +11,24 @@ from hpp.sim.report import SUMMARY_KEYS
 
 def test_cli_log_replay_with_gif(womd_pickles, tmp_path):
     out, gifs = tmp_path / "closed_loop.json", tmp_path / "gifs"
-    rc = main(["simulate", "--data", str(womd_pickles[0]), "--planner", "constant-velocity", "--replan-hz", "10",
-               "--max-steps", "30", "--out", str(out), "--gif", str(gifs), "--quiet"])
+    rc = main(
+        [
+            "simulate",
+            "--data",
+            str(womd_pickles[0]),
+            "--planner",
+            "constant-velocity",
+            "--replan-hz",
+            "10",
+            "--max-steps",
+            "30",
+            "--out",
+            str(out),
+            "--gif",
+            str(gifs),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     summary = json.loads(out.read_text())
     for key in SUMMARY_KEYS:
@@ -26,16 +42,43 @@ def test_cli_log_replay_with_gif(womd_pickles, tmp_path):
 
 def test_cli_hpp_without_checkpoint_fails_clearly(womd_pickles, tmp_path, capsys):
     with pytest.raises(SystemExit) as info:
-        main(["simulate", "--data", str(womd_pickles[0]), "--planner", "hpp",
-              "--checkpoint", str(tmp_path / "missing.ckpt"), "--out", str(tmp_path / "x.json")])
+        main(
+            [
+                "simulate",
+                "--data",
+                str(womd_pickles[0]),
+                "--planner",
+                "hpp",
+                "--checkpoint",
+                str(tmp_path / "missing.ckpt"),
+                "--out",
+                str(tmp_path / "x.json"),
+            ]
+        )
     assert "checkpoint" in str(info.value)
 
 
 def test_cli_interactive(tmp_path):
     pytest.importorskip("highway_env")
     out = tmp_path / "interactive.json"
-    rc = main(["simulate", "--interactive", "merge", "--planner", "constant-velocity", "--episodes", "2",
-               "--seed", "5", "--duration", "2", "--out", str(out), "--quiet"])
+    rc = main(
+        [
+            "simulate",
+            "--interactive",
+            "merge",
+            "--planner",
+            "constant-velocity",
+            "--episodes",
+            "2",
+            "--seed",
+            "5",
+            "--duration",
+            "2",
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     summary = json.loads(out.read_text())
     assert summary["num_scenarios"] == 2 and summary["env"] == "merge"
@@ -56,8 +99,7 @@ def test_hpp_planner_plugs_in(womd_pickles):
     scenario = next(read_scenarios(womd_pickles[0]))
     for refine in (None, refine_with_hpp_outputs(preset.data, preset.refine)):
         planner = HPPPlanner(model, preset.data, refine=refine)
-        res = simulate_log_replay(scenario, planner, LogReplayConfig(replan_hz=2.0, max_steps=6),
-                                  data_cfg=preset.data)
+        res = simulate_log_replay(scenario, planner, LogReplayConfig(replan_hz=2.0, max_steps=6), data_cfg=preset.data)
         assert res.stats["planner_calls"] == 2
         assert np.isfinite(res.executed).all()
         assert planner.name == ("hpp" if refine is None else "hpp+refine")
@@ -70,8 +112,22 @@ def test_cli_sim_flag(womd_pickles, tmp_path, capsys):
     assert main(["simulate", "--sim", "highway", "--data", str(womd_pickles[0]), "--out", str(out)]) == 2
     assert main(["simulate", "--sim", "metadrive", "--interactive", "merge", "--out", str(out)]) == 2
     assert "give either" in capsys.readouterr().err
-    rc = main(["simulate", "--sim", "log-replay", "--data", str(womd_pickles[0]), "--planner", "log",
-               "--max-steps", "5", "--out", str(out), "--quiet"])
+    rc = main(
+        [
+            "simulate",
+            "--sim",
+            "log-replay",
+            "--data",
+            str(womd_pickles[0]),
+            "--planner",
+            "log",
+            "--max-steps",
+            "5",
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     summary = json.loads(out.read_text())
     assert summary["mode"] == "log_replay" and summary["wall_per_simulated_second"] > 0

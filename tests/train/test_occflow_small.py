@@ -1,5 +1,6 @@
 """The occupancy-flow preset trains: a few optimiser steps of ``womd_occflow_small`` on a real
 batch (the benchmark's 256 x 256 grid, 8 frames, 33 agents) lower the flow loss."""
+
 from __future__ import annotations
 
 import torch
@@ -24,7 +25,7 @@ def test_twenty_steps_lower_the_flow_loss_on_a_real_batch(shared_data):
         dataset = ScenarioDataset(shared_data / "womd" / "scenarionet", preset.data, split="train")
         batch = collate([dataset[37]])
         model = build_model(preset).train()
-        criterion = HPPLoss(occupancy_frames=preset.data.occupancy_frames)      # as the trainer
+        criterion = HPPLoss(occupancy_frames=preset.data.occupancy_frames)  # as the trainer
         optimizer = torch.optim.AdamW(model.parameters(), lr=2e-3)
         flow, total = [], []
         for _ in range(21):

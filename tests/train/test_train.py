@@ -1,4 +1,5 @@
 """Training: overfitting a real batch, seeded reproducibility, kill -9 + resume, DDP on 2 CPUs."""
+
 from __future__ import annotations
 
 import csv
@@ -28,8 +29,25 @@ HPP = [sys.executable, "-m", "hpp.cli"]
 
 def _small_args(data: Path, out: Path, *extra: str) -> list[str]:
     # Dropout stays on (0.1): the kill/resume test also checks that the random state is resumed.
-    return [*HPP, "train", "--preset", "tiny", "--data", str(data), "--out", str(out), "--batch-size", "2",
-            "--max-train-samples", "12", "--max-val-samples", "4", "--anchor-samples", "20", *extra]
+    return [
+        *HPP,
+        "train",
+        "--preset",
+        "tiny",
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        "--batch-size",
+        "2",
+        "--max-train-samples",
+        "12",
+        "--max-val-samples",
+        "4",
+        "--anchor-samples",
+        "20",
+        *extra,
+    ]
 
 
 def _env() -> dict[str, str]:
@@ -58,7 +76,7 @@ def _overfit_run(shared_data) -> list[float]:
     dataset = ScenarioDataset(shared_data / "womd" / "scenarionet", preset.data, split="train")
     batch = collate([dataset[i * 37] for i in range(2)])
     model = build_model(preset).train()
-    criterion = HPPLoss(occupancy_frames=preset.data.occupancy_frames)      # as the trainer
+    criterion = HPPLoss(occupancy_frames=preset.data.occupancy_frames)  # as the trainer
     optimizer = torch.optim.AdamW(model.parameters(), lr=2e-3)
     losses = []
     for _ in range(50):
@@ -119,12 +137,23 @@ def test_kill_minus_nine_then_resume_matches_an_uninterrupted_run(shared_data, t
     data = shared_data / "womd" / "scenarionet"
     # Uninterrupted reference: 2 epochs x 6 batches.
     ref = tmp_path / "ref"
-    subprocess.run(_small_args(data, ref, "--epochs", "2", "--checkpoint-every", "2"), check=True, env=_env(),
-                   cwd=tmp_path, capture_output=True, timeout=600)
+    subprocess.run(
+        _small_args(data, ref, "--epochs", "2", "--checkpoint-every", "2"),
+        check=True,
+        env=_env(),
+        cwd=tmp_path,
+        capture_output=True,
+        timeout=600,
+    )
     # Same run, killed with SIGKILL once a mid-epoch checkpoint (step >= 4, in epoch 0) exists.
     run = tmp_path / "run"
-    proc = subprocess.Popen(_small_args(data, run, "--epochs", "2", "--checkpoint-every", "2"), env=_env(),
-                            cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        _small_args(data, run, "--epochs", "2", "--checkpoint-every", "2"),
+        env=_env(),
+        cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     last = run / "checkpoints" / "last.ckpt"
     deadline = time.time() + 400
     killed_at = None
@@ -147,8 +176,14 @@ def test_kill_minus_nine_then_resume_matches_an_uninterrupted_run(shared_data, t
     loader_state = state["loops"]["fit_loop"]["state_dict"]["combined_loader"][0]
     assert loader_state["epoch"] * 6 + loader_state["batches_done"] == step
     assert state["optimizer_states"][0]["state"], "optimiser moments were saved"
-    subprocess.run(_small_args(data, run, "--epochs", "2", "--checkpoint-every", "2", "--resume"), check=True,
-                   env=_env(), cwd=tmp_path, capture_output=True, timeout=600)
+    subprocess.run(
+        _small_args(data, run, "--epochs", "2", "--checkpoint-every", "2", "--resume"),
+        check=True,
+        env=_env(),
+        cwd=tmp_path,
+        capture_output=True,
+        timeout=600,
+    )
     final = torch.load(last, weights_only=False)
     reference = torch.load(ref / "checkpoints" / "last.ckpt", weights_only=False)
     assert final["global_step"] == reference["global_step"] == 12
@@ -158,6 +193,7 @@ def test_kill_minus_nine_then_resume_matches_an_uninterrupted_run(shared_data, t
     # can land between a checkpoint and the flush of the step before it, so that one row may
     # be missing; nothing else is, and no step appears twice.
     from hpp.viz.training import read_metrics
+
     parts = list((run / "logs").glob("metrics_before_step*.csv"))
     assert len(parts) == 1
     resumed_at = int(parts[0].stem.removeprefix("metrics_before_step"))
@@ -173,9 +209,24 @@ def test_kill_minus_nine_then_resume_matches_an_uninterrupted_run(shared_data, t
 def test_ddp_two_cpu_processes_agree_on_metrics(shared_data, tmp_path):
     out = tmp_path / "ddp"
     result = subprocess.run(
-        _small_args(shared_data / "womd" / "scenarionet", out, "--epochs", "1", "--devices", "2", "--strategy",
-                    "ddp", "--accelerator", "cpu"), env=_env(), cwd=tmp_path, capture_output=True, text=True,
-        timeout=600)
+        _small_args(
+            shared_data / "womd" / "scenarionet",
+            out,
+            "--epochs",
+            "1",
+            "--devices",
+            "2",
+            "--strategy",
+            "ddp",
+            "--accelerator",
+            "cpu",
+        ),
+        env=_env(),
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     ranks = [json.loads((out / f"val_metrics_rank{r}.json").read_text()) for r in range(2)]
     assert ranks[0] == ranks[1]
@@ -188,8 +239,16 @@ def test_a_run_saved_before_the_mask_prior_resumes_with_its_own_network_and_loss
     resumes with the prior off and the blended-mask supervision it was trained with."""
     from hpp.train import LATER_LOSS_FIELDS
 
-    cfg = TrainConfig(preset="tiny", epochs=3, batch_size=2, seed=3, anchor_samples=20, checkpoint_every_n_steps=2,
-                      model_overrides={"occ_mask_prior": False}, loss=LossConfig(mask_supervision="blended"))
+    cfg = TrainConfig(
+        preset="tiny",
+        epochs=3,
+        batch_size=2,
+        seed=3,
+        anchor_samples=20,
+        checkpoint_every_n_steps=2,
+        model_overrides={"occ_mask_prior": False},
+        loss=LossConfig(mask_supervision="blended"),
+    )
     kwargs = dict(max_train_samples=8, max_val_samples=2, enable_progress_bar=False)
     data = [shared_data / "womd" / "scenarionet"]
     run = tmp_path / "old"
@@ -199,7 +258,7 @@ def test_a_run_saved_before_the_mask_prior_resumes_with_its_own_network_and_loss
     del config["train"]["loss"]["mask_supervision"]
     (run / "config.json").write_text(json.dumps(config))
     assert TrainConfig.from_dict(config["train"]).loss.mask_supervision == LATER_LOSS_FIELDS["mask_supervision"]
-    assert TrainConfig.from_dict({"preset": "tiny"}).loss.mask_supervision == "heads"     # today's default
+    assert TrainConfig.from_dict({"preset": "tiny"}).loss.mask_supervision == "heads"  # today's default
     # The first part stopped at --max-steps mid-epoch: Lightning counts that epoch as done, which
     # the resume says (hpp.train._warn_if_epoch_counted_done).
     with pytest.warns(RuntimeWarning, match="max-steps stopped the run after 2 batches of epoch 0"):
@@ -217,13 +276,14 @@ def test_training_sample_stride_and_mirror_shape_the_training_split_only(womd_pi
 
     files = [str(p) for p in womd_pickles[:6]]
     plain = HPPDataModuleResumable("tiny", files, batch_size=2, every_agent_ego=False)
-    dense = HPPDataModuleResumable("tiny", files, batch_size=2, every_agent_ego=False, train_sample_stride=1,
-                                   mirror=True)
+    dense = HPPDataModuleResumable(
+        "tiny", files, batch_size=2, every_agent_ego=False, train_sample_stride=1, mirror=True
+    )
     plain.setup(), dense.setup()
     assert len(plain.train_set) > 0
     # Every current time (stride 1 instead of the preset's 5), each sample also mirrored.
     assert len(dense.train_set) == 2 * len(dense.train_set.index) > 8 * len(plain.train_set)
-    assert len(dense.val_set) == len(plain.val_set)      # validation keeps the preset's samples
+    assert len(dense.val_set) == len(plain.val_set)  # validation keeps the preset's samples
     (tmp_path / "index.json").write_text("{}")
     with pytest.raises(ValueError, match="prepared shards"):
         HPPDataModuleResumable("tiny", [str(tmp_path)], batch_size=2, mirror=True).setup()

@@ -1,4 +1,5 @@
 """Prediction (Fig. 8) and attention-mask (Fig. 6) figures, and `hpp render` with the shipped model."""
+
 from __future__ import annotations
 
 import matplotlib.image as mpimg
@@ -36,8 +37,16 @@ def test_prediction_and_mask_figures(shared_data, tmp_path):
 def test_render_command_uses_the_shipped_checkpoint(shared_data, tmp_path):
     assert DEFAULT_CHECKPOINT.exists(), "the trained checkpoint must ship with the package"
     out = tmp_path / "render.png"
-    code = hpp_main(["render", str(shared_data / "womd" / "scenario" / "womd_scenario_input.tfrecord"),
-                     "--out", str(out), "--masks", str(tmp_path / "masks.png")])
+    code = hpp_main(
+        [
+            "render",
+            str(shared_data / "womd" / "scenario" / "womd_scenario_input.tfrecord"),
+            "--out",
+            str(out),
+            "--masks",
+            str(tmp_path / "masks.png"),
+        ]
+    )
     assert code == 0 and _not_blank(out) and _not_blank(tmp_path / "masks.png")
 
 
@@ -48,12 +57,13 @@ def test_flow_image_colours_the_direction_of_motion_and_its_length():
     from matplotlib.colors import rgb_to_hsv
 
     from hpp.viz.prediction import flow_image
-    flow = torch.tensor([[[0.0, 5.0], [-5.0, 0.0], [0.0, 0.0], [0.0, -10.0]]]).numpy()     # (1, 4, 2)
+
+    flow = torch.tensor([[[0.0, 5.0], [-5.0, 0.0], [0.0, 0.0], [0.0, -10.0]]]).numpy()  # (1, 4, 2)
     hsv = rgb_to_hsv(flow_image(flow, max_cells=10.0))
     assert np.allclose(hsv[0, 0], [0.25, 1.0, 0.5], atol=1e-6)
     assert np.allclose(hsv[0, 1], [0.0, 1.0, 0.5], atol=1e-6)
     assert hsv[0, 2, 2] == 0.0
-    assert np.allclose(hsv[0, 3], [0.75, 1.0, 1.0], atol=1e-6)                              # down, full
+    assert np.allclose(hsv[0, 3], [0.75, 1.0, 1.0], atol=1e-6)  # down, full
     weighted = rgb_to_hsv(flow_image(flow, 10.0, weight=np.array([[0.5, 0.0, 1.0, 1.0]])))
     assert np.isclose(weighted[0, 0, 2], 0.25) and weighted[0, 1, 2] == 0.0
 
@@ -72,8 +82,9 @@ def test_prediction_figure_shows_flow_and_occluded_occupancy_when_the_model_has_
         batch = collate([dataset[0]])
         prediction = predict(model, batch, preset.data)
         assert (prediction.flow is not None) == heads and (prediction.occluded_occupancy is not None) == heads
-        png = render_prediction(batch, prediction, tmp_path / f"pred_{heads}.png",
-                                occupancy_frames=preset.data.occupancy_frames)
+        png = render_prediction(
+            batch, prediction, tmp_path / f"pred_{heads}.png", occupancy_frames=preset.data.occupancy_frames
+        )
         assert _not_blank(png)
         heights[heads] = mpimg.imread(png).shape[0]
     # 3 frames fit one row of panels; four kinds of panel rows at 2.4 in each, 90 dpi (without

@@ -1,4 +1,5 @@
 """`render_scenario` and `hpp render-scenario` on real scenarios."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -20,13 +21,18 @@ def _not_blank(path) -> None:
     # A blank canvas has std ~0; a drawn scene is far from it.
     assert pixels[..., :3].std() > 0.05
     # The right half (the rasters) is drawn too, not only the scene.
-    assert pixels[:, pixels.shape[1] // 2:, :3].std() > 0.05
+    assert pixels[:, pixels.shape[1] // 2 :, :3].std() > 0.05
 
 
 def test_render_scenario_writes_a_picture(womd_pickles, tmp_path):
     scenario = read_scenarionet(womd_pickles[2])
-    out = render_scenario(scenario, get_data_config("womd_planning"), scenario.current_index,
-                          tmp_path / "sub" / "scene.png", route=np.stack([np.linspace(0, 40, 41), np.zeros(41)], 1))
+    out = render_scenario(
+        scenario,
+        get_data_config("womd_planning"),
+        scenario.current_index,
+        tmp_path / "sub" / "scene.png",
+        route=np.stack([np.linspace(0, 40, 41), np.zeros(41)], 1),
+    )
     assert out == tmp_path / "sub" / "scene.png"
     _not_blank(out)
 
@@ -48,19 +54,34 @@ def test_rendered_agent_rows(womd_pickles):
 
 def test_cli_render_scenario(womd_pickles, tmp_path, capsys):
     out = tmp_path / "cli.png"
-    code = main(["render-scenario", str(womd_pickles[3]), "--out", str(out), "--preset", "womd_occflow",
-                 "--index", "20", "--record", "0"])
+    code = main(
+        [
+            "render-scenario",
+            str(womd_pickles[3]),
+            "--out",
+            str(out),
+            "--preset",
+            "womd_occflow",
+            "--index",
+            "20",
+            "--record",
+            "0",
+        ]
+    )
     assert code == 0
     _not_blank(out)
     assert str(out) in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("extra, message", [
-    ([], "no such file"),
-    (["--record", "3"], "has no record 3"),
-    (["--index", "999"], "outside"),
-    (["--preset", "nope"], "unknown preset"),
-])
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        ([], "no such file"),
+        (["--record", "3"], "has no record 3"),
+        (["--index", "999"], "outside"),
+        (["--preset", "nope"], "unknown preset"),
+    ],
+)
 def test_cli_render_scenario_bad_input(womd_pickles, tmp_path, capsys, extra, message):
     path = tmp_path / "missing.pkl" if message == "no such file" else womd_pickles[0]
     code = main(["render-scenario", str(path), "--out", str(tmp_path / "x.png"), *extra])

@@ -6,6 +6,7 @@ hpp/data/proto/womd_scenario.proto``; a test checks it is current). Loading the 
 private pool works with every protobuf runtime from 4.x on, unlike generated ``_pb2`` modules,
 which pin the runtime version they were generated with.
 """
+
 from __future__ import annotations
 
 from functools import lru_cache

@@ -1,4 +1,5 @@
 """Format-independent entry points: files or directories in, scenarios out (streaming)."""
+
 from __future__ import annotations
 
 import os
@@ -39,9 +40,11 @@ def read_scenarios(path: str | os.PathLike) -> Iterator[Scenario]:
     path = Path(path)
     if _is_tfrecord(path):
         from hpp.data.readers.womd import read_womd_tfrecord
+
         yield from read_womd_tfrecord(path)
     else:
         from hpp.data.readers.scenarionet import read_scenarionet
+
         yield read_scenarionet(path)
 
 

@@ -1,4 +1,5 @@
 """Shared conversion and validation for every reader."""
+
 from __future__ import annotations
 
 from typing import Any, Iterable
@@ -17,20 +18,32 @@ def map_kind_of(type_name: str) -> MapKind:
         return MapKind.ROAD_LINE
     if type_name.startswith("ROAD_EDGE"):
         return MapKind.ROAD_EDGE
-    return {"CROSSWALK": MapKind.CROSSWALK, "STOP_SIGN": MapKind.STOP_SIGN,
-            "SPEED_BUMP": MapKind.SPEED_BUMP, "DRIVEWAY": MapKind.DRIVEWAY}.get(type_name, MapKind.UNKNOWN)
+    return {
+        "CROSSWALK": MapKind.CROSSWALK,
+        "STOP_SIGN": MapKind.STOP_SIGN,
+        "SPEED_BUMP": MapKind.SPEED_BUMP,
+        "DRIVEWAY": MapKind.DRIVEWAY,
+    }.get(type_name, MapKind.UNKNOWN)
 
 
 def _ids(values: Iterable[Any] | None) -> tuple[str, ...]:
     return tuple(str(v) for v in (values or ()))
 
 
-def map_feature_from_type(feature_id: str, type_name: str, points: Any, *, is_polygon: bool = False,
-                          position: Any = None, speed_limit_mph: Any = None,
-                          entry_lanes: Iterable[Any] | None = None, exit_lanes: Iterable[Any] | None = None,
-                          left_neighbors: Iterable[Any] | None = None,
-                          right_neighbors: Iterable[Any] | None = None,
-                          controlled_lanes: Iterable[Any] | None = None) -> MapFeature:
+def map_feature_from_type(
+    feature_id: str,
+    type_name: str,
+    points: Any,
+    *,
+    is_polygon: bool = False,
+    position: Any = None,
+    speed_limit_mph: Any = None,
+    entry_lanes: Iterable[Any] | None = None,
+    exit_lanes: Iterable[Any] | None = None,
+    left_neighbors: Iterable[Any] | None = None,
+    right_neighbors: Iterable[Any] | None = None,
+    controlled_lanes: Iterable[Any] | None = None,
+) -> MapFeature:
     """Build a :class:`MapFeature`; ``points`` may be ``None`` for stop signs (``position`` used)."""
     kind = map_kind_of(type_name)
     if points is None and position is not None:
@@ -41,11 +54,19 @@ def map_feature_from_type(feature_id: str, type_name: str, points: Any, *, is_po
     if array.shape[-1] == 2:
         array = np.concatenate([array, np.zeros((len(array), 1))], axis=1)
     speed = float(speed_limit_mph) if speed_limit_mph is not None else float("nan")
-    return MapFeature(id=feature_id, kind=kind, type=type_name, points=array[:, :3],
-                      is_polygon=is_polygon or kind in (MapKind.CROSSWALK, MapKind.SPEED_BUMP, MapKind.DRIVEWAY),
-                      speed_limit_mph=speed, entry_lanes=_ids(entry_lanes), exit_lanes=_ids(exit_lanes),
-                      left_neighbors=_ids(left_neighbors), right_neighbors=_ids(right_neighbors),
-                      controlled_lanes=_ids(controlled_lanes))
+    return MapFeature(
+        id=feature_id,
+        kind=kind,
+        type=type_name,
+        points=array[:, :3],
+        is_polygon=is_polygon or kind in (MapKind.CROSSWALK, MapKind.SPEED_BUMP, MapKind.DRIVEWAY),
+        speed_limit_mph=speed,
+        entry_lanes=_ids(entry_lanes),
+        exit_lanes=_ids(exit_lanes),
+        left_neighbors=_ids(left_neighbors),
+        right_neighbors=_ids(right_neighbors),
+        controlled_lanes=_ids(controlled_lanes),
+    )
 
 
 def parse_lane_state(value: Any) -> int:
@@ -72,23 +93,29 @@ def finalize_scenario(*, record: int | None, **fields: Any) -> Scenario:
         raise ScenarioContentError("scenario has no tracks or no steps", path=path, record=record)
     sdc = int(fields["sdc_index"])
     if not 0 <= sdc < num_tracks:
-        raise ScenarioContentError(f"missing sdc: sdc index {sdc} is not one of the {num_tracks} tracks",
-                                   path=path, record=record)
+        raise ScenarioContentError(
+            f"missing sdc: sdc index {sdc} is not one of the {num_tracks} tracks", path=path, record=record
+        )
     bad = ~np.isfinite(states).all(axis=-1) & valid
     if bad.any():
         track, step = map(int, np.argwhere(bad)[0])
         raise ScenarioContentError(
             f"non-finite (NaN/inf) state at {int(bad.sum())} valid track steps, first: track "
-            f"{fields['track_ids'][track]} step {step}", path=path, record=record)
+            f"{fields['track_ids'][track]} step {step}",
+            path=path,
+            record=record,
+        )
     states = np.where(valid[..., None], states, 0.0)
     if not fields["map_features"]:
         raise ScenarioContentError("scenario has an empty map (no map features)", path=path, record=record)
     if not 0 <= int(fields["current_index"]) < num_steps:
-        raise ScenarioContentError(f"current index {fields['current_index']} outside 0..{num_steps - 1}",
-                                   path=path, record=record)
+        raise ScenarioContentError(
+            f"current index {fields['current_index']} outside 0..{num_steps - 1}", path=path, record=record
+        )
     lights: TrafficLights = fields["traffic_lights"]
     if lights.states.shape[0] != num_steps:
-        raise ScenarioContentError(f"traffic lights have {lights.states.shape[0]} steps, tracks {num_steps}",
-                                   path=path, record=record)
+        raise ScenarioContentError(
+            f"traffic lights have {lights.states.shape[0]} steps, tracks {num_steps}", path=path, record=record
+        )
     fields["states"] = states
     return Scenario(**fields)

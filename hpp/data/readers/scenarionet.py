@@ -4,6 +4,7 @@ A pickle is code execution, so files are loaded through :class:`RestrictedUnpick
 resolves only plain builtins and the numpy functions needed to rebuild arrays; anything else
 raises :class:`~hpp.errors.UnsafePickleError` naming the file and the class.
 """
+
 from __future__ import annotations
 
 import io
@@ -18,21 +19,45 @@ from hpp.data.scenario import ObjectType, Scenario, TrafficLights
 from hpp.errors import DataError, UnsafePickleError
 
 #: (module, name) pairs a ScenarioNet pickle may reference.
-_ALLOWED_GLOBALS = {
-    ("builtins", name) for name in
-    ("dict", "list", "tuple", "set", "frozenset", "int", "float", "complex", "bool", "str", "bytes",
-     "bytearray", "slice", "range")
-} | {
-    (module, name)
-    for module in ("numpy.core.multiarray", "numpy._core.multiarray")
-    for name in ("_reconstruct", "scalar")
-} | {
-    ("numpy", "ndarray"), ("numpy", "dtype"),
-    ("numpy.core.numeric", "_frombuffer"), ("numpy._core.numeric", "_frombuffer"),
-}
+_ALLOWED_GLOBALS = (
+    {
+        ("builtins", name)
+        for name in (
+            "dict",
+            "list",
+            "tuple",
+            "set",
+            "frozenset",
+            "int",
+            "float",
+            "complex",
+            "bool",
+            "str",
+            "bytes",
+            "bytearray",
+            "slice",
+            "range",
+        )
+    }
+    | {
+        (module, name)
+        for module in ("numpy.core.multiarray", "numpy._core.multiarray")
+        for name in ("_reconstruct", "scalar")
+    }
+    | {
+        ("numpy", "ndarray"),
+        ("numpy", "dtype"),
+        ("numpy.core.numeric", "_frombuffer"),
+        ("numpy._core.numeric", "_frombuffer"),
+    }
+)
 
-_OBJECT_TYPES = {"VEHICLE": ObjectType.VEHICLE, "PEDESTRIAN": ObjectType.PEDESTRIAN,
-                 "CYCLIST": ObjectType.CYCLIST, "OTHER": ObjectType.OTHER}
+_OBJECT_TYPES = {
+    "VEHICLE": ObjectType.VEHICLE,
+    "PEDESTRIAN": ObjectType.PEDESTRIAN,
+    "CYCLIST": ObjectType.CYCLIST,
+    "OTHER": ObjectType.OTHER,
+}
 
 
 class RestrictedUnpickler(pickle.Unpickler):
@@ -45,8 +70,9 @@ class RestrictedUnpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str) -> Any:
         if (module, name) not in _ALLOWED_GLOBALS:
             raise UnsafePickleError(
-                f"pickle asks for {module}.{name}, which is not a builtin or numpy array type; "
-                "refusing to load it", path=self._path)
+                f"pickle asks for {module}.{name}, which is not a builtin or numpy array type; refusing to load it",
+                path=self._path,
+            )
         return super().find_class(module, name)
 
 
@@ -58,12 +84,10 @@ def load_scenarionet_dict(path: str | Path) -> dict[str, Any]:
             data = RestrictedUnpickler(handle, path).load()
     except UnsafePickleError:
         raise
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError,
-            IndexError, KeyError) as error:
+    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError) as error:
         raise DataError(f"not a readable ScenarioNet pickle: {error}", path=path, record=0) from error
     if not isinstance(data, dict) or "tracks" not in data or "metadata" not in data:
-        raise DataError("pickle is not a ScenarioNet scenario dict (no 'tracks'/'metadata')",
-                        path=path, record=0)
+        raise DataError("pickle is not a ScenarioNet scenario dict (no 'tracks'/'metadata')", path=path, record=0)
     return data
 
 
@@ -76,8 +100,9 @@ def read_scenarionet(path: str | Path) -> Scenario:
     except DataError:
         raise
     except (KeyError, TypeError, ValueError, IndexError, AttributeError) as error:
-        raise DataError(f"malformed ScenarioNet scenario: {type(error).__name__}: {error}",
-                        path=path, record=0) from error
+        raise DataError(
+            f"malformed ScenarioNet scenario: {type(error).__name__}: {error}", path=path, record=0
+        ) from error
 
 
 def _convert(data: dict[str, Any], path: str) -> Scenario:
@@ -109,35 +134,58 @@ def _convert(data: dict[str, Any], path: str) -> Scenario:
     objects_of_interest = _track_rows(metadata.get("objects_of_interest"), index_of)
 
     map_features = tuple(
-        map_feature_from_type(str(fid), str(feature.get("type", "UNKNOWN")),
-                              feature.get("polygon") if "polyline" not in feature else feature["polyline"],
-                              is_polygon="polyline" not in feature and "polygon" in feature,
-                              position=feature.get("position"),
-                              speed_limit_mph=feature.get("speed_limit_mph"),
-                              entry_lanes=feature.get("entry_lanes"), exit_lanes=feature.get("exit_lanes"),
-                              left_neighbors=_neighbor_ids(feature.get("left_neighbor")),
-                              right_neighbors=_neighbor_ids(feature.get("right_neighbor")),
-                              controlled_lanes=feature.get("lane") if feature.get("type") == "STOP_SIGN" else None)
-        for fid, feature in data.get("map_features", {}).items())
+        map_feature_from_type(
+            str(fid),
+            str(feature.get("type", "UNKNOWN")),
+            feature.get("polygon") if "polyline" not in feature else feature["polyline"],
+            is_polygon="polyline" not in feature and "polygon" in feature,
+            position=feature.get("position"),
+            speed_limit_mph=feature.get("speed_limit_mph"),
+            entry_lanes=feature.get("entry_lanes"),
+            exit_lanes=feature.get("exit_lanes"),
+            left_neighbors=_neighbor_ids(feature.get("left_neighbor")),
+            right_neighbors=_neighbor_ids(feature.get("right_neighbor")),
+            controlled_lanes=feature.get("lane") if feature.get("type") == "STOP_SIGN" else None,
+        )
+        for fid, feature in data.get("map_features", {}).items()
+    )
 
     traffic_lights = _traffic_lights(data.get("dynamic_map_states", {}), num_steps)
-    timestamps = np.asarray(metadata.get("ts", np.arange(num_steps) * float(metadata.get("timestep", 0.1))),
-                            np.float64)
+    timestamps = np.asarray(metadata.get("ts", np.arange(num_steps) * float(metadata.get("timestep", 0.1))), np.float64)
     dt = float(metadata.get("timestep") or (np.median(np.diff(timestamps)) if num_steps > 1 else 0.1))
     return finalize_scenario(
         scenario_id=str(metadata.get("scenario_id", data.get("id"))),
         dataset=str(metadata.get("dataset", "unknown")),
-        source=path, timestamps=timestamps, dt=dt,
-        current_index=int(metadata.get("current_time_index", 0)), sdc_index=sdc_index,
-        track_ids=track_ids, object_types=object_types, states=states, valid=valid,
-        tracks_to_predict=tracks_to_predict, objects_of_interest=objects_of_interest,
-        map_features=map_features, traffic_lights=traffic_lights,
+        source=path,
+        timestamps=timestamps,
+        dt=dt,
+        current_index=int(metadata.get("current_time_index", 0)),
+        sdc_index=sdc_index,
+        track_ids=track_ids,
+        object_types=object_types,
+        states=states,
+        valid=valid,
+        tracks_to_predict=tracks_to_predict,
+        objects_of_interest=objects_of_interest,
+        map_features=map_features,
+        traffic_lights=traffic_lights,
         metadata={k: v for k, v in metadata.items() if k in _KEPT_METADATA},
-        record=0)
+        record=0,
+    )
 
 
-_KEPT_METADATA = ("sdc_is_proxy", "current_time_index_inferred", "split", "lossy_note", "note",
-                  "sample_rate", "map", "city", "coordinate", "version")
+_KEPT_METADATA = (
+    "sdc_is_proxy",
+    "current_time_index_inferred",
+    "split",
+    "lossy_note",
+    "note",
+    "sample_rate",
+    "map",
+    "city",
+    "coordinate",
+    "version",
+)
 
 
 def _track_rows(spec: Any, index_of: dict[str, int]) -> np.ndarray:
@@ -171,5 +219,5 @@ def _traffic_lights(dynamic: dict[str, Any], num_steps: int) -> TrafficLights:
                 states[step, column] = parse_lane_state(value)
                 observed[step, column] = True
         point = np.asarray(light.get("stop_point", np.zeros(3)), np.float64).reshape(-1)
-        stop_points[column, :point.size] = point[:3]
+        stop_points[column, : point.size] = point[:3]
     return TrafficLights(tuple(lane_ids), states, observed, stop_points)

@@ -4,6 +4,7 @@ Each record is ``uint64 length | uint32 masked_crc32c(length bytes) | data | uin
 masked_crc32c(data)`` (little-endian); ``masked = ((crc >> 15) | (crc << 17)) + 0xa282ead8``.
 Records are read one at a time, so a 1000-shard split streams in constant memory.
 """
+
 from __future__ import annotations
 
 import os
@@ -26,6 +27,7 @@ def masked_crc32c(data: bytes) -> int:
 @dataclass(frozen=True)
 class Record:
     """One TFRecord payload and where it came from."""
+
     index: int
     offset: int
     data: bytes
@@ -45,8 +47,12 @@ def iter_records(path: str | os.PathLike, verify: bool = True) -> Iterator[Recor
 def _read_exact(handle: BinaryIO, size: int, what: str, path: str, index: int, offset: int) -> bytes:
     chunk = handle.read(size)
     if len(chunk) != size:
-        raise RecordFramingError(f"truncated record: {what} needs {size} bytes, file has {len(chunk)} left",
-                                 path=path, record=index, offset=offset)
+        raise RecordFramingError(
+            f"truncated record: {what} needs {size} bytes, file has {len(chunk)} left",
+            path=path,
+            record=index,
+            offset=offset,
+        )
     return chunk
 
 
@@ -58,18 +64,21 @@ def _iter_handle(handle: BinaryIO, path: str, verify: bool) -> Iterator[Record]:
         if not header:
             return
         if len(header) < 12:
-            raise RecordFramingError(f"truncated record header ({len(header)} of 12 bytes)",
-                                     path=path, record=index, offset=offset)
+            raise RecordFramingError(
+                f"truncated record header ({len(header)} of 12 bytes)", path=path, record=index, offset=offset
+            )
         length_bytes, length_crc = header[:8], struct.unpack("<I", header[8:])[0]
         if verify and masked_crc32c(length_bytes) != length_crc:
-            raise RecordFramingError("length CRC mismatch (corrupted record header)",
-                                     path=path, record=index, offset=offset)
+            raise RecordFramingError(
+                "length CRC mismatch (corrupted record header)", path=path, record=index, offset=offset
+            )
         (length,) = struct.unpack("<Q", length_bytes)
         data = _read_exact(handle, length, "payload", path, index, offset)
         footer = _read_exact(handle, 4, "payload CRC", path, index, offset)
         if verify and masked_crc32c(data) != struct.unpack("<I", footer)[0]:
-            raise RecordFramingError("payload CRC mismatch (corrupted record data)",
-                                     path=path, record=index, offset=offset)
+            raise RecordFramingError(
+                "payload CRC mismatch (corrupted record data)", path=path, record=index, offset=offset
+            )
         yield Record(index, offset, data)
         offset += 12 + length + 4
         index += 1
@@ -80,5 +89,6 @@ def write_records(path: str | os.PathLike, payloads: list[bytes]) -> None:
     with open(path, "wb") as handle:
         for data in payloads:
             length = struct.pack("<Q", len(data))
-            handle.write(length + struct.pack("<I", masked_crc32c(length)) + data
-                         + struct.pack("<I", masked_crc32c(data)))
+            handle.write(
+                length + struct.pack("<I", masked_crc32c(length)) + data + struct.pack("<I", masked_crc32c(data))
+            )

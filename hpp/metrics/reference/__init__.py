@@ -6,6 +6,7 @@ virtual environment (``make reference-env`` builds ``.venv-ref``: tensorflow-cpu
 waymo-open-dataset-tf-2-12-0 1.6.7 installed with ``--no-deps``, immutabledict). Its Python is
 ``$HPP_REFERENCE_PYTHON`` or ``<repo>/.venv-ref/bin/python``.
 """
+
 from __future__ import annotations
 
 import json
@@ -22,10 +23,15 @@ from hpp.metrics.womd import WaymoMotionConfig, WaymoMotionInputs
 SCRIPT = Path(__file__).with_name("waymo_official.py")
 REPO = Path(__file__).resolve().parents[3]
 #: Official occupancy-flow field -> key of :class:`~hpp.metrics.OccupancyFlowMetrics`.
-OCC_FIELD_KEYS = {"vehicles_observed_auc": "auc_observed", "vehicles_occluded_auc": "auc_occluded",
-                  "vehicles_observed_iou": "soft_iou_observed", "vehicles_occluded_iou": "soft_iou_occluded",
-                  "vehicles_flow_epe": "epe", "vehicles_flow_warped_occupancy_auc": "flow_grounded_auc",
-                  "vehicles_flow_warped_occupancy_iou": "flow_grounded_soft_iou"}
+OCC_FIELD_KEYS = {
+    "vehicles_observed_auc": "auc_observed",
+    "vehicles_occluded_auc": "auc_occluded",
+    "vehicles_observed_iou": "soft_iou_observed",
+    "vehicles_occluded_iou": "soft_iou_occluded",
+    "vehicles_flow_epe": "epe",
+    "vehicles_flow_warped_occupancy_auc": "flow_grounded_auc",
+    "vehicles_flow_warped_occupancy_iou": "flow_grounded_soft_iou",
+}
 
 
 class ReferenceUnavailable(RuntimeError):
@@ -62,15 +68,17 @@ def run_reference(cases: list[dict], folder: Path, timeout: float = 900.0) -> di
     """
     python = reference_python()
     if python is None:
-        raise ReferenceUnavailable("no reference environment: run `make reference-env` (builds "
-                                   ".venv-ref) or set HPP_REFERENCE_PYTHON")
+        raise ReferenceUnavailable(
+            "no reference environment: run `make reference-env` (builds .venv-ref) or set HPP_REFERENCE_PYTHON"
+        )
     folder = Path(folder)
     request, out = folder / "request.json", folder / "official.json"
     request.write_text(json.dumps({"out": str(out), "cases": cases}))
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
     env.setdefault("OMP_NUM_THREADS", "1")
-    proc = subprocess.run([str(python), str(SCRIPT), str(request)], capture_output=True, text=True,
-                          timeout=timeout, env=env)
+    proc = subprocess.run(
+        [str(python), str(SCRIPT), str(request)], capture_output=True, text=True, timeout=timeout, env=env
+    )
     if proc.returncode != 0 or not out.exists():
         raise ReferenceUnavailable(f"{python} {SCRIPT.name} failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
     return json.loads(out.read_text())
@@ -85,6 +93,6 @@ def official_motion_table(result: dict, config: WaymoMotionConfig) -> dict[tuple
     for metric, values in result["values"].items():
         for name, value in values.items():
             prefix, step = name.rsplit("_", 1)
-            breakdown = prefix[len("TYPE_"):] if prefix.startswith("TYPE_") else prefix
+            breakdown = prefix[len("TYPE_") :] if prefix.startswith("TYPE_") else prefix
             table[(breakdown, seconds[int(step)], metric)] = math.nan if value == -1.0 else float(value)
     return table

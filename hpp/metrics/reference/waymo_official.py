@@ -20,6 +20,7 @@ pre-2025 code path: pad the origin by one zero cell, shift the indices by one, t
 once more and calls ``tfa.image.resampler`` (bilinear; corners outside the image read 0). Every
 other line of the metric (AUC, soft IoU, EPE, waypoint skipping, means) is Waymo's.
 """
+
 import json
 import os
 import sys
@@ -35,13 +36,27 @@ from waymo_open_dataset.protos import motion_metrics_pb2, occupancy_flow_metrics
 from waymo_open_dataset.utils import occupancy_flow_grids, occupancy_flow_metrics  # noqa: E402
 
 MOTION_OUTPUTS = ("minADE", "minFDE", "miss_rate", "overlap_rate", "mAP")
-MOTION_INPUTS = ("prediction_trajectory", "prediction_score", "ground_truth_trajectory",
-                 "ground_truth_is_valid", "prediction_ground_truth_indices",
-                 "prediction_ground_truth_indices_mask", "object_type")
-OCC_FIELDS = ("vehicles_observed_auc", "vehicles_occluded_auc", "vehicles_observed_iou",
-              "vehicles_occluded_iou", "vehicles_flow_epe", "vehicles_flow_warped_occupancy_auc",
-              "vehicles_flow_warped_occupancy_iou", "num_waypoints_with_observed_occupancy",
-              "num_waypoints_with_occluded_occupancy", "num_waypoints_with_flow")
+MOTION_INPUTS = (
+    "prediction_trajectory",
+    "prediction_score",
+    "ground_truth_trajectory",
+    "ground_truth_is_valid",
+    "prediction_ground_truth_indices",
+    "prediction_ground_truth_indices_mask",
+    "object_type",
+)
+OCC_FIELDS = (
+    "vehicles_observed_auc",
+    "vehicles_occluded_auc",
+    "vehicles_observed_iou",
+    "vehicles_occluded_iou",
+    "vehicles_flow_epe",
+    "vehicles_flow_warped_occupancy_auc",
+    "vehicles_flow_warped_occupancy_iou",
+    "num_waypoints_with_observed_occupancy",
+    "num_waypoints_with_occluded_occupancy",
+    "num_waypoints_with_flow",
+)
 
 
 def motion(case):
@@ -59,7 +74,7 @@ def motion(case):
             for name, value in zip(names, column.numpy().tolist()):
                 if pooled:
                     if name.startswith("TYPE_VEHICLE_"):
-                        result[metric]["ALL_" + name[len("TYPE_VEHICLE_"):]] = value
+                        result[metric]["ALL_" + name[len("TYPE_VEHICLE_") :]] = value
                 else:
                     result[metric][name] = value
     return {"breakdowns": names, "values": result}
@@ -113,7 +128,8 @@ def occupancy(case):
     a = dict(np.load(case["npz"]))
     s, k, h, w = a["true_observed"].shape
     config = occupancy_flow_metrics_pb2.OccupancyFlowTaskConfig(
-        num_waypoints=k, grid_height_cells=h, grid_width_cells=w)
+        num_waypoints=k, grid_height_cells=h, grid_width_cells=w
+    )
     result = {f: [] for f in OCC_FIELDS}
     grid = lambda x, i, j: tf.convert_to_tensor(x[i, j][None, ..., None] if x.ndim == 4 else x[i, j][None])  # noqa: E731
     for i in range(s):
