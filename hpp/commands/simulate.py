@@ -164,19 +164,9 @@ def run(args: argparse.Namespace) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(summary, indent=1) + "\n")
     if not args.quiet:
-        keys = (
-            "success_rate",
-            "collision_rate",
-            "off_route_rate",
-            "progress_m",
-            "acc",
-            "jerk",
-            "lat_acc",
-            "pos_err_3s",
-            "pos_err_5s",
-            "pos_err_8s",
-            "num_scenarios",
-        )
+        from hpp.sim.report import SUMMARY_KEYS
+
+        keys = [k for k in SUMMARY_KEYS if k != "per_scenario"]
         print(" ".join(f"{k}={_fmt(summary.get(k))}" for k in keys), file=sys.stderr)
         print(f"hpp simulate: wrote {out}", file=sys.stderr)
     return 0

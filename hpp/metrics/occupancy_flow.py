@@ -195,6 +195,18 @@ def flow_warp(origin_occupancy: ArrayLike, flow: ArrayLike) -> torch.Tensor:
 # Whole-scenario metrics
 # ---------------------------------------------------------------------------------------------
 
+#: The arrays of one occupancy-flow evaluation case, in :meth:`OccupancyFlowMetrics.update`'s
+#: argument order (the reference harness, ``hpp.metrics.reference``, names its arrays the same).
+CASE_ARRAYS = (
+    "true_observed",
+    "true_occluded",
+    "true_flow",
+    "flow_origin",
+    "pred_observed",
+    "pred_occluded",
+    "pred_flow",
+)
+
 OCC_FLOW_KEYS = (
     "auc_observed",
     "auc_occluded",

@@ -359,6 +359,20 @@ def network_overrides(version: int | None, overrides: dict[str, Any]) -> dict[st
     return {**NETWORK_VERSION_DEFAULTS[version], **overrides}
 
 
+#: The CPU-sized network of the small presets (tiny, womd_small, womd_occflow_small): D 64,
+#: 4 heads, FFN 128, one encoder layer and Swin block, occupancy widths 64/32/16, window 4,
+#: 2 Mode2Occ points; everything else is Table 12's.
+NARROW_NETWORK: dict[str, Any] = {
+    "d_model": 64,
+    "num_heads": 4,
+    "ffn_dim": 128,
+    "encoder_layers": 1,
+    "bev_blocks": 1,
+    "occ_dims": (64, 32, 16),
+    "window": 4,
+    "mode2occ_points": 2,
+}
+
 #: Per-preset overrides of the Table 12 defaults.
 MODEL_PRESETS: dict[str, dict[str, Any]] = {
     "womd_planning": {},
@@ -366,16 +380,7 @@ MODEL_PRESETS: dict[str, dict[str, Any]] = {
     "nuscenes": {},
     "carla": {},
     # Table 12 geometry, narrow network (see docs/model_card_womd_small.md for every difference).
-    "womd_small": {
-        "d_model": 64,
-        "num_heads": 4,
-        "ffn_dim": 128,
-        "encoder_layers": 1,
-        "bev_blocks": 1,
-        "occ_dims": (64, 32, 16),
-        "window": 4,
-        "mode2occ_points": 2,
-    },
+    "womd_small": dict(NARROW_NETWORK),
     # Waymo occupancy-flow benchmark (Table 5) on its own grid and horizon (data preset
     # womd_occflow_small = womd_occflow), trainable on a 2-core CPU. Differences from Table 12
     # (WOMD column: D 256, h 8, L 3, K 3, L_p 3, M 6, dropout 0.1, N_A 33, 256x256, 8 s at 1 Hz):
@@ -387,28 +392,15 @@ MODEL_PRESETS: dict[str, dict[str, Any]] = {
     # (observed / occluded occupancy and backward flow) are on. L, K, L_p, M, dropout, the
     # grid, N_A and the horizon are Table 12's.
     "womd_occflow_small": {
-        "d_model": 64,
-        "num_heads": 4,
-        "ffn_dim": 128,
-        "encoder_layers": 1,
-        "bev_blocks": 1,
+        **NARROW_NETWORK,
         "occ_dims": (64, 32, 32),
-        "window": 4,
-        "mode2occ_points": 2,
         "bev_stride": 8,
         "occ_full_resolution": False,
         "occ_flow_head": True,
         "occ_occluded_head": True,
     },
     "tiny": {
-        "d_model": 64,
-        "num_heads": 4,
-        "ffn_dim": 128,
-        "encoder_layers": 1,
-        "bev_blocks": 1,
-        "occ_dims": (64, 32, 16),
-        "window": 4,
-        "mode2occ_points": 2,
+        **NARROW_NETWORK,
         "pe_range_m": 100.0,
     },
 }

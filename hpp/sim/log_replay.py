@@ -53,6 +53,7 @@ from hpp.data.scenario import BOX_SIZE, HEADING, LENGTH, POSITION_XY, VX, VY, WI
 from hpp.sim.collision import boxes_overlap
 from hpp.sim.follower import BicycleFollower, ExactFollower, plan_in_world
 from hpp.sim.planners import Planner
+from hpp.sim.report import motion_fields
 
 
 @dataclass(frozen=True)
@@ -435,13 +436,7 @@ def _episode_record(
         "success_predicted": success_pred,
         "collision_predicted": None if collision_pred is None else float(collision_pred),
         "collided_with_predicted": st.pred_collided_with if collision_pred else None,
-        "progress_m": stats["progress"],
-        "acc": stats["acc"],
-        "jerk": stats["jerk"],
-        "lat_acc": stats["lat_acc"],
-        "pos_err_3s": errors.get("l2_3s", float("nan")),
-        "pos_err_5s": errors.get("l2_5s", float("nan")),
-        "pos_err_8s": errors.get("l2_8s", float("nan")),
+        **motion_fields(stats, errors),
         "log_progress_m": expert["progress"],
         "log_acc": expert["acc"],
         "log_jerk": expert["jerk"],

@@ -67,6 +67,7 @@ from hpp.sim.follower import BicycleFollower, ExactFollower, PurePursuitTracker,
 from hpp.sim.log_replay import LogReplayConfig, episode_start, reference_path
 from hpp.sim.metadrive_setup import ensure_offline_assets, write_dataset_index
 from hpp.sim.planners import Planner
+from hpp.sim.report import motion_fields
 
 TRAFFIC_MODES = ("replay", "reactive")
 EGO_CONTROLS = ("kinematic", "physics")
@@ -544,13 +545,7 @@ class MetaDriveSimulator:
             # Undefined for a static logged ego (MetaDrive divides by a path under 2 m).
             "route_completion": float("nan") if static else float(info.get("route_completion", float("nan"))),
             "route_completion_metadrive": float(info.get("route_completion", float("nan"))),
-            "progress_m": stats["progress"],
-            "acc": stats["acc"],
-            "jerk": stats["jerk"],
-            "lat_acc": stats["lat_acc"],
-            "pos_err_3s": errors.get("l2_3s", float("nan")),
-            "pos_err_5s": errors.get("l2_5s", float("nan")),
-            "pos_err_8s": errors.get("l2_8s", float("nan")),
+            **motion_fields(stats, errors),
             "pos_err_mean": float(np.nanmean(d)) if np.isfinite(d).any() else float("nan"),
             "sdc_is_proxy": bool(scenario.metadata.get("sdc_is_proxy", False)),
             "ego_path_m": round(path_m, 3),

@@ -40,6 +40,22 @@ _TO_METRIC = {
 }
 
 
+def motion_fields(stats: dict[str, float], errors: dict[str, float]) -> dict[str, float]:
+    """The progress / comfort / position-error fields of an episode record (``hpp simulate``'s
+    per-scenario keys), from the ego's motion ``stats`` and its ``errors`` to the log (``l2_{t}s``;
+    NaN where the log is too short)."""
+    nan = float("nan")
+    return {
+        "progress_m": stats["progress"],
+        "acc": stats["acc"],
+        "jerk": stats["jerk"],
+        "lat_acc": stats["lat_acc"],
+        "pos_err_3s": errors.get("l2_3s", nan),
+        "pos_err_5s": errors.get("l2_5s", nan),
+        "pos_err_8s": errors.get("l2_8s", nan),
+    }
+
+
 def _num(x: Any) -> float:
     return float("nan") if x is None else float(x)
 

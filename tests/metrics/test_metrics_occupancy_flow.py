@@ -16,6 +16,7 @@ from hpp.metrics import (
     occupancy_flow_metrics,
     soft_iou,
 )
+from hpp.metrics.occupancy_flow import CASE_ARRAYS
 
 
 def keras_pr_auc_reference(pred: np.ndarray, true: np.ndarray, num_thresholds: int = 100) -> float:
@@ -225,20 +226,7 @@ def test_official_waymo_occupancy_metrics(reference_env, tmp_path):
     )
     official = run_reference([occupancy_case("occ", tmp_path, **arrays)], tmp_path)["occ"]["values"]
     m = OccupancyFlowMetrics()
-    m.update(
-        *(
-            torch.tensor(arrays[k], dtype=torch.float32)
-            for k in (
-                "true_observed",
-                "true_occluded",
-                "true_flow",
-                "flow_origin",
-                "pred_observed",
-                "pred_occluded",
-                "pred_flow",
-            )
-        )
-    )
+    m.update(*(torch.tensor(arrays[k], dtype=torch.float32) for k in CASE_ARRAYS))
     ours = m.compute()
     for field, key in OCC_FIELD_KEYS.items():
         assert float(ours[key]) == pytest.approx(np.mean(official[field]), rel=1e-6, abs=1e-7), key

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from hpp.metrics import OccupancyFlowMetrics
+from hpp.metrics.occupancy_flow import CASE_ARRAYS
 from hpp.metrics.reference import (
     OCC_FIELD_KEYS,
     ReferenceUnavailable,
@@ -162,18 +163,7 @@ def reference(reference_env, tmp_path_factory, shared_data):
     config = WaymoMotionConfig.for_horizon(cfg.dt, cfg.history_steps, cfg.future_steps)
     config_10hz = WaymoMotionConfig.for_horizon(cfg.dt, cfg.history_steps, cfg.future_steps, 10)
     marginal, marginal_10hz, joint = [], [], []
-    occ = {
-        k: []
-        for k in (
-            "true_observed",
-            "true_occluded",
-            "true_flow",
-            "flow_origin",
-            "pred_observed",
-            "pred_occluded",
-            "pred_flow",
-        )
-    }
+    occ = {k: [] for k in CASE_ARRAYS}
     occ_ours = OccupancyFlowMetrics()
     for batch, pred, cv in batches:
         suite.update(batch, pred.trajectories, pred.scores, pred.final_plan, pred.occupancy, None, pred.flow)
@@ -214,20 +204,7 @@ def reference(reference_env, tmp_path_factory, shared_data):
     syn = synthetic_occupancy(np.random.default_rng(9))
     cases.append(occupancy_case("synthetic_occupancy", folder, **syn))
     syn_ours = OccupancyFlowMetrics()
-    syn_ours.update(
-        *(
-            torch.tensor(syn[k])
-            for k in (
-                "true_observed",
-                "true_occluded",
-                "true_flow",
-                "flow_origin",
-                "pred_observed",
-                "pred_occluded",
-                "pred_flow",
-            )
-        )
-    )
+    syn_ours.update(*(torch.tensor(syn[k]) for k in CASE_ARRAYS))
     ours["synthetic_occupancy"] = {k: float(v) for k, v in syn_ours.compute().items()}
     try:
         official = run_reference(cases, folder)

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hpp.metrics.occupancy_flow import OccupancyFlowMetrics
+from hpp.metrics.occupancy_flow import CASE_ARRAYS, OccupancyFlowMetrics
 from hpp.metrics.reference import OCC_FIELD_KEYS, motion_case, occupancy_case, official_motion_table, run_reference
 from hpp.metrics.womd import (
     BREAKDOWN_TYPES,
@@ -80,21 +80,7 @@ def main(argv=None) -> int:
     methods = ("HPP", "Constant velocity")
     suites = {m: EvalSuite(cfg) for m in methods}
     inputs = {(m, c): [] for m in methods for c in configs}
-    occ = {
-        m: {
-            k: []
-            for k in (
-                "true_observed",
-                "true_occluded",
-                "true_flow",
-                "flow_origin",
-                "pred_observed",
-                "pred_occluded",
-                "pred_flow",
-            )
-        }
-        for m in methods
-    }
+    occ = {m: {k: [] for k in CASE_ARRAYS} for m in methods}
     occ_ours = {m: OccupancyFlowMetrics() for m in methods}
     t0 = time.time()
     for batch in loader:
