@@ -58,9 +58,6 @@ def _micro(data: list[str]) -> dict:
             "num_workers": 0,
             "train_batches_per_epoch": 3,
         },
-        # No dropout: hpp.train re-seeds on resume (the RNG state is not in the checkpoint), so
-        # dropout masks after a resume differ from an uninterrupted run's; the rest is exact.
-        "model_overrides": {"dropout": 0.0},
         "max_train_samples": 12,
         "max_val_samples": 2,
         "val_batches": 1,

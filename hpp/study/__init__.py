@@ -43,10 +43,9 @@ Protocol (documented here because it decides the numbers):
   the budget) continues with ``resume=True``; each finished evaluation is a JSON file under
   ``OUT/eval`` keyed by what it depends on (checkpoint hash, samples, settings) and is not
   recomputed while the key matches. A run directory made with another training configuration
-  is an error, never silently reused. A resumed run is the uninterrupted run exactly when the
-  network has no dropout: :func:`hpp.train.train` re-seeds on resume (the RNG state is not in
-  the checkpoint), so the dropout masks after the resume differ (the test runs without
-  dropout and checks the tables are identical).
+  is an error, never silently reused. A resumed run is the uninterrupted run exactly, dropout
+  included: the checkpoint carries the random state and the loaders' generators (the test kills
+  a run mid-training and checks the tables are identical).
 
 Variants of the default study (``benchmarks/study_default.yaml``):
 
