@@ -29,11 +29,13 @@ def json_default(x: Any) -> Any:
 
 
 def write_json(path: Path, value: Any) -> None:
-    """Write ``value`` as JSON atomically (``path.tmp`` renamed over ``path``): a study killed
-    while writing never leaves half a file that a later invocation would trust."""
+    """Write ``value`` as JSON atomically (``path.<pid>.tmp`` renamed over ``path``): a study
+    killed while writing never leaves half a file that a later invocation would trust, and two
+    ``--only`` invocations side by side that both write one result (constant velocity) never
+    rename each other's temporary file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(value, indent=1, default=json_default))
     os.replace(tmp, path)
 
