@@ -73,6 +73,19 @@ def reset_route_source_counts() -> None:
     ROUTE_SOURCE_COUNTS.clear()
 
 
+#: The ``HPPSample`` / ``HPPBatch`` fields a :class:`RouteFeatures` fills (and the model reads).
+ROUTE_FIELDS = (
+    "route",
+    "route_valid",
+    "route_speed_limit",
+    "route_stop_s",
+    "route_stop_valid",
+    "goal",
+    "ego_status",
+    "ego_traffic_light",
+)
+
+
 @dataclass
 class Route:
     """The plan-context fields of one sample (names as in :class:`hpp.data.batch.HPPSample`)."""
@@ -88,19 +101,7 @@ class Route:
     source: str
 
     def sample_fields(self) -> dict[str, np.ndarray]:
-        return {
-            name: getattr(self, name)
-            for name in (
-                "route",
-                "route_valid",
-                "route_speed_limit",
-                "route_stop_s",
-                "route_stop_valid",
-                "goal",
-                "ego_status",
-                "ego_traffic_light",
-            )
-        }
+        return {name: getattr(self, name) for name in ROUTE_FIELDS}
 
 
 # --------------------------------------------------------------------------------------------

@@ -26,6 +26,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from hpp.data.batch import AGENT_POSE, AGENT_SIZE, AGENT_VELOCITY, AGENT_XY
+from hpp.data.route import ROUTE_FIELDS
 from hpp.model.bev_encoder import BEVBackbone, RasterBEVEncoder
 from hpp.model.config import NUM_AGENT_TYPES, ModelConfig
 from hpp.model.ego_planner import EgoPlanner
@@ -46,14 +47,7 @@ MODEL_INPUTS = (
     "map_type",
     "map_traffic_light",
     "map_speed_limit",
-    "route",
-    "route_valid",
-    "route_speed_limit",
-    "route_stop_s",
-    "route_stop_valid",
-    "goal",
-    "ego_status",
-    "ego_traffic_light",
+    *ROUTE_FIELDS,
     "bev_raster",
 )
 
