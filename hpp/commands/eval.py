@@ -63,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
     from hpp.data.batch import collate
     from hpp.data.dataset import ScenarioDataset
     from hpp.inference import constant_velocity, load_checkpoint, log_replay, predict
+    from hpp.metrics.per_sample import paired_difference
     from hpp.metrics.suite import EvalSuite, format_table
     from hpp.presets import get_preset
 
@@ -99,12 +100,19 @@ def run(args: argparse.Namespace) -> int:
     suite = EvalSuite(data_cfg)
     baseline_suite = EvalSuite(data_cfg) if model is not None else None
     fallbacks = 0
+    # Per-sample outcomes of the model and of constant velocity on the same samples, for the
+    # paired differences with intervals over scenarios.
+    per_sample: dict[str, dict[str, list[float]]] = {"model": {}, "constant_velocity": {}}
+    scenarios: list[str] = []
     for batch in tqdm(loader, desc="eval", unit="batch", file=sys.stderr):
         if model is not None:
             pred = predict(model, batch, data_cfg, refine_cfg)
             fallbacks += pred.num_refine_fallbacks
             cv = constant_velocity(batch, data_cfg)
             baseline_suite.update(batch, cv.trajectories, cv.scores, cv.plan, cv.occupancy, None, cv.flow)
+            scenarios += list(batch.scenario_id)
+            _record_outcomes(per_sample["model"], batch, pred.final_plan, pred, data_cfg.dt)
+            _record_outcomes(per_sample["constant_velocity"], batch, cv.plan, cv, data_cfg.dt)
         else:
             pred = (constant_velocity if args.baseline == "constant-velocity" else log_replay)(batch, data_cfg)
         suite.update(
@@ -122,11 +130,64 @@ def run(args: argparse.Namespace) -> int:
     if baseline_suite is not None:
         baseline = baseline_suite.compute()
         results["constant_velocity"] = baseline
+        results["paired_vs_constant_velocity_95ci"] = {
+            key: paired_difference(values, per_sample["constant_velocity"][key], scenarios)
+            for key, values in per_sample["model"].items()
+            if key in per_sample["constant_velocity"]
+        }
     with open(args.out, "w") as handle:
         json.dump(results, handle, indent=1, default=float)
     print(format_table(results, baseline, model_name=method))
+    if baseline is not None:
+        print(_format_paired(results["paired_vs_constant_velocity_95ci"], method, len(set(scenarios))))
     print(f"{results['num_samples']} samples, {len(dataset.skipped)} skipped inputs; wrote {args.out}")
     return 0
+
+
+def _record_outcomes(store: dict[str, list[float]], batch, plan, pred, dt: float) -> None:
+    """Append one batch's per-sample outcomes (:mod:`hpp.metrics.per_sample`: plan collision
+    and L2, marginal minADE / minFDE, every occupancy-flow metric the prediction allows) of
+    ``plan (B, T_p, >=2)`` and ``pred`` (a :class:`hpp.inference.Prediction`) to ``store``."""
+    from hpp.metrics.per_sample import motion_outcomes, occupancy_outcomes, planning_outcomes
+
+    outcomes = {**planning_outcomes(batch, plan[..., :2], dt), **motion_outcomes(batch, pred.trajectories)}
+    if pred.occupancy is not None:
+        outcomes.update(occupancy_outcomes(batch, pred.occupancy, pred.occluded_occupancy, pred.flow))
+    for key, values in outcomes.items():
+        store.setdefault(key, []).extend(values.tolist())
+
+
+#: Display of the paired differences: key -> (label, scale, unit).
+PAIRED_LABELS = {
+    "collision": ("plan collision", 100.0, "pp"),
+    "l2_1s": ("plan L2 @1 s", 1.0, "m"),
+    "l2_3s": ("plan L2 @3 s", 1.0, "m"),
+    "l2_5s": ("plan L2 @5 s", 1.0, "m"),
+    "min_ade": ("minADE (all steps)", 1.0, "m"),
+    "min_fde": ("minFDE (last valid)", 1.0, "m"),
+    "occ_auc": ("AUC-obs.", 100.0, "pp"),
+    "occ_iou": ("sIoU-obs.", 100.0, "pp"),
+    "occ_auc_occluded": ("AUC-occ.", 100.0, "pp"),
+    "occ_iou_occluded": ("sIoU-occ.", 100.0, "pp"),
+    "flow_epe": ("EPE-f.", 1.0, "cells"),
+    "flow_traced_auc": ("AUC-FT", 100.0, "pp"),
+    "flow_traced_iou": ("sIoU-FT", 100.0, "pp"),
+}
+
+
+def _format_paired(paired: dict[str, dict], method: str, num_scenarios: int) -> str:
+    """The paired differences model - constant velocity, one line per outcome."""
+    lines = [
+        f"\nPaired differences {method} - constant velocity, per-sample means [95 % interval, "
+        f"scenario bootstrap over {num_scenarios} scenarios]"
+    ]
+    for key, diff in paired.items():
+        label, scale, unit = PAIRED_LABELS.get(key, (key, 1.0, ""))
+        lines.append(
+            f"{label:>20}: {scale * diff['mean']:+8.3f} [{scale * diff['low']:+8.3f}, {scale * diff['high']:+8.3f}] "
+            f"{unit} ({diff['num_samples']} samples)"
+        )
+    return "\n".join(lines)
 
 
 #: What the model is told of the ego's intent and state (printed into every results file).

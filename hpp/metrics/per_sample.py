@@ -96,21 +96,50 @@ def motion_outcomes(batch: HPPBatch, trajectories: torch.Tensor) -> dict[str, np
     return out
 
 
-def occupancy_outcomes(batch: HPPBatch, occupancy: torch.Tensor) -> dict[str, np.ndarray]:
-    """Per-sample Waymo occupancy AUC and soft IoU of the observed agents' occupancy
-    ``(B, T_occ, H, W)`` in [0, 1] (:func:`hpp.metrics.occupancy_flow.occupancy_flow_metrics_batched`,
-    the mean over the sample's waypoints that have ground truth). Keys ``occ_auc``,
-    ``occ_iou``; NaN for a sample without any ground-truth waypoint (``EvalSuite`` counts those
-    as 0, Waymo's ``_mean([])``; a paired comparison has nothing to compare there)."""
+#: Per-sample occupancy-flow keys -> :func:`~hpp.metrics.occupancy_flow.occupancy_flow_metrics_batched`
+#: keys (Table 5's columns). The observed pair is always computed; the occluded pair needs the
+#: occluded prediction, the flow pair (EPE, flow-traced AUC / soft IoU) the flow.
+OCCUPANCY_FLOW_OUTCOMES = {
+    "occ_auc": "auc_observed",
+    "occ_iou": "soft_iou_observed",
+    "occ_auc_occluded": "auc_occluded",
+    "occ_iou_occluded": "soft_iou_occluded",
+    "flow_epe": "epe",
+    "flow_traced_auc": "flow_grounded_auc",
+    "flow_traced_iou": "flow_grounded_soft_iou",
+}
+
+
+def occupancy_outcomes(
+    batch: HPPBatch,
+    occupancy: torch.Tensor,
+    occluded: torch.Tensor | None = None,
+    flow: torch.Tensor | None = None,
+) -> dict[str, np.ndarray]:
+    """Per-sample Waymo occupancy-flow metrics of the observed agents' occupancy
+    ``(B, T_occ, H, W)`` in [0, 1], and with them of the occluded occupancy (same shape) and
+    the backward flow ``(B, T_occ, H, W, 2)`` where given
+    (:func:`hpp.metrics.occupancy_flow.occupancy_flow_metrics_batched`, the mean over the
+    sample's waypoints that have ground truth). Keys: those of :data:`OCCUPANCY_FLOW_OUTCOMES`
+    that the predictions allow; NaN for a sample without any ground-truth waypoint of the key
+    (``EvalSuite`` counts those as 0, Waymo's ``_mean([])``; a paired comparison has nothing
+    to compare there)."""
     from hpp.metrics.occupancy_flow import occupancy_flow_metrics_batched
 
     res = occupancy_flow_metrics_batched(
-        batch.occ_observed, batch.occ_occluded, batch.flow, batch.flow_origin_occupancy, occupancy.float()
+        batch.occ_observed,
+        batch.occ_occluded,
+        batch.flow,
+        batch.flow_origin_occupancy,
+        occupancy.float(),
+        None if occluded is None else occluded.float(),
+        None if flow is None else flow.float(),
     )
     out = {}
-    for name, key in (("occ_auc", "auc_observed"), ("occ_iou", "soft_iou_observed")):
-        value, n = res[key]
-        out[name] = torch.where(n > 0, value.double(), torch.full_like(value.double(), math.nan)).cpu().numpy()
+    for name, key in OCCUPANCY_FLOW_OUTCOMES.items():
+        if key in res:
+            value, n = res[key]
+            out[name] = torch.where(n > 0, value.double(), torch.full_like(value.double(), math.nan)).cpu().numpy()
     return out
 
 

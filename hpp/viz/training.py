@@ -8,7 +8,20 @@ from pathlib import Path
 
 from hpp.viz import save_figure
 
-LOSS_TERMS = ("loss", "imitation", "interaction", "occupancy", "attention_mask", "plan")
+#: Training loss terms; the occupancy-flow ones are logged only by a model with those heads
+#: (a term a run did not log is left out of the plot).
+LOSS_TERMS = (
+    "loss",
+    "imitation",
+    "interaction",
+    "occupancy",
+    "attention_mask",
+    "plan",
+    "observed_xe",
+    "occluded_xe",
+    "flow",
+    "flow_trace",
+)
 VAL_KEYS = (
     "val/loss",
     "val/motion/minADE",

@@ -67,3 +67,12 @@ def test_eval_fills_table5_for_a_model_with_the_heads(shared_data, tmp_path, cap
     # Constant velocity: flow but no occluded occupancy.
     assert {"epe", "flow_grounded_auc"} <= set(results["constant_velocity"]["occupancy"])
     assert cv[1] == "-" and cv[2] != "-" and cv[3] != "-"
+    # Paired differences against constant velocity, with intervals over scenarios, for every
+    # Table 5 column both sides have (constant velocity has no occluded occupancy).
+    paired = results["paired_vs_constant_velocity_95ci"]
+    table5_keys = {"occ_auc", "occ_iou", "flow_epe", "flow_traced_auc", "flow_traced_iou"}
+    assert table5_keys <= set(paired) if heads else {"occ_auc", "occ_iou"} <= set(paired)
+    assert "occ_auc_occluded" not in paired and "collision" in paired
+    for diff in paired.values():
+        assert diff["low"] <= diff["mean"] <= diff["high"] or diff["num_samples"] == 0
+    assert "Paired differences HPP - constant velocity" in printed

@@ -11,7 +11,13 @@ import torch
 
 from hpp.baselines import constant_velocity_predictions
 from hpp.config import get_data_config
-from hpp.metrics.per_sample import motion_outcomes, occupancy_outcomes, paired_difference, planning_outcomes
+from hpp.metrics.per_sample import (
+    OCCUPANCY_FLOW_OUTCOMES,
+    motion_outcomes,
+    occupancy_outcomes,
+    paired_difference,
+    planning_outcomes,
+)
 from hpp.metrics.suite import EvalSuite
 from hpp.metrics.synthetic import empty_batch, set_agent
 
@@ -89,6 +95,26 @@ def test_occupancy_outcomes_nan_without_ground_truth():
     out = occupancy_outcomes(b, b.occ_observed.float())
     assert out["occ_auc"][0] == pytest.approx(1.0) and out["occ_iou"][0] == pytest.approx(1.0)
     assert math.isnan(out["occ_auc"][1]) and math.isnan(out["occ_iou"][1])
+
+
+def test_occupancy_outcomes_cover_table5_when_the_prediction_has_occluded_and_flow():
+    b = _batch()
+    # A car moving 2 rows up per frame: it came from 2 rows below (backward flow d_row = +2).
+    b.occ_observed[0, :, 10:14, 10:14] = True
+    b.flow_origin_occupancy[0, :, 12:16, 10:14] = True
+    b.flow[0, :, 10:14, 10:14, 1] = 2.0
+    observed = b.occ_observed.float()
+    assert set(occupancy_outcomes(b, observed)) == {"occ_auc", "occ_iou"}
+    out = occupancy_outcomes(b, observed, torch.zeros_like(observed), b.flow.clone())
+    assert set(out) == set(OCCUPANCY_FLOW_OUTCOMES)
+    assert out["flow_epe"][0] == pytest.approx(0.0) and out["flow_traced_auc"][0] == pytest.approx(1.0)
+    assert math.isnan(out["occ_auc_occluded"][0])  # no occluded ground truth to score
+    # A flow that points one cell off moves the traced occupancy off the car: EPE 1 cell.
+    shifted = b.flow.clone()
+    shifted[..., 0] += 1.0
+    off = occupancy_outcomes(b, observed, None, shifted)
+    assert off["flow_epe"][0] == pytest.approx(1.0)
+    assert off["flow_traced_iou"][0] < out["flow_traced_iou"][0]
 
 
 def test_paired_difference_is_exact_and_checks_the_samples():
