@@ -79,3 +79,23 @@ def test_shipped_checkpoint_beats_constant_velocity_on_real_val_samples(shared_d
     assert a["motion"]["minFDE"] <= 0.8 * b["motion"]["minFDE"], (a["motion"], b["motion"])
     assert a["planning"]["l2_3s"] <= 0.95 * b["planning"]["l2_3s"], (a["planning"], b["planning"])
     assert a["occupancy"]["auc_observed"] >= b["occupancy"]["auc_observed"] + 0.01, (a["occupancy"], b["occupancy"])
+
+
+def _occflow_metrics(model, preset, shared_data, num_samples: int):
+    """EvalSuite occupancy-flow metrics of ``model`` and of constant velocity on the first
+    ``num_samples`` val samples of the occupancy-flow preset."""
+    from torch.utils.data import DataLoader, Subset
+
+    from hpp.data.batch import collate
+    from hpp.data.dataset import ScenarioDataset
+    from hpp.inference import constant_velocity, predict
+    from hpp.metrics.suite import EvalSuite
+
+    dataset = ScenarioDataset(shared_data / "womd", preset.data, split="val")
+    loader = DataLoader(Subset(dataset, range(num_samples)), batch_size=8, collate_fn=collate)
+    ours, cv_suite = EvalSuite(preset.data), EvalSuite(preset.data)
+    for batch in loader:
+        pred, cv = predict(model, batch, preset.data), constant_velocity(batch, preset.data)
+        ours.update(batch, None, None, None, pred.occupancy, pred.occluded_occupancy, pred.flow)
+        cv_suite.update(batch, None, None, None, cv.occupancy, None, cv.flow)
+    return ours.compute()["occupancy"], cv_suite.compute()["occupancy"]

@@ -226,6 +226,7 @@ def occupancy_flow_metrics_batched(
     pred_observed: torch.Tensor,
     pred_occluded: Optional[torch.Tensor] = None,
     pred_flow: Optional[torch.Tensor] = None,
+    per_waypoint: bool = False,
 ) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
     """Per-scenario Waymo metrics for ``S`` scenarios at once.
 
@@ -237,7 +238,8 @@ def occupancy_flow_metrics_batched(
     Returns:
         ``{key: (value (S,), num_waypoints_with_gt (S,))}`` where value is the mean over the
         waypoints that have ground truth (0 where none), for every key computable from the
-        given predictions.
+        given predictions. With ``per_waypoint``: ``{key: (value (S, K), has_gt (S, K) bool)}``,
+        each waypoint's own value (meaningless where ``has_gt`` is False).
     """
     s, k, h, w = true_observed.shape
     tobs = as_bool(true_observed).reshape(s * k, h * w)
@@ -251,6 +253,8 @@ def occupancy_flow_metrics_batched(
 
     def reduce(per_wp: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         per_wp = per_wp.reshape(s, k).to(torch.float64)
+        if per_waypoint:
+            return per_wp, mask
         n = mask.sum(1)
         total = torch.where(mask, per_wp, torch.zeros_like(per_wp)).sum(1)
         return divide_no_nan(total, n.to(torch.float64)), n

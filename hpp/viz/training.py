@@ -29,6 +29,8 @@ VAL_KEYS = (
     "val/planning/l2_1s",
     "val/planning/l2_3s",
     "val/occupancy/auc_observed",
+    "val/occupancy/flow_grounded_auc",
+    "val/occupancy/epe",
 )
 
 
@@ -90,6 +92,7 @@ def plot_training_curves(
         (line,) = ax_val.plot(epochs, values, "o-", label=key.removeprefix("val/"))
         if baseline and key in baseline:
             ax_val.axhline(baseline[key], color=line.get_color(), ls=":", lw=1)
+    ax_val.set_yscale("symlog", linthresh=1.0)  # a loss of ~10-100 beside AUCs in [0, 1]
     ax_val.set_xlabel("epoch")
     ax_val.set_title("validation (dotted: constant velocity)" if baseline else "validation")
     ax_val.legend(fontsize=8)

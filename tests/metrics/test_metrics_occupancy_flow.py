@@ -231,3 +231,20 @@ def test_official_waymo_occupancy_metrics(reference_env, tmp_path):
     for field, key in OCC_FIELD_KEYS.items():
         assert float(ours[key]) == pytest.approx(np.mean(official[field]), rel=1e-6, abs=1e-7), key
     assert official["num_waypoints_with_observed_occupancy"] == [3, 2]
+
+
+def test_per_waypoint_values_average_to_the_scenario_mean():
+    from hpp.metrics.occupancy_flow import occupancy_flow_metrics_batched
+
+    true_obs, true_occ, flow, origin = _scenario()
+    rng = np.random.default_rng(3)
+    pred = torch.tensor(rng.random(true_obs.shape))[None]
+    t = lambda x: torch.tensor(x)[None]  # noqa: E731
+    args = (t(true_obs), t(true_occ), t(flow), t(origin), pred, pred, t(flow) + 0.5)
+    mean = occupancy_flow_metrics_batched(*args)
+    per = occupancy_flow_metrics_batched(*args, per_waypoint=True)
+    assert set(per) == set(mean)
+    for key, (values, has) in per.items():
+        assert values.shape == has.shape == (1, true_obs.shape[0]) and has.dtype == torch.bool
+        assert int(has.sum()) == int(mean[key][1][0])
+        assert float(values[has].mean()) == pytest.approx(float(mean[key][0][0])), key
