@@ -7,11 +7,14 @@ import pytest
 import torch
 
 from hpp.inference import LATER_SWITCHES, load_checkpoint
-from hpp.paths import DEFAULT_CHECKPOINT, TINY_CHECKPOINT
+from hpp.paths import DEFAULT_CHECKPOINT, OCCFLOW_CHECKPOINT, TINY_CHECKPOINT
 from hpp.presets import build_model, get_preset
 
 
-@pytest.mark.parametrize("path, name", [(TINY_CHECKPOINT, "tiny"), (DEFAULT_CHECKPOINT, "womd_small")])
+@pytest.mark.parametrize(
+    "path, name",
+    [(TINY_CHECKPOINT, "tiny"), (DEFAULT_CHECKPOINT, "womd_small"), (OCCFLOW_CHECKPOINT, "womd_occflow_small")],
+)
 def test_shipped_checkpoints_load_with_every_weight(path, name):
     model, preset = load_checkpoint(path)
     state = torch.load(path, map_location="cpu", weights_only=False)["state_dict"]
@@ -99,3 +102,28 @@ def _occflow_metrics(model, preset, shared_data, num_samples: int):
         ours.update(batch, None, None, None, pred.occupancy, pred.occluded_occupancy, pred.flow)
         cv_suite.update(batch, None, None, None, cv.occupancy, None, cv.flow)
     return ours.compute()["occupancy"], cv_suite.compute()["occupancy"]
+
+
+def test_shipped_occflow_checkpoint_beats_constant_velocity_on_table5(shared_data):
+    """The shipped occupancy-flow model on the first 16 val samples beats constant velocity on
+    the three Table 5 columns the issue names: AUC-obs. (46.7 vs 46.3 %), EPE-f. and AUC-FT
+    (the full split: docs/model_card_womd_occflow_small.md). The AUC-obs. bar is what tells a
+    trained network: the untrained one (seed 0) scores 42.2 there. It passes the EPE and AUC-FT
+    bars (13.5 vs 19.2 cells, 58.9 vs 52.1 %): its flow is the displacement field of its modes,
+    dense around the agents, while constant velocity's exists only on its boxes
+    (benchmarks/occflow_breakdown.py)."""
+    model, preset = load_checkpoint(OCCFLOW_CHECKPOINT)
+    assert preset.model.occ_flow_head and preset.model.occ_occluded_head
+    ours, cv = _occflow_metrics(model, preset, shared_data, 16)
+    assert set(ours) == {
+        "auc_observed",
+        "auc_occluded",
+        "soft_iou_observed",
+        "soft_iou_occluded",
+        "epe",
+        "flow_grounded_auc",
+        "flow_grounded_soft_iou",
+    }
+    assert ours["auc_observed"] > cv["auc_observed"], (ours, cv)
+    assert ours["epe"] < cv["epe"], (ours, cv)
+    assert ours["flow_grounded_auc"] > cv["flow_grounded_auc"], (ours, cv)

@@ -93,6 +93,8 @@ def plot_training_curves(
         if baseline and key in baseline:
             ax_val.axhline(baseline[key], color=line.get_color(), ls=":", lw=1)
     ax_val.set_yscale("symlog", linthresh=1.0)  # a loss of ~10-100 beside AUCs in [0, 1]
+    if all(value >= 0 for line in ax_val.get_lines() for value in line.get_ydata()):
+        ax_val.set_ylim(bottom=0.0)
     ax_val.set_xlabel("epoch")
     ax_val.set_title("validation (dotted: constant velocity)" if baseline else "validation")
     ax_val.legend(fontsize=8)
