@@ -16,9 +16,9 @@ true flow length).
 
 Per frame k (1 s ... 8 s), per sample: the Waymo metric of that waypoint where it has ground
 truth (:func:`hpp.metrics.occupancy_flow.occupancy_flow_metrics_batched` with
-``per_waypoint``), then the mean over the samples.
-The last column is the mean over frames, as ``hpp eval`` reports it (there the mean over a
-sample's waypoints comes first).
+``per_waypoint``), then the mean over the samples. The last column pools every (sample,
+waypoint) with ground truth; ``hpp eval`` averages each sample's waypoints first, so the two
+differ a little (shipped model, val: AUC-obs. 59.3 here, 58.8 there).
 """
 
 from __future__ import annotations
