@@ -35,26 +35,17 @@ for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-#: Reported keys: occupancy_flow_metrics_batched's name -> column label.
-KEYS = {"auc_observed": "AUC-obs. (%)", "epe": "EPE-f. (cells)", "flow_grounded_auc": "AUC-FT (%)"}
+#: The reported Table 5 columns (occupancy_flow_metrics_batched's keys).
+KEYS = ("auc_observed", "epe", "flow_grounded_auc")
 
 
 def per_frame_metrics(batch, occupancy, occluded, flow):
     """``{key: (B, K) values, NaN where the waypoint has no ground truth for the key}``."""
     import torch
 
-    from hpp.metrics.occupancy_flow import occupancy_flow_metrics_batched
+    from hpp.metrics.per_sample import batch_occupancy_flow_metrics
 
-    res = occupancy_flow_metrics_batched(
-        batch.occ_observed,
-        batch.occ_occluded,
-        batch.flow,
-        batch.flow_origin_occupancy,
-        occupancy.float(),
-        None if occluded is None else occluded.float(),
-        None if flow is None else flow.float(),
-        per_waypoint=True,
-    )
+    res = batch_occupancy_flow_metrics(batch, occupancy, occluded, flow, per_waypoint=True)
     return {key: torch.where(res[key][1], res[key][0], torch.nan) for key in KEYS if key in res}
 
 
@@ -76,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     from hpp.data.batch import collate
     from hpp.data.dataset import ScenarioDataset
     from hpp.inference import constant_velocity, load_checkpoint, predict
+    from hpp.metrics.suite import TABLE5_COLUMNS
     from hpp.paths import OCCFLOW_CHECKPOINT
     from hpp.presets import build_model
 
@@ -119,9 +111,10 @@ def main(argv: list[str] | None = None) -> int:
             per_frame = [float(np.nanmean(col)) if np.isfinite(col).any() else float("nan") for col in values.T]
             results[name][key] = per_frame + [float(np.nanmean(values))]
     header = " | ".join(f"{label:>5}" for label in [f"{s:g} s" for s in seconds] + ["all"])
-    for key, label in KEYS.items():
-        scale = 100.0 if "auc" in key else 1.0
-        print(f"\n{label} by horizon ({len(dataset) if args.max_samples is None else len(view)} samples)")
+    columns = {key: (label, scale) for key, label, scale, _ in TABLE5_COLUMNS}
+    for key in KEYS:
+        label, scale = columns[key]
+        print(f"\n{label} ({'cells' if key == 'epe' else '%'}) by horizon ({len(view)} samples)")
         print(f"{'method':<40} | {header}")
         for name, res in results.items():
             if key in res:

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from hpp.inference import LATER_SWITCHES, load_checkpoint
+from hpp.metrics.occupancy_flow import OCC_FLOW_KEYS
 from hpp.paths import DEFAULT_CHECKPOINT, OCCFLOW_CHECKPOINT, TINY_CHECKPOINT
 from hpp.presets import build_model, get_preset
 
@@ -115,15 +116,7 @@ def test_shipped_occflow_checkpoint_beats_constant_velocity_on_table5(shared_dat
     model, preset = load_checkpoint(OCCFLOW_CHECKPOINT)
     assert preset.model.occ_flow_head and preset.model.occ_occluded_head
     ours, cv = _occflow_metrics(model, preset, shared_data, 16)
-    assert set(ours) == {
-        "auc_observed",
-        "auc_occluded",
-        "soft_iou_observed",
-        "soft_iou_occluded",
-        "epe",
-        "flow_grounded_auc",
-        "flow_grounded_soft_iou",
-    }
+    assert set(ours) == set(OCC_FLOW_KEYS)
     assert ours["auc_observed"] > cv["auc_observed"], (ours, cv)
     assert ours["epe"] < cv["epe"], (ours, cv)
     assert ours["flow_grounded_auc"] > cv["flow_grounded_auc"], (ours, cv)

@@ -108,16 +108,19 @@ def run(args: argparse.Namespace) -> int:
         if model is not None:
             pred = predict(model, batch, data_cfg, refine_cfg)
             fallbacks += pred.num_refine_fallbacks
-            cv = constant_velocity(batch, data_cfg)
-            baseline_suite.update(batch, cv.trajectories, cv.scores, cv.plan, cv.occupancy, None, cv.flow)
-            scenarios += list(batch.scenario_id)
-            _record_outcomes(per_sample["model"], batch, pred.final_plan, pred, data_cfg.dt)
-            _record_outcomes(per_sample["constant_velocity"], batch, cv.plan, cv, data_cfg.dt)
         else:
             pred = (constant_velocity if args.baseline == "constant-velocity" else log_replay)(batch, data_cfg)
-        suite.update(
+        occupancy_results = suite.update(
             batch, pred.trajectories, pred.scores, pred.final_plan, pred.occupancy, pred.occluded_occupancy, pred.flow
         )
+        if model is not None:
+            cv = constant_velocity(batch, data_cfg)
+            cv_occupancy_results = baseline_suite.update(
+                batch, cv.trajectories, cv.scores, cv.plan, cv.occupancy, None, cv.flow
+            )
+            scenarios += list(batch.scenario_id)
+            _record_outcomes(per_sample["model"], batch, pred.final_plan, pred, data_cfg.dt, occupancy_results)
+            _record_outcomes(per_sample["constant_velocity"], batch, cv.plan, cv, data_cfg.dt, cv_occupancy_results)
     results = suite.compute()
     method = args.baseline or ("HPP + refinement" if args.refine else "HPP")
     results["config"] = _run_config(args, model, preset, dataset)
@@ -144,20 +147,27 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _record_outcomes(store: dict[str, list[float]], batch, plan, pred, dt: float) -> None:
+def _record_outcomes(store: dict[str, list[float]], batch, plan, pred, dt: float, occupancy_results) -> None:
     """Append one batch's per-sample outcomes (:mod:`hpp.metrics.per_sample`: plan collision
-    and L2, marginal minADE / minFDE, every occupancy-flow metric the prediction allows) of
-    ``plan (B, T_p, >=2)`` and ``pred`` (a :class:`hpp.inference.Prediction`) to ``store``."""
-    from hpp.metrics.per_sample import motion_outcomes, occupancy_outcomes, planning_outcomes
+    and L2, marginal minADE / minFDE, and from ``occupancy_results``, what
+    :meth:`~hpp.metrics.suite.EvalSuite.update` returned, every occupancy-flow metric the
+    prediction allows) of ``plan (B, T_p, >=2)`` and ``pred`` (a
+    :class:`hpp.inference.Prediction`) to ``store``."""
+    from hpp.metrics.per_sample import (
+        extend_outcomes,
+        motion_outcomes,
+        occupancy_outcomes_from_results,
+        planning_outcomes,
+    )
 
-    outcomes = {**planning_outcomes(batch, plan[..., :2], dt), **motion_outcomes(batch, pred.trajectories)}
-    if pred.occupancy is not None:
-        outcomes.update(occupancy_outcomes(batch, pred.occupancy, pred.occluded_occupancy, pred.flow))
-    for key, values in outcomes.items():
-        store.setdefault(key, []).extend(values.tolist())
+    extend_outcomes(store, planning_outcomes(batch, plan[..., :2], dt))
+    extend_outcomes(store, motion_outcomes(batch, pred.trajectories))
+    if occupancy_results is not None:
+        extend_outcomes(store, occupancy_outcomes_from_results(occupancy_results))
 
 
-#: Display of the paired differences: key -> (label, scale, unit).
+#: Display of the paired differences of the planning and motion outcomes: key -> (label,
+#: scale, unit); the occupancy-flow ones come from Table 5's columns.
 PAIRED_LABELS = {
     "collision": ("plan collision", 100.0, "pp"),
     "l2_1s": ("plan L2 @1 s", 1.0, "m"),
@@ -165,24 +175,22 @@ PAIRED_LABELS = {
     "l2_5s": ("plan L2 @5 s", 1.0, "m"),
     "min_ade": ("minADE (all steps)", 1.0, "m"),
     "min_fde": ("minFDE (last valid)", 1.0, "m"),
-    "occ_auc": ("AUC-obs.", 100.0, "pp"),
-    "occ_iou": ("sIoU-obs.", 100.0, "pp"),
-    "occ_auc_occluded": ("AUC-occ.", 100.0, "pp"),
-    "occ_iou_occluded": ("sIoU-occ.", 100.0, "pp"),
-    "flow_epe": ("EPE-f.", 1.0, "cells"),
-    "flow_traced_auc": ("AUC-FT", 100.0, "pp"),
-    "flow_traced_iou": ("sIoU-FT", 100.0, "pp"),
 }
 
 
 def _format_paired(paired: dict[str, dict], method: str, num_scenarios: int) -> str:
     """The paired differences model - constant velocity, one line per outcome."""
+    from hpp.metrics.per_sample import OCCUPANCY_FLOW_OUTCOMES
+    from hpp.metrics.suite import TABLE5_COLUMNS
+
+    table5 = {key: (label, scale, "cells" if key == "epe" else "pp") for key, label, scale, _ in TABLE5_COLUMNS}
+    labels = {**PAIRED_LABELS, **{name: table5[key] for name, key in OCCUPANCY_FLOW_OUTCOMES.items()}}
     lines = [
         f"\nPaired differences {method} - constant velocity, per-sample means [95 % interval, "
         f"scenario bootstrap over {num_scenarios} scenarios]"
     ]
     for key, diff in paired.items():
-        label, scale, unit = PAIRED_LABELS.get(key, (key, 1.0, ""))
+        label, scale, unit = labels.get(key, (key, 1.0, ""))
         lines.append(
             f"{label:>20}: {scale * diff['mean']:+8.3f} [{scale * diff['low']:+8.3f}, {scale * diff['high']:+8.3f}] "
             f"{unit} ({diff['num_samples']} samples)"
@@ -219,7 +227,7 @@ def _compare_guidance(args: argparse.Namespace, model, preset, dataset, loader) 
     from tqdm import tqdm
 
     from hpp.inference import prediction_from_output
-    from hpp.metrics.per_sample import paired_difference, planning_outcomes
+    from hpp.metrics.per_sample import extend_outcomes, paired_difference, planning_outcomes
     from hpp.metrics.suite import EvalSuite, format_planning_rows
     from hpp.refine import refine_batch
 
@@ -233,8 +241,7 @@ def _compare_guidance(args: argparse.Namespace, model, preset, dataset, loader) 
     per_sample: dict[str, dict[str, list[float]]] = {name: {} for name in names}
 
     def record(name: str, batch, plan) -> None:
-        for key, values in planning_outcomes(batch, plan, data_cfg.dt).items():
-            per_sample[name].setdefault(key, []).extend(values.tolist())
+        extend_outcomes(per_sample[name], planning_outcomes(batch, plan, data_cfg.dt))
 
     for batch in tqdm(loader, desc="eval (guidance)", unit="batch", file=sys.stderr):
         with torch.no_grad():

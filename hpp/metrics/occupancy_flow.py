@@ -432,9 +432,15 @@ class OccupancyFlowMetrics(Metric):
         pred_occluded: Optional[torch.Tensor] = None,
         pred_flow: Optional[torch.Tensor] = None,
     ) -> None:
-        res = occupancy_flow_metrics_batched(
-            true_observed, true_occluded, true_flow, flow_origin_occupancy, pred_observed, pred_occluded, pred_flow
+        self.update_from_results(
+            occupancy_flow_metrics_batched(
+                true_observed, true_occluded, true_flow, flow_origin_occupancy, pred_observed, pred_occluded, pred_flow
+            )
         )
+
+    def update_from_results(self, res: dict[str, tuple[torch.Tensor, torch.Tensor]]) -> None:
+        """Add the per-scenario results of :func:`occupancy_flow_metrics_batched` (computed
+        once by a caller that also needs them per scenario)."""
         for key, (value, n_wp) in res.items():
             counted = torch.ones_like(value, dtype=torch.bool) if self.count_empty_scenarios else n_wp > 0
             getattr(self, f"{key}_sum").add_(value[counted].sum().to(self.device))

@@ -110,6 +110,29 @@ OCCUPANCY_FLOW_OUTCOMES = {
 }
 
 
+def batch_occupancy_flow_metrics(
+    batch: HPPBatch,
+    occupancy: torch.Tensor,
+    occluded: torch.Tensor | None = None,
+    flow: torch.Tensor | None = None,
+    per_waypoint: bool = False,
+) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """:func:`hpp.metrics.occupancy_flow.occupancy_flow_metrics_batched` of the predictions
+    (shapes as in :func:`occupancy_outcomes`) against ``batch``'s ground truth."""
+    from hpp.metrics.occupancy_flow import occupancy_flow_metrics_batched
+
+    return occupancy_flow_metrics_batched(
+        batch.occ_observed,
+        batch.occ_occluded,
+        batch.flow,
+        batch.flow_origin_occupancy,
+        occupancy.float(),
+        None if occluded is None else occluded.float(),
+        None if flow is None else flow.float(),
+        per_waypoint=per_waypoint,
+    )
+
+
 def occupancy_outcomes(
     batch: HPPBatch,
     occupancy: torch.Tensor,
@@ -124,23 +147,25 @@ def occupancy_outcomes(
     that the predictions allow; NaN for a sample without any ground-truth waypoint of the key
     (``EvalSuite`` counts those as 0, Waymo's ``_mean([])``; a paired comparison has nothing
     to compare there)."""
-    from hpp.metrics.occupancy_flow import occupancy_flow_metrics_batched
+    return occupancy_outcomes_from_results(batch_occupancy_flow_metrics(batch, occupancy, occluded, flow))
 
-    res = occupancy_flow_metrics_batched(
-        batch.occ_observed,
-        batch.occ_occluded,
-        batch.flow,
-        batch.flow_origin_occupancy,
-        occupancy.float(),
-        None if occluded is None else occluded.float(),
-        None if flow is None else flow.float(),
-    )
+
+def occupancy_outcomes_from_results(results: dict[str, tuple[torch.Tensor, torch.Tensor]]) -> dict[str, np.ndarray]:
+    """:func:`occupancy_outcomes` from results already computed by
+    :func:`~hpp.metrics.occupancy_flow.occupancy_flow_metrics_batched` (e.g. returned by
+    :meth:`hpp.metrics.suite.EvalSuite.update`)."""
     out = {}
     for name, key in OCCUPANCY_FLOW_OUTCOMES.items():
-        if key in res:
-            value, n = res[key]
+        if key in results:
+            value, n = results[key]
             out[name] = torch.where(n > 0, value.double(), torch.full_like(value.double(), math.nan)).cpu().numpy()
     return out
+
+
+def extend_outcomes(store: dict[str, list[float]], outcomes: dict[str, np.ndarray]) -> None:
+    """Append one batch's per-sample ``outcomes`` to the lists of ``store`` (by key)."""
+    for key, values in outcomes.items():
+        store.setdefault(key, []).extend(float(x) for x in np.asarray(values, dtype=np.float64).reshape(-1))
 
 
 def paired_difference(

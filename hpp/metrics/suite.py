@@ -41,7 +41,7 @@ from hpp.config import DataConfig
 from hpp.data.batch import AGENT_SIZE, HPPBatch
 from hpp.metrics._common import step_index
 from hpp.metrics.motion import JointADE, JointFDE, MinADE, MinFDE
-from hpp.metrics.occupancy_flow import OccupancyFlowMetrics
+from hpp.metrics.occupancy_flow import OccupancyFlowMetrics, occupancy_flow_metrics_batched
 from hpp.metrics.planning import (
     MISS_THRESHOLD_M,
     CollisionRate,
@@ -125,8 +125,11 @@ class EvalSuite:
         occupancy_observed: Optional[torch.Tensor] = None,
         occupancy_occluded: Optional[torch.Tensor] = None,
         flow: Optional[torch.Tensor] = None,
-    ) -> None:
-        """Add one batch.
+    ) -> Optional[dict[str, tuple[torch.Tensor, torch.Tensor]]]:
+        """Add one batch; returns its per-sample occupancy-flow results
+        (:func:`hpp.metrics.occupancy_flow.occupancy_flow_metrics_batched`) when occupancy was
+        given, else None (:func:`hpp.metrics.per_sample.occupancy_outcomes_from_results` turns
+        them into per-sample outcomes without a second pass over the grids).
 
         Args:
             predictions: ``(B, N_A, M, T, 2)`` ego-frame agent futures (slot 0 ignored) or None.
@@ -148,17 +151,20 @@ class EvalSuite:
                 fut,
                 fut_valid,
             )
-        if occupancy_observed is not None:
-            self._occ_seen = True
-            self.occupancy.update(
-                batch.occ_observed,
-                batch.occ_occluded,
-                batch.flow,
-                batch.flow_origin_occupancy,
-                occupancy_observed,
-                occupancy_occluded,
-                flow,
-            )
+        if occupancy_observed is None:
+            return None
+        self._occ_seen = True
+        occupancy_results = occupancy_flow_metrics_batched(
+            batch.occ_observed,
+            batch.occ_occluded,
+            batch.flow,
+            batch.flow_origin_occupancy,
+            occupancy_observed,
+            occupancy_occluded,
+            flow,
+        )
+        self.occupancy.update_from_results(occupancy_results)
+        return occupancy_results
 
     def _update_planning(self, batch, plan, fut, fut_valid) -> None:
         t = min(plan.shape[1], fut.shape[2])
@@ -295,6 +301,19 @@ def format_planning_rows(methods: list[tuple[str, dict]], title: str) -> str:
     return _render(title, header, rows)
 
 
+#: Table 5's columns in the paper's order: (occupancy-flow metric key, label, display scale,
+#: decimals); AUC / soft IoU in %, EPE in grid cells.
+TABLE5_COLUMNS = (
+    ("auc_observed", "AUC-obs.", 100.0, 1),
+    ("auc_occluded", "AUC-occ.", 100.0, 1),
+    ("epe", "EPE-f.", 1.0, 2),
+    ("flow_grounded_auc", "AUC-FT", 100.0, 1),
+    ("soft_iou_observed", "sIoU-obs.", 100.0, 1),
+    ("soft_iou_occluded", "sIoU-occ.", 100.0, 1),
+    ("flow_grounded_soft_iou", "sIoU-FT", 100.0, 1),
+)
+
+
 def format_table(
     results: dict, baseline: Optional[dict] = None, model_name: str = "HPP", baseline_name: str = "Constant velocity"
 ) -> str:
@@ -376,18 +395,9 @@ def format_table(
             )
         )
     if has("occupancy"):
-        header = ["Method", "AUC-obs.", "AUC-occ.", "EPE-f.", "AUC-FT", "sIoU-obs.", "sIoU-occ.", "sIoU-FT"]
+        header = ["Method"] + [label for _, label, _, _ in TABLE5_COLUMNS]
         rows = [
-            [
-                name,
-                _fmt(_get(r, "occupancy", "auc_observed"), 100, 1),
-                _fmt(_get(r, "occupancy", "auc_occluded"), 100, 1),
-                _fmt(_get(r, "occupancy", "epe"), 1, 2),
-                _fmt(_get(r, "occupancy", "flow_grounded_auc"), 100, 1),
-                _fmt(_get(r, "occupancy", "soft_iou_observed"), 100, 1),
-                _fmt(_get(r, "occupancy", "soft_iou_occluded"), 100, 1),
-                _fmt(_get(r, "occupancy", "flow_grounded_soft_iou"), 100, 1),
-            ]
+            [name] + [_fmt(_get(r, "occupancy", key), scale, digits) for key, _, scale, digits in TABLE5_COLUMNS]
             for name, r in methods
         ]
         parts.append(_render("Occupancy flow (Table 5 layout; AUC / soft-IoU in %, EPE in grid cells)", header, rows))

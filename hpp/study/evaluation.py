@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import sys
 import time
-from typing import Any, Mapping, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -105,11 +105,6 @@ class EvalData:
         return LogReplayConfig(replan_hz=self.study.eval.replan_hz, max_steps=self.study.eval.closed_loop_max_steps)
 
 
-def _extend(store: dict[str, list], values: Mapping[str, np.ndarray]) -> None:
-    for key, v in values.items():
-        store.setdefault(key, []).extend(float(x) for x in np.asarray(v, dtype=np.float64).reshape(-1))
-
-
 def open_loop(
     model,
     preset,
@@ -133,7 +128,7 @@ def open_loop(
 
     from hpp.data.batch import collate
     from hpp.inference import constant_velocity, prediction_from_output
-    from hpp.metrics.per_sample import motion_outcomes, occupancy_outcomes, planning_outcomes
+    from hpp.metrics.per_sample import extend_outcomes, motion_outcomes, occupancy_outcomes, planning_outcomes
     from hpp.refine import refine_batch
 
     data_cfg = preset.data
@@ -162,14 +157,14 @@ def open_loop(
                 output = model(batch)
             pred = prediction_from_output(output, agent_occupancy=bool(guidances))
             network_plan = output.plan.float()
-        _extend(result["prediction"], motion_outcomes(batch, pred.trajectories))
+        extend_outcomes(result["prediction"], motion_outcomes(batch, pred.trajectories))
         if occupancy:
-            _extend(result["prediction"], occupancy_outcomes(batch, pred.occupancy))
-        _extend(result["plans"]["raw"], plan_outcomes(batch, pred.plan))
+            extend_outcomes(result["prediction"], occupancy_outcomes(batch, pred.occupancy))
+        extend_outcomes(result["plans"]["raw"], plan_outcomes(batch, pred.plan))
         for g in guidances:
             refined = refine_batch(network_plan, pred, batch, data_cfg, preset.refine.for_guidance(g))
             result["refine_fallbacks"][g] += int(refined.num_fallback)
-            _extend(result["plans"][g], plan_outcomes(batch, refined.plan[..., :2]))
+            extend_outcomes(result["plans"][g], plan_outcomes(batch, refined.plan[..., :2]))
     return result
 
 
