@@ -1,16 +1,23 @@
 """Benchmark of the HPP network per preset (CPU, 2 threads by default; CUDA too when present).
 
 For each preset and batch size: forward latency (median of ``--reps`` after warm-up, eval mode,
-``torch.inference_mode``), FLOPs (``torch.utils.flop_counter``: matmuls/convs/attention), the
-achieved GFLOP/s and its fraction of the machine's ceiling (a 2048^2 fp32 matmul measured by
-the same script), parameter count, peak memory (CPU: peak RSS increase over the pre-forward
-RSS during the first forward, sampled every 1 ms; CUDA: ``max_memory_allocated``) and a per-module breakdown (latency
-from forward hooks, FLOPs from the counter's module tree).
+``torch.inference_mode``), FLOPs (``torch.utils.flop_counter``: matmuls, convolutions and the
+attention kernels' two matmuls, the CPU flash kernel included), the achieved GFLOP/s and its
+fraction of the machine's ceiling (a 2048^2 fp32 matmul measured by the same script), parameter
+count, peak memory (CPU: peak RSS increase over the pre-forward RSS during the first forward,
+sampled every 1 ms; CUDA: ``max_memory_allocated``) and a per-module breakdown (latency from
+forward hooks, FLOPs from the counter's module tree).
+
+Two more columns say where the rest of the time goes: ``gemm ms``, the forward's matmul-type
+calls replayed alone (:func:`gemm_replay_ms`), and ``gemm%``, the fraction of the ceiling those
+calls reach by themselves, an upper bound for the whole forward with its shapes.
 
 Inputs are random batches of the preset's shapes (``tests/helpers/model.py``): the network's
-cost does not depend on the values. On a shared machine the load changes during a run, so the
-ceiling is measured again right before each row and that row's fraction uses it (the JSON keeps
-both the start-of-run and the per-row ceilings).
+cost does not depend on the values. On a shared machine the speed drifts during a run, so the
+ceiling is measured again right before each row (``ceil%``) and, for ``pair%``, right before
+each of ``--reps`` further forwards (the median of the per-pair fractions: the steadiest of the
+three). The process uses :func:`hpp.runtime.tune_allocator` as ``hpp`` does (``--default-malloc``
+: glibc's defaults); ``--source DIR`` benchmarks another checkout (before/after in one session).
 
     .venv/bin/python benchmarks/bench_model.py --json /tmp/bench_model.json
     .venv/bin/python benchmarks/bench_model.py --presets womd_planning --batch-sizes 1
@@ -29,10 +36,14 @@ from collections import defaultdict
 from pathlib import Path
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils.flop_counter import FlopCounterMode, register_flop_formula, sdpa_flop_count
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from _checkout import use_checkout_from_argv  # noqa: E402
+
+SOURCE = use_checkout_from_argv(ROOT)
+sys.path.append(str(ROOT))  # tests.helpers of this checkout
 
 from hpp.config import get_data_config  # noqa: E402
 from hpp.model import HPP, MODEL_INPUTS, get_model_config  # noqa: E402
@@ -57,6 +68,16 @@ def matmul_ceiling(device: str = "cpu", reps: int = 10, dtype=torch.float32) -> 
         times.append(time.perf_counter() - t)
     flop = 2 * n**3 / 1e9
     return flop / statistics.median(times), flop / min(times)
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown"
 
 
 def _sync(device: str) -> None:
@@ -169,6 +190,56 @@ def module_flops(model: HPP, inputs) -> tuple[int, dict[str, float]]:
     return total, dict(per)
 
 
+#: The matmul-type ops (what the FLOP count is made of) as a dispatch mode sees them, replayed
+#: alone by :func:`gemm_replay_ms`.
+_GEMM_OPS = (
+    "aten.linear.default",
+    "aten.matmul.default",
+    "aten.einsum.default",
+    "aten.addmm.default",
+    "aten.mm.default",
+    "aten.bmm.default",
+    "aten.conv2d.default",
+    "aten.convolution.default",
+    "aten.scaled_dot_product_attention.default",
+)
+
+
+@register_flop_formula(torch.ops.aten._scaled_dot_product_flash_attention_for_cpu)
+def _sdpa_cpu_flop(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+    """The CPU flash-attention kernel's FLOPs (``torch.utils.flop_counter`` counts only the
+    CUDA kernels': without this the attention's two matmuls were missing from the count)."""
+    return sdpa_flop_count(query_shape, key_shape, value_shape)
+
+
+def gemm_replay_ms(model: HPP, inputs, reps: int = 3) -> float:
+    """Milliseconds the forward's matmul-type ops (linear, einsum, conv, attention) take on
+    their own: each call's arguments are recorded during one forward and the calls replayed
+    back to back. ``FLOPs / this`` is what the network's own GEMM shapes reach (small matmuls
+    stay below the 2048^2 ceiling however little else runs); ``latency - this`` is the time of
+    everything else (element-wise ops, copies, reductions, dispatch)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    calls = []
+
+    class Record(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if str(func) in _GEMM_OPS:
+                calls.append((func, args, kwargs or {}))
+            return func(*args, **(kwargs or {}))
+
+    with torch.inference_mode(), Record():
+        model(inputs)
+    times = []
+    with torch.inference_mode():
+        for _ in range(reps + 1):
+            start = time.perf_counter()
+            for func, args, kwargs in calls:
+                func(*args, **kwargs)
+            times.append(time.perf_counter() - start)
+    return statistics.median(times[1:]) * 1000
+
+
 def bench_one(
     preset: str, batch_size: int, reps: int, device: str = "cpu", autocast: bool = False, breakdown: bool = True
 ) -> dict:
@@ -208,7 +279,18 @@ def bench_one(
                 model(inputs)
                 _sync(device)
                 times.append(time.perf_counter() - t)
+            # Ceiling and forward in pairs: the machine's speed drifts (turbo, neighbours on a
+            # shared host: the 2-thread ceiling moved 126-182 GFLOP/s within one run), so each
+            # forward is compared with a ceiling measured right before it.
+            pair_fractions = []
+            if device == "cpu":
+                for _ in range(reps):
+                    ceiling = matmul_ceiling(reps=1)[0]
+                    t = time.perf_counter()
+                    model(inputs)
+                    pair_fractions.append(flops / 1e9 / (time.perf_counter() - t) / ceiling)
         per_ms = module_times(model, inputs, device) if breakdown else {}
+    gemm_ms = gemm_replay_ms(model, inputs) if device == "cpu" else float("nan")
     lat = statistics.median(times)
     return {
         "latency_ms": lat * 1000,
@@ -217,6 +299,8 @@ def bench_one(
         "gflops": flops / lat / 1e9,
         "params": params,
         "peak_mem_mb": peak_mb,
+        "gemm_replay_ms": gemm_ms,
+        "fraction_of_ceiling_paired": statistics.median(pair_fractions) if pair_fractions else float("nan"),
         "modules": {
             k: {"ms": per_ms.get(k, float("nan")), "gflop": per_flops.get(k, 0.0)}
             for k in sorted(set(per_ms) | set(per_flops))
@@ -231,8 +315,17 @@ def main(argv=None) -> int:
     ap.add_argument("--reps", type=int, default=10)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--source", type=Path, help="checkout to import hpp from (default: this one)")
     ap.add_argument("--no-cuda", action="store_true")
+    ap.add_argument(
+        "--default-malloc", action="store_true", help="leave glibc's allocator thresholds (hpp.runtime.tune_allocator)"
+    )
     args = ap.parse_args(argv)
+    allocator_tuned = False
+    if not args.default_malloc:  # imported only here: an old checkout (--source) may not have it
+        from hpp.runtime import tune_allocator
+
+        allocator_tuned = tune_allocator()
     torch.set_num_threads(args.threads)
     ceiling, ceiling_best = matmul_ceiling()
     result: dict = {
@@ -240,6 +333,10 @@ def main(argv=None) -> int:
         "ceiling_gflops_best": ceiling_best,
         "threads": args.threads,
         "load_average_at_start": os.getloadavg(),
+        "allocator_tuned": allocator_tuned,
+        "source": str(SOURCE),
+        "cpu": _cpu_model(),
+        "torch": torch.__version__,
     }
     print(
         f"CPU ({args.threads} threads) 2048^2 fp32 matmul ceiling: {ceiling:.1f} GFLOP/s (best rep "
@@ -247,7 +344,7 @@ def main(argv=None) -> int:
     )
     hdr = (
         f"{'preset':14s} {'B':>2s} {'ms':>8s} {'min ms':>8s} {'GFLOP':>7s} {'GFLOP/s':>8s} {'ceil':>6s} "
-        f"{'ceil%':>6s} {'best%':>6s} {'params':>9s} {'peakMB':>7s}"
+        f"{'ceil%':>6s} {'best%':>6s} {'pair%':>6s} {'gemm ms':>8s} {'gemm%':>6s} {'params':>9s} {'peakMB':>7s}"
     )
     print(hdr)
     for preset in args.presets:
@@ -258,11 +355,14 @@ def main(argv=None) -> int:
             r["ceiling_gflops"] = row_ceiling
             r["fraction_of_ceiling"] = r["gflops"] / row_ceiling
             r["fraction_of_ceiling_best"] = r["gflop"] / (r["latency_min_ms"] / 1000) / row_ceiling_best
+            r["gemm_fraction_of_ceiling"] = r["gflop"] / (r["gemm_replay_ms"] / 1000) / row_ceiling
             result[preset][f"batch{bs}"] = r
             print(
                 f"{preset:14s} {bs:2d} {r['latency_ms']:8.1f} {r['latency_min_ms']:8.1f} {r['gflop']:7.2f} "
                 f"{r['gflops']:8.1f} {row_ceiling:6.1f} {100 * r['fraction_of_ceiling']:5.1f}% "
-                f"{100 * r['fraction_of_ceiling_best']:5.1f}% {r['params'] / 1e6:8.2f}M {r['peak_mem_mb']:7.0f}"
+                f"{100 * r['fraction_of_ceiling_best']:5.1f}% {100 * r['fraction_of_ceiling_paired']:5.1f}% "
+                f"{r['gemm_replay_ms']:8.1f} "
+                f"{100 * r['gemm_fraction_of_ceiling']:5.1f}% {r['params'] / 1e6:8.2f}M {r['peak_mem_mb']:7.0f}"
             )
             for mod, v in r["modules"].items():
                 print(f"    {mod:24s} {v['ms']:8.1f} ms {v['gflop']:7.2f} GFLOP")

@@ -6,6 +6,9 @@ backward, AdamW) are timed after ``--warmup`` steps. CPU runs use ``--threads`` 
 threads; ``--device cuda`` measures a GPU (peak from ``torch.cuda.max_memory_allocated``).
 
     python benchmarks/bench_train.py [--presets tiny womd_planning] [--batch-size 4] [--json out.json]
+
+The child calls :func:`hpp.runtime.tune_allocator` as ``hpp train`` does (``--default-malloc``:
+glibc's defaults); ``--source DIR`` measures another checkout (before/after in one session).
 """
 
 from __future__ import annotations
@@ -20,11 +23,23 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+from _checkout import use_checkout_from_argv  # noqa: E402
+
+SOURCE = use_checkout_from_argv(REPO)
 PRESETS = ("tiny", "womd_small", "womd_planning", "carla", "womd_occflow", "womd_occflow_small", "nuscenes")
 
 
-def _measure(preset_name: str, batch_size: int, steps: int, warmup: int, device: str, threads: int) -> dict:
+def _measure(
+    preset_name: str, batch_size: int, steps: int, warmup: int, device: str, threads: int, default_malloc: bool
+) -> dict:
     import torch
+
+    allocator_tuned = False
+    if not default_malloc:  # imported only here: an old checkout (--source) may not have it
+        from hpp.runtime import tune_allocator
+
+        allocator_tuned = tune_allocator()
 
     from hpp.data.batch import collate
     from hpp.data.dataset import ScenarioDataset
@@ -74,6 +89,7 @@ def _measure(preset_name: str, batch_size: int, steps: int, warmup: int, device:
         "params": sum(p.numel() for p in model.parameters()),
         "device": device,
         "threads": threads,
+        "allocator_tuned": allocator_tuned,
     }
 
 
@@ -86,10 +102,15 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--json", default=None, metavar="PATH")
+    parser.add_argument("--default-malloc", action="store_true", help="leave glibc's allocator thresholds")
+    parser.add_argument("--source", type=Path, help="checkout to import hpp from (default: this one)")
     parser.add_argument("--_child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args._child:
-        print(json.dumps(_measure(args._child, args.batch_size, args.steps, args.warmup, args.device, args.threads)))
+        result = _measure(
+            args._child, args.batch_size, args.steps, args.warmup, args.device, args.threads, args.default_malloc
+        )
+        print(json.dumps(result))
         return 0
     results = {}
     for name in args.presets:
@@ -108,8 +129,10 @@ def main() -> int:
             str(args.threads),
             "--device",
             args.device,
+            *(["--default-malloc"] if args.default_malloc else []),
+            *(["--source", str(args.source)] if args.source else []),
         ]
-        done = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+        done = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(SOURCE)})
         if done.returncode != 0:
             print(f"{name}: failed\n{done.stderr[-2000:]}", file=sys.stderr)
             continue

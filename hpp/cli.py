@@ -143,6 +143,9 @@ def preflight(args: argparse.Namespace) -> tuple[int, str] | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from hpp.runtime import tune_allocator
+
+    tune_allocator()
     args = build_parser().parse_args(argv)
     problem = preflight(args)
     if problem is not None:

@@ -22,11 +22,11 @@ from dataclasses import replace
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from hpp.data.batch import AGENT_POSE, AGENT_SIZE, AGENT_VELOCITY, AGENT_XY
 from hpp.data.route import ROUTE_FIELDS
+from hpp.layers.resample import max_pool_to
 from hpp.model.bev_encoder import BEVBackbone, RasterBEVEncoder
 from hpp.model.config import NUM_AGENT_TYPES, ModelConfig
 from hpp.model.ego_planner import EgoPlanner
@@ -84,11 +84,9 @@ class HPP(nn.Module):
         ``ModelConfig.h_occ_source``)."""
         if self.cfg.h_occ_source == "decode":
             return torch.sigmoid(occ.joint_logits_decode)
-        joint = torch.sigmoid(occ.joint_logits)  # (B, T, H, W)
-        hw = self.cfg.decode_hw
-        if tuple(joint.shape[-2:]) == tuple(hw):
-            return joint
-        return F.adaptive_max_pool2d(joint, hw)
+        # Pooled before the sigmoid: a monotone function commutes with the max (same values)
+        # and runs on 1/16 of the cells.
+        return torch.sigmoid(max_pool_to(occ.joint_logits, tuple(self.cfg.decode_hw)))  # (B, T, h, w)
 
     def forward(self, batch: Any) -> HPPOutput:
         if isinstance(batch, dict):

@@ -67,6 +67,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from hpp.layers import MLP, SWMCABlock, TransformerDecoderLayer, sine_embed_2d
+from hpp.layers.resample import max_pool_to, upsample_bilinear
 from hpp.model.config import ModelConfig
 from hpp.model.fusion import MarginalFusion, grid_cell_positions
 from hpp.model.outputs import OccFormerOutput
@@ -78,6 +79,9 @@ EMPTY_LOGIT = -1.0e4
 OCCLUDED_BIAS_INIT = -4.6
 #: ``eps`` of the flow prior's normalisation ``sum w d / (eps + sum w)`` (the prior's floor).
 FLOW_PRIOR_EPS = 1e-4
+#: The trajectory mixture's Gaussian factors are ``exp(max(-40, -d^2 / 2 s^2))``: no subnormal
+#: floats (a product of two floored factors, 1.8e-35, is still a normal float32).
+MIXTURE_MIN_EXPONENT = 40.0
 
 
 def _resize(x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
@@ -205,9 +209,20 @@ class MSOccFormer(nn.Module):
 
         The isotropic Gaussian separates, ``exp(-dx^2/2s^2) exp(-dy^2/2s^2)``, so the mixture is
         one batched ``(H x M) @ (M x W)`` product per agent and frame instead of an
-        ``(N, M, T, H, W)`` tensor of squared distances (about 30x fewer element-wise ops)."""
+        ``(N, M, T, H, W)`` tensor of squared distances (about 30x fewer element-wise ops).
+
+        The result is a view whose memory is ordered ``(T, N, B, H, W)``: the layout of the
+        upsampled per-agent logits it is added to (:func:`hpp.layers.resample.upsample_bilinear`
+        of ``(B, T N, h, w)``), so that the tail's element-wise ops run on matching planes."""
         row_term, col_term = self.mixture_factors(traj_occ, scores, agent_size)
-        return torch.einsum("bntmh,bntmw->btnhw", row_term, col_term)  # (B, T, N, H, W)
+        b, n, t, m, height = row_term.shape
+        width = col_term.shape[-1]
+        # (T N B, H, M) @ (T N B, M, W): the small factors are permuted, not the product.
+        mixture = torch.bmm(
+            row_term.permute(2, 1, 0, 4, 3).reshape(t * n * b, height, m),
+            col_term.permute(2, 1, 0, 3, 4).reshape(t * n * b, m, width),
+        )
+        return mixture.view(t, n, b, height, width).permute(2, 0, 1, 3, 4)  # (B, T, N, H, W)
 
     def mixture_factors(
         self, traj_occ: torch.Tensor, scores: torch.Tensor, agent_size: torch.Tensor
@@ -219,8 +234,14 @@ class MSOccFormer(nn.Module):
         spread = (0.5 * (agent_size[..., 0] * agent_size[..., 1]).clamp(min=0).sqrt()).clamp(min=0.5)
         inv_two_var = (0.5 / spread.pow(2))[:, :, None, None, None]  # (B, N, 1, 1, 1)
         traj = traj_occ.detach().transpose(2, 3)  # (B, N, T, M, 2)
-        row_term = torch.exp(-(self.row_x - traj[..., 0:1]).pow(2) * inv_two_var)  # (B, N, T, M, H)
-        col_term = torch.exp(-(self.col_y - traj[..., 1:2]).pow(2) * inv_two_var)  # (B, N, T, M, W)
+        # The exponent is floored at -MIXTURE_MIN_EXPONENT: most cells are far from every mode,
+        # and exp of a large negative number is a subnormal float, which x86 CPUs compute and
+        # multiply ~10x slower. The floor adds at most exp(-40) = 4e-18 to a factor, against the
+        # prior's 1e-4.
+        row_arg = (-(self.row_x - traj[..., 0:1]).pow(2) * inv_two_var).clamp_(min=-MIXTURE_MIN_EXPONENT)
+        col_arg = (-(self.col_y - traj[..., 1:2]).pow(2) * inv_two_var).clamp_(min=-MIXTURE_MIN_EXPONENT)
+        row_term = row_arg.exp_()  # (B, N, T, M, H)
+        col_term = col_arg.exp_()  # (B, N, T, M, W)
         row_term = row_term * prob[:, :, None, :, None]
         return row_term, col_term
 
@@ -258,13 +279,16 @@ class MSOccFormer(nn.Module):
         """The attention-mask priors, per scale coarsest first ``(B, T_occ, h_l, w_l, N)``:
         ``log(eps + max over the cell's pixels of the mixture)``. Max-pooled as the masks'
         targets are (a coarse cell is occupied if any of its pixels is)."""
-        b, t, n, hh, ww = mixture.shape
-        flat = mixture.reshape(b * t * n, 1, hh, ww)
         out = []
-        for h, w in self.hw:
-            pooled = F.adaptive_max_pool2d(flat, (h, w)).view(b, t, n, h, w)
-            out.append(log_prior(pooled).permute(0, 1, 3, 4, 2))
-        return out
+        source = mixture
+        # Finest scale first, each coarser one pooled from the last when its windows nest in
+        # the last's (a max of maxes over nested windows is the max): one full-grid pass.
+        for h, w in reversed(self.hw):
+            nested = source.shape[-2] % h == 0 and source.shape[-1] % w == 0
+            pooled = max_pool_to(source if nested else mixture, (h, w))  # (B, T, N, h, w)
+            source = pooled
+            out.append(log_prior(pooled.clone()).permute(0, 1, 3, 4, 2))
+        return out[::-1]
 
     def flow_displacement(self, traj_occ: torch.Tensor, traj_origin: torch.Tensor) -> torch.Tensor:
         """``(B, N, T_occ, M, 2)`` each mode's backward displacement (d_col, d_row) in cells from
@@ -390,9 +414,7 @@ class MSOccFormer(nn.Module):
             t_occ, n, h, w = logits.shape[1:]
             # The prior's bias goes in before the upsampling (bilinear weights sum to one).
             src = logits + self.prior_bias if self.use_trajectory_prior else logits
-            up = F.interpolate(src.view(b, t_occ * n, h, w), size=full, mode="bilinear", align_corners=False).view(
-                b, t_occ, n, *full
-            )
+            up = upsample_bilinear(src.view(b, t_occ * n, h, w), full).view(b, t_occ, n, *full)
             if self.use_trajectory_prior:
                 if mixture is None:  # built here, not held through the frame loop
                     mixture = self.trajectory_mixture(traj_occ, scores, agent_size)
