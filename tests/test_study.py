@@ -1,7 +1,10 @@
-"""hpp study: a micro study end to end (tiny preset, 3 optimiser steps per run, 8 val samples,
-2 closed-loop scenarios of 10 steps), resumability (a second invocation does nothing; a study
-interrupted after its first variant, then killed mid-training, continues and ends with the
-same tables), the paired difference of a row with itself, claim verdicts, study-file checks."""
+"""hpp study (protocol v2): a micro study end to end (tiny preset, 2 variants x 3 seeds, 3
+optimiser steps per run, 8 val samples, 2 closed-loop scenarios of 10 steps, three guidance rows
+incl. Table 11 row 6) that writes the v2 tables (rows pooled over seeds, one named change per
+row, claims with seed spread and Holm-adjusted p); resumability (a second invocation does
+nothing; a study missing one seed shows the others, then a run killed mid-training continues
+and the tables end identical); the paired difference of a row with itself; the v1 and v2 study
+files; study-file checks."""
 
 from __future__ import annotations
 
@@ -19,13 +22,12 @@ pytest.importorskip("lightning")
 from hpp.errors import StudyError  # noqa: E402
 from hpp.study import load_results, load_study, run_study, study_from_dict, study_rows  # noqa: E402
 from hpp.study.config import TABLE_KEYS  # noqa: E402
-from hpp.study.metrics import metric_spec  # noqa: E402
-from hpp.study.tables import claim_verdict  # noqa: E402
+from hpp.study.stats import holm  # noqa: E402
 from hpp.study.training import ensure_trained  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 STEPS = 3
-RUN_IDS = ["hpp_s0", "hpp_s1", "vanilla-il_s0"]
+RUN_IDS = ["hpp_s0", "hpp_s1", "hpp_s2", "vanilla-il_s0", "vanilla-il_s1", "vanilla-il_s2"]
 METRICS = [
     "raw.collision",
     "raw.l2_1s",
@@ -49,7 +51,8 @@ def _micro(data: list[str]) -> dict:
         "name": "micro",
         "preset": "tiny",
         "steps": STEPS,
-        "seeds": [0],
+        "seeds": [0, 1, 2],
+        "require_one_change": True,
         "data": data,
         "train": {
             "batch_size": 2,
@@ -66,22 +69,30 @@ def _micro(data: list[str]) -> dict:
             "batch_size": 4,
             "closed_loop_scenarios": 2,
             "closed_loop_max_steps": 10,
+            "closed_loop_plans": ["refined", "raw"],
             "bootstrap_resamples": 200,
         },
         "variants": [
-            {"name": "HPP", "paper": "Table 9 ID 0", "seeds": [0, 1]},
+            {"name": "HPP", "paper": "Table 9 ID 0"},
             {
                 "name": "Vanilla IL",
                 "paper": "Table 6 Vanilla IL",
-                "ablation": "T9-9",
-                "loss": {"collision_weight": 0},
-                "guidance": "none",
+                "changes": "vanilla-il",
+                "model_overrides": {"planner_imitation": True},
+                "loss": {"imitation_weight": 0, "collision_weight": 0, "occupancy_weight": 0, "mask_weight": 0},
+                "guidance": None,
                 "tables": ["table6", "table9"],
             },
         ],
         "guidance_rows": [
-            {"name": "Occ. only", "guidance": "occupancy", "paper": "Table 11 row 5"},
-            {"name": "No guidance", "guidance": "none", "paper": "Table 11 row 2"},
+            {"name": "Occ. only", "guidance": "occupancy", "paper": "Table 11 row 5", "changes": "guidance-occupancy"},
+            {"name": "No guidance", "guidance": "none", "paper": "Table 11 row 2", "changes": "guidance-none"},
+            {
+                "name": "Occ. + most-likely",
+                "guidance": "occupancy_most_likely",
+                "paper": "Table 11 row 6",
+                "changes": "guidance-occupancy-most-likely",
+            },
         ],
         "claims": [
             {
@@ -106,7 +117,7 @@ def _micro(data: list[str]) -> dict:
                 "table": "table7",
                 "row": "Vanilla IL",
                 "reference": "HPP",
-                "metric": "cl.success",
+                "metric": "cl_raw.success",
             },
         ],
     }
@@ -158,21 +169,24 @@ def test_micro_study_writes_every_table_with_intervals(micro):
     for name in ("study.png", "study_differences.png"):
         png = (results / name).read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000, name
+    # One row per variant (pooled over its seeds), one per guidance row; the raw plan of
+    # Vanilla IL (no refinement) is its only plan, open and closed loop.
     expected = {
-        "table6": {
-            "HPP (seed 0) · raw",
-            "HPP (seed 0) · refined (both)",
-            "HPP (seed 1) · raw",
-            "HPP (seed 1) · refined (both)",
+        "table6": {"HPP · raw", "HPP · refined (both)", "Vanilla IL · raw", "Constant velocity"},
+        "table7": {
+            "HPP · refined (both)",
+            "HPP · raw",
             "Vanilla IL · raw",
-            "Vanilla IL · refined (none)",
+            "Occ. only · refined (occupancy)",
+            "No guidance · refined (none)",
+            "Occ. + most-likely · refined (occupancy_most_likely)",
             "Constant velocity",
         },
-        "table7": {"HPP (seed 0)", "HPP (seed 1)", "Vanilla IL", "Occ. only", "No guidance", "Constant velocity"},
-        "table9": {"HPP (seed 0)", "HPP (seed 1)", "Vanilla IL", "Constant velocity"},
-        "table10": {"HPP (seed 0)", "HPP (seed 1)", "Constant velocity"},
-        "table11": {"HPP (seed 0)", "HPP (seed 1)", "Occ. only", "No guidance", "Constant velocity"},
+        "table9": {"HPP", "Vanilla IL", "Constant velocity"},
+        "table10": {"HPP", "Constant velocity"},
+        "table11": {"HPP", "Occ. only", "No guidance", "Occ. + most-likely", "Constant velocity"},
     }
+    untrained = {"min_ade", "min_fde", "occ_auc", "occ_iou"}  # Vanilla IL trains only its plan
     for key, rows in expected.items():
         table = micro.tables[key]
         assert {r["row"] for r in table["rows"]} == rows, key
@@ -180,22 +194,52 @@ def test_micro_study_writes_every_table_with_intervals(micro):
         md = (results / f"study_{key}.md").read_text()
         for r in table["rows"]:
             assert f"| {r['row']} |" in md
+            assert r["seeds"] == ([] if r["kind"] == "baseline" else [0, 1, 2]), (key, r["row"])
             for column, m in r["metrics"].items():
+                if r["name"] == "Vanilla IL" and column in untrained:
+                    assert m is None and r["difference_to_reference"][column] is None, (key, column)
+                    continue
                 assert m is not None, (key, r["row"], column)
                 assert m["low"] <= m["mean"] <= m["high"], (key, r["row"], column, m)
                 assert m["num_scenarios"] == 2
-            if r["name"] != "HPP (seed 0)":
-                assert all(d is not None for d in r["difference_to_reference"].values()), (key, r["row"])
-        spread = [r for r in table["rows"] if r["seed_spread"]]
-        assert spread and all(r["name"] == "HPP (seed 1)" for r in spread), key
+                if r["kind"] != "baseline":
+                    assert len(m["per_seed"]) == 3 and math.isclose(m["mean"], sum(m["per_seed"]) / 3, abs_tol=1e-12)
+            if r["name"] != "HPP":
+                assert any(d is not None for d in r["difference_to_reference"].values()), (key, r["row"])
+        # Each row names its one change (the reference says it is the reference).
+        for r in table["rows"]:
+            if r["kind"] == "guidance" or r["name"] == "Vanilla IL":
+                assert r["change"] and r["change"] in md, (key, r["row"])
+        assert "— (reference)" in md
+    assert "plain imitation planner" in (results / "study_table6.md").read_text()
     # The 3 s plan of the tiny preset has no L2 @5 s: the column is left out, not printed empty.
     assert "l2_5s" not in micro.tables["table6"]["columns"]
+    assert "collision" in micro.tables["table11"]["columns"]  # the full planning horizon
     claims = [c for t in micro.tables.values() for c in t["claims"]]
     assert len(claims) == 3
-    for c in claims:
-        assert c["verdict"] in ("reproduced", "not reproduced", "inconclusive (interval includes zero)")
-        assert c["seed_spread"] is not None
-        assert f"**{c['verdict']}**" in (results / f"study_{c['table']}.md").read_text()
+    adjusted = holm([c["p_value"] for c in claims])
+    by_statement = {c["statement"]: c for c in claims}
+    for c, p_holm in zip(claims, adjusted):
+        assert c["num_claims"] == 3 and math.isclose(c["p_holm"], p_holm)
+        assert c["p_holm"] >= c["p_value"]
+        assert c["difference"]["seeds"] == [0, 1, 2] and len(c["difference"]["per_seed"]) == 3
+        assert c["difference"]["seed_range"] >= 0
+        assert c["verdict"] == "reproduced" or c["verdict"].startswith(("not reproduced", "inconclusive"))
+        md = (results / f"study_{c['table']}.md").read_text()
+        assert f"**{c['verdict']}**" in md and "Holm-adjusted p" in md and "Holm-Bonferroni over all 3 claims" in md
+        assert c["paper_direction"] in md
+    assert by_statement["HPP succeeds more often"]["paper_direction"].startswith("Vanilla IL worse than HPP: lower")
+
+
+def test_vanilla_il_runs_build_the_imitation_planner(micro):
+    """The Vanilla IL runs were trained with the imitation planner: their checkpoints build it
+    (no planner layers), HPP's the paper's planner."""
+    from hpp.inference import load_checkpoint
+
+    model, preset = load_checkpoint(micro.out / "runs" / "vanilla-il_s0" / "model.pt")
+    assert preset.model.planner_imitation and len(model.planner.layers) == 0
+    full, _ = load_checkpoint(micro.out / "runs" / "hpp_s0" / "model.pt")
+    assert not full.cfg.planner_imitation and len(full.planner.layers) == full.cfg.planner_layers
 
 
 def test_second_invocation_trains_and_evaluates_nothing(micro):
@@ -209,22 +253,22 @@ def test_second_invocation_trains_and_evaluates_nothing(micro):
 
 
 def test_interrupted_study_continues_where_it_stopped(micro, tmp_path, monkeypatch):
-    """The study stopped after its first variant (the second one's outputs deleted); `only`
-    keeps it there; then a run killed after 2 of its 3 steps resumes; the final tables are the
-    uninterrupted study's."""
+    """The study stopped before one seed of its second variant (that run's outputs deleted):
+    `only` keeps it there and the row pools the seeds it has; then that run, killed after 2 of
+    its 3 steps, resumes; the final tables are the uninterrupted study's."""
     import lightning.pytorch as pl
 
     out = tmp_path / "study"
     shutil.copytree(micro.out, out)
-    shutil.rmtree(out / "runs" / "vanilla-il_s0")
-    for path in (out / "eval").glob("vanilla-il_s0.*"):
+    shutil.rmtree(out / "runs" / "vanilla-il_s2")
+    for path in (out / "eval").glob("vanilla-il_s2.*"):
         path.unlink()
     shutil.rmtree(out / "results")
 
     log = run_study(micro.study, out, out / "results", only=["HPP"], progress=False)
-    assert log["trained"] == [] and log["evaluated"] == [] and log["train_cached"] == ["hpp_s0", "hpp_s1"]
-    assert "Vanilla IL · raw" in _tables(out / "results")["table6"]["missing"]
-    assert "Not evaluated yet: Vanilla IL" in (out / "results" / "study_table9.md").read_text()
+    assert log["trained"] == [] and log["evaluated"] == [] and log["train_cached"] == ["hpp_s0", "hpp_s1", "hpp_s2"]
+    partial = {r["row"]: r for r in _tables(out / "results")["table6"]["rows"]}
+    assert partial["Vanilla IL · raw"]["seeds"] == [0, 1] and partial["HPP · raw"]["seeds"] == [0, 1, 2]
 
     class Killed(Exception):
         pass
@@ -243,12 +287,13 @@ def test_interrupted_study_continues_where_it_stopped(micro, tmp_path, monkeypat
     with pytest.raises(Killed):
         run_study(micro.study, out, out / "results", progress=False)
     monkeypatch.undo()
-    run_dir = out / "runs" / "vanilla-il_s0"
+    run_dir = out / "runs" / "vanilla-il_s2"
     assert (run_dir / "checkpoints" / "last.ckpt").exists() and not (run_dir / "trained.json").exists()
 
     log = run_study(micro.study, out, out / "results", progress=False)
-    assert log["trained"] == [] and log["resumed"] == ["vanilla-il_s0"] and log["train_cached"] == ["hpp_s0", "hpp_s1"]
-    assert log["evaluated"] and all(label.startswith("vanilla-il_s0:") for label in log["evaluated"])
+    assert log["trained"] == [] and log["resumed"] == ["vanilla-il_s2"]
+    assert log["train_cached"] == [r for r in RUN_IDS if r != "vanilla-il_s2"]
+    assert log["evaluated"] and all(label.startswith("vanilla-il_s2:") for label in log["evaluated"])
     assert _tables(out / "results") == micro.tables
 
 
@@ -262,26 +307,13 @@ def test_paired_difference_of_a_row_with_itself_is_exactly_zero(micro):
                 continue
             measured += 1
             assert (d["mean"], d["low"], d["high"]) == (0.0, 0.0, 0.0), (row.name, metric)
-            assert d["num_samples"] > 0
-    assert measured > 50
+            assert d["seed_range"] == 0.0 or (row.kind == "baseline" and math.isnan(d["seed_range"]))
+            assert d["p_value"] == 1.0 and d["num_samples"] > 0
+    assert measured > 30
     # ... while two different models are not identical on the same samples.
     rows = {r.name: r for r in study_rows(micro.study)}
-    other = results.difference(rows["HPP (seed 1)"], rows["HPP (seed 0)"], "raw.l2_1s")
-    assert other["mean"] != 0.0 and other["high"] > other["low"]
-
-
-def test_claim_verdicts_follow_the_metric_direction():
-    lower, higher = metric_spec("raw.collision"), metric_spec("cl.success")
-    worse = {"mean": 0.1, "low": 0.05, "high": 0.2, "num_samples": 10}
-    better = {"mean": -0.1, "low": -0.2, "high": -0.05, "num_samples": 10}
-    unclear = {"mean": 0.1, "low": -0.05, "high": 0.2, "num_samples": 10}
-    assert claim_verdict(worse, lower) == "reproduced"  # more collisions than the reference
-    assert claim_verdict(better, lower) == "not reproduced"
-    assert claim_verdict(better, higher) == "reproduced"  # lower success than the reference
-    assert claim_verdict(worse, higher) == "not reproduced"
-    assert claim_verdict(unclear, lower).startswith("inconclusive")
-    assert claim_verdict({"mean": 0.0, "low": 0.0, "high": 0.0, "num_samples": 5}, lower).startswith("inconclusive")
-    assert claim_verdict(None, lower) == "not evaluated"
+    other = results.difference(rows["Vanilla IL"], rows["HPP"], "raw.l2_1s")
+    assert other["mean"] != 0.0 and other["high"] > other["low"] and other["seed_range"] > 0
 
 
 def test_default_study_file_is_valid_and_sized():

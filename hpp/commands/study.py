@@ -1,6 +1,6 @@
 """`hpp study`: the paper's ablations at small scale with confidence intervals (:mod:`hpp.study`).
 
-    hpp study benchmarks/study_default.yaml --out runs/study [--results docs/results/study]
+    hpp study benchmarks/study_v2.yaml --out runs/study_v2 [--results docs/results/study_v2]
               [--only VARIANT ...] [--data PATH ...] [--plan]
 
 Resumable: run the same command again after a kill and it continues where it stopped.
@@ -18,13 +18,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="ablation study: train every variant, evaluate open/closed loop, tables with 95 %% intervals",
         description="Trains each variant of the study file with the same data, step budget and seeds, evaluates "
         "each on the val split open loop and closed loop (log replay), and writes one table per "
-        "paper table (study_table{6,7,9,10,11}.md + .json) and two plots, with scenario-bootstrap "
-        "intervals and paired differences to full HPP. Resumable: finished trainings and evaluations "
-        "are kept; a partial training resumes.",
+        "paper table (study_table{6,7,9,10,11}.md + .json) and two plots: rows pooled over their seeds "
+        "with scenario-bootstrap intervals, paired differences to full HPP, and the paper's claims with "
+        "their seed spread and Holm-adjusted verdicts (protocol: hpp/study/__init__.py). Resumable: "
+        "finished trainings and evaluations are kept; a partial training resumes.",
     )
-    parser.add_argument(
-        "study", metavar="STUDY", help="study file (.yaml or .json), e.g. benchmarks/study_default.yaml"
-    )
+    parser.add_argument("study", metavar="STUDY", help="study file (.yaml or .json), e.g. benchmarks/study_v2.yaml")
     parser.add_argument(
         "--out",
         default=None,
@@ -36,8 +35,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--results",
         default=None,
         metavar="DIR",
-        help="where the tables and the plot go (default docs/results/study for a full study, OUT/results "
-        "with --only or a smoke option)",
+        help="where the tables and the plot go (default for a full study: docs/results/study for the v1 "
+        "study 'default', docs/results/study_<name> for another; OUT/results with --only or a smoke option)",
     )
     parser.add_argument("--data", nargs="+", default=None, metavar="PATH", help="replace the study's data paths")
     parser.add_argument(
@@ -114,7 +113,9 @@ def run(args: argparse.Namespace) -> int:
     smoke = any(getattr(args, name) is not None for name in SMOKE_OPTIONS)
     # A smoke run gets its own directory: the full study's runs have another configuration.
     out = Path(args.out or f"runs/study_{study.name}{'_smoke' if smoke else ''}")
-    results = args.results or (out / "results" if smoke or args.only else "docs/results/study")
+    # v1's tables are docs/results/study; another study never writes over them.
+    full = "docs/results/study" if study.name == "default" else f"docs/results/study_{study.name}"
+    results = args.results or (out / "results" if smoke or args.only else full)
     if args.plan:
         print(plan_text(study, out))
         return 0

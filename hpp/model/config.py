@@ -21,7 +21,9 @@ Table 9 (nuScenes, "wo." = the design is removed):
     (The paper's prose swaps the IDs of score scaling / AC-Occ.; we follow the table's columns.)
 Table 10: ``T10-global`` (``occ_global_integration=False``), ``T10-local``
 (``occ_local_integration=False``), ``T10-mask`` (``occ_attention_mask=False``).
-``HPP-ego``: the paper's HPP‡ (ego status {v, psi} in the Ego Planner).
+``HPP-ego``: the paper's HPP‡ (ego status {v, psi} in the Ego Planner). ``no-priors``: our
+occupancy priors off (``occ_trajectory_prior``, ``occ_mask_prior``, ``occ_flow_prior``; not a
+paper row). ``vanilla-il``: Table 6's Vanilla IL network (``planner_imitation``, no L_col).
 Table 11 (hybrid-prediction guidance; these switches do not change the network, they are read by
 the trainer's loss (``collision_loss`` -> ``LossConfig.collision_weight = 0``) and by the
 refinement (``guide_occupancy``, ``guide_motion`` -> :meth:`hpp.refine.config.RefineConfig.for_guidance`)):
@@ -108,6 +110,16 @@ class ModelConfig:
         planner_motion: Table 9 ID 7 (and 9). GT-reasoning (marginal interactions) in the Ego
             Planner.
         planner_occ: Table 9 ID 8 (and 9). Mode2Occ (joint interactions) in the Ego Planner.
+        planner_imitation: Table 6 / 7 "Vanilla IL" (the paper's imitation-learning baseline,
+            not a Table 9 row; default off = the paper's Ego Planner). On: a plain imitation
+            planner. Its query is ``MLP([Q_A ego token; H_E])`` from the scene encoder's ego
+            token (no GTFormer level-k ego query, so nothing of the game-theoretic reasoning
+            reaches the plan), there are no planner layers (no GT-reasoning, Mode2Agent,
+            Mode2Map or Mode2Occ: no interaction or occupancy attention; ``planner_motion`` /
+            ``planner_occ`` are moot), and the same linear decoder outputs the plan. GTFormer
+            and MS-OccFormer still run (their outputs reach nothing of the plan); the study's
+            Vanilla IL row also zeroes their losses and L_col (trained by imitation only) and
+            scores the raw plan (no refinement).
         occ_global_integration: Table 10 "w/o global integration".
         occ_local_integration: Table 10 "w/o local integration" (SW-MCA stages).
         occ_attention_mask: Table 10 "w/o attn. mask M_t".
@@ -216,6 +228,7 @@ class ModelConfig:
     gt_mode2occ: bool = True
     planner_motion: bool = True
     planner_occ: bool = True
+    planner_imitation: bool = False
     occ_global_integration: bool = True
     occ_local_integration: bool = True
     occ_attention_mask: bool = True
@@ -306,6 +319,11 @@ ABLATIONS: dict[str, dict[str, Any]] = {
     "T10-local": {"occ_local_integration": False},
     "T10-mask": {"occ_attention_mask": False},
     "HPP-ego": {"planner_ego_status": True},
+    # Our additions' own ablation (not a paper row): the three occupancy priors off, the paper's
+    # switches on (the study's "occupancy priors" row; T9-2 / T9-3 above turn them off too).
+    "no-priors": {"occ_trajectory_prior": False, "occ_mask_prior": False, "occ_flow_prior": False},
+    # Table 6 / 7 Vanilla IL's network: the plain imitation planner, no L_col.
+    "vanilla-il": {"planner_imitation": True, "collision_loss": False},
     "T11-0": {"collision_loss": True, "guide_occupancy": True, "guide_motion": "full"},
     "T11-1": {"collision_loss": False, "guide_occupancy": False, "guide_motion": "none"},
     "T11-2": {"collision_loss": True, "guide_occupancy": False, "guide_motion": "none"},
@@ -325,6 +343,7 @@ NETWORK_SWITCHES = (
     "gt_mode2occ",
     "planner_motion",
     "planner_occ",
+    "planner_imitation",
     "occ_global_integration",
     "occ_local_integration",
     "occ_attention_mask",

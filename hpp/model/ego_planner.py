@@ -11,6 +11,11 @@
   Mode2Agent, Mode2Map and Mode2Occ into H_occ around the ego's most likely last-level
   trajectory (``planner_occ``).
 * Decoder: MLP -> ``(T_p, 3)`` [x, y, heading] in the ego frame.
+
+``planner_imitation`` (Table 6's Vanilla IL, default off): a plain imitation planner,
+``Q_E = MLP([Q_A[ego]; H_E])`` from the scene encoder's ego token instead of GTFormer's
+last-level ego mode queries, no planner layers (no interaction or occupancy attention), the same
+decoder. Off, the module is built and runs exactly as before (same parameters, same order).
 """
 
 from __future__ import annotations
@@ -47,10 +52,12 @@ class EgoPlanner(nn.Module):
             columns = [EGO_STATUS_FEATURES.index(f) if f != "heading" else -1 for f in cfg.ego_status_features]
             self.register_buffer("status_columns", torch.tensor(columns), persistent=False)
         self.query = MLP(2 * d, d, d)
-        if cfg.planner_motion:
+        # Vanilla IL has no planner layers: nothing is built that it would not train.
+        layers = 0 if cfg.planner_imitation else cfg.planner_layers
+        if cfg.planner_motion and not cfg.planner_imitation:
             self.gt_fusion = MarginalFusion(cfg, cfg.num_occ_frames, per_step=False, score_scaling=cfg.gt_score_scaling)
         self.layers = nn.ModuleList(
-            GTLayer(cfg, mode2mode=False, gt=cfg.planner_motion, occ=cfg.planner_occ) for _ in range(cfg.planner_layers)
+            GTLayer(cfg, mode2mode=False, gt=cfg.planner_motion, occ=cfg.planner_occ) for _ in range(layers)
         )
         # The decoder is linear and also sees the plan context H_E directly (a skip past the L_p
         # layers): our choice. With a ReLU hidden layer here, training on every-agent-ego samples
@@ -87,6 +94,8 @@ class EgoPlanner(nn.Module):
     ) -> torch.Tensor:
         """``base (B, T_p, 2)``: the ego's constant-velocity extrapolation; the decoder outputs
         offsets from it (and the heading directly), like the GTFormer decoders."""
+        if self.cfg.planner_imitation:
+            return self.imitation_plan(inputs, ctx, base)
         query, traj, scores = policy.query, policy.traj, policy.scores
         b, n, m, d = query.shape
         h_e = self.context(inputs)
@@ -106,4 +115,14 @@ class EgoPlanner(nn.Module):
         for layer in self.layers:
             q_e = layer(q_e, ctx, gt_tokens, gt_mask, ref)
         plan = self.decoder(torch.cat((q_e.view(b, d), h_e), dim=-1)).view(b, self.cfg.plan_steps, 3)
+        return torch.cat((plan[..., :2] * self.cfg.offset_scale_m + base, plan[..., 2:]), dim=-1)
+
+    def imitation_plan(self, inputs: dict[str, torch.Tensor], ctx: SceneContext, base: torch.Tensor) -> torch.Tensor:
+        """Vanilla IL (``planner_imitation``): ``plan (B, T_p, 3)`` from the scene encoder's ego
+        token ``ctx.q_agent[:, 0] (B, D)`` and ``H_E (B, D)`` alone; GTFormer's queries,
+        trajectories and scores and the occupancy features are not read."""
+        b = ctx.q_agent.shape[0]
+        h_e = self.context(inputs)
+        q_e = self.query(torch.cat((ctx.q_agent[:, 0], h_e), dim=-1))  # (B, D)
+        plan = self.decoder(torch.cat((q_e, h_e), dim=-1)).view(b, self.cfg.plan_steps, 3)
         return torch.cat((plan[..., :2] * self.cfg.offset_scale_m + base, plan[..., 2:]), dim=-1)

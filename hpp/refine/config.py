@@ -233,7 +233,8 @@ class RefineConfig:
 
     def for_guidance(self, guidance: str) -> "RefineConfig":
         """This config with one of :data:`GUIDANCE` (``hpp eval --guidance``): ``"both"`` =
-        occupancy + every mode (the paper's HPP, Table 11 row 0), ``"occupancy"`` (row 5),
+        occupancy + every mode (the paper's HPP, Table 11 row 0), ``"occupancy_most_likely"``
+        (occupancy + each agent's most likely mode, row 6), ``"occupancy"`` (row 5),
         ``"modes"`` (full motion, row 4), ``"most_likely"`` (row 3), ``"none"`` (rows 1-2)."""
         if guidance not in GUIDANCE:
             raise ValueError(f"guidance must be one of {GUIDANCE}, got {guidance!r}")
@@ -246,9 +247,11 @@ class RefineConfig:
         return replace(self, use_occupancy=bool(model_cfg.guide_occupancy), motion_guidance=model_cfg.guide_motion)
 
 
-#: Named guidance settings -> (use_occupancy, motion_guidance).
+#: Named guidance settings -> (use_occupancy, motion_guidance): Table 11's rows at inference
+#: (row 0 both, 6 occupancy_most_likely, 5 occupancy, 4 modes, 3 most_likely, 1-2 none).
 GUIDANCE = {
     "both": (True, "full"),
+    "occupancy_most_likely": (True, "most_likely"),
     "occupancy": (True, "none"),
     "modes": (False, "full"),
     "most_likely": (False, "most_likely"),

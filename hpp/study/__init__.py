@@ -1,71 +1,104 @@
 """The paper's ablations (Tables 6, 7, 9, 10, 11) at small scale, with confidence intervals.
 
-One study file (YAML or JSON, :func:`load_study`; ``benchmarks/study_default.yaml``) lists the
+One study file (YAML or JSON, :func:`load_study`; ``benchmarks/study_v2.yaml``) lists the
 variants; :func:`run_study` trains each of them with the same data, the same number of
 optimiser steps and the same seeds, evaluates every trained run on the val split open loop and
 closed loop, and writes one table per paper table (``study_table{6,7,9,10,11}.md`` + ``.json``)
-and plots with error bars (``study.png``: every value; ``study_differences.png``: every paired
-difference to full HPP). ``hpp study`` is its command line.
+and plots with error bars (``study.png``: every value with each seed's mean beside it;
+``study_differences.png``: every paired difference to full HPP). ``hpp study`` is its command line.
 
-Protocol (documented here because it decides the numbers):
+Protocol v2 (issue 31; documented here because it decides the numbers; v1 differed in the four
+points marked *v2*):
 
 * **Training** (:func:`hpp.train.train`): ``TrainConfig(preset, seed, ablation,
   model_overrides, loss, **study.train)`` with ``max_steps = steps`` for every run; the epoch
   count is set to ``steps`` so that the step budget, not the epoch count, ends each run (the
   cosine schedule spans exactly ``steps``), and early stopping is off (same budget for all).
-  The weights evaluated are those after the last step (``last.ckpt``), not the lowest
-  validation loss: the validation split is the evaluation split here, and choosing a
-  checkpoint on it would favour variants by their noise.
+  The data go through the scenario store as ``hpp train`` reads them (raw files are written
+  into a cached store once). The weights evaluated are those after the last step
+  (``last.ckpt``), not the lowest validation loss: the validation split is the evaluation split
+  here, and choosing a checkpoint on it would favour variants by their noise.
+* **Seeds** (*v2*): every variant is trained with every seed of the study (``seeds``; >= 3 in
+  ``benchmarks/study_v2.yaml``), one run each; a guidance row re-runs every seed of its
+  variant. A table row is a variant or guidance row *pooled over its seeds* (rows of v1 were
+  runs).
+* **One change per row** (*v2*, :mod:`hpp.study.changes`): every row names the one thing it
+  changes (``changes``, a :data:`~hpp.study.changes.CHANGES` entry) and the row it changes it
+  from (``against``, default full HPP); the study file is refused unless the two rows' effective
+  settings (network, loss, refinement) differ in exactly that change's settings
+  (``require_one_change``). Table 6's baselines (Vanilla IL, GameFormer-style) are other
+  methods and are the documented exceptions.
 * **Open loop**: the val split (:class:`~hpp.data.dataset.ScenarioDataset` ``split="val"``,
   recorded ego, the preset's sample stride); with ``max_eval_samples`` an evenly spaced subset
   of it, so the samples still come from as many scenarios as possible. One network pass per
   batch gives the raw network plan, each needed refinement guidance's refined plan
   (:func:`hpp.refine.refine_batch`) and the prediction metrics; every outcome is kept per
-  sample (:mod:`hpp.metrics.per_sample`).
+  sample (:mod:`hpp.metrics.per_sample`). Collisions are ``planning.collision_rate``'s check
+  (circle model, the plan's own box heading) over the full planning horizon (``collision``),
+  and within 1 / 2 / 3 s; Table 11 (*v2*) is judged on the full horizon. A variant without
+  refinement (``guidance: null``: Vanilla IL) has only its raw plan; one without a trained
+  output (a zero loss weight) has no metrics for it (``n/a``).
 * **Closed loop**: WOMD log replay (:func:`hpp.sim.log_replay.simulate_log_replay`, the
   paper's 2 Hz replanning) of the val scenarios, one value per scenario, the refined plan of
-  each row (``closed_loop_plans`` can add the raw one).
-* **Intervals**: every value is a mean with a 95 % scenario-bootstrap interval
-  (:func:`hpp.metrics.bootstrap.scenario_bootstrap`: samples of one scenario are not
-  independent, so whole scenarios are resampled); every row also gets its paired difference to
-  full HPP (per sample, then bootstrapped over scenarios). The bootstrap only covers the choice
-  of scenarios: the training seed is another source of spread, which is why full HPP is trained
-  with two seeds and their difference is printed beside the variants' ("seed spread").
-* **Claims**: each study file lists the paper's claims (which row should be worse than which
-  on which metric, with the paper's table and rows); a claim is *reproduced* when the paired
-  interval excludes zero in the paper's direction, *not reproduced* when it excludes zero the
-  other way, *inconclusive* when it contains zero.
+  each row (``closed_loop_plans`` can add the raw one; a variant without refinement drives its
+  raw plan).
+* **Intervals** (:mod:`hpp.study.stats`): a row's value is the mean over samples of the
+  per-sample mean over its seeds, with a 95 % scenario-bootstrap interval (samples of one
+  scenario are not independent, so whole scenarios are resampled); a paired difference pairs
+  seed s of the row with seed s of the reference on the same samples, averages the per-seed
+  differences per sample and bootstraps those over scenarios. The interval covers the choice
+  of scenarios only; the *seed spread* of an effect (*v2*) is the range of its per-seed
+  differences (each over all samples).
+* **Claims** (*v2*): each study file lists the paper's claims (which row should be worse than
+  which on which metric, with the paper's table and rows). Each gets a two-sided bootstrap
+  p-value of a zero effect; the p-values of all the study's claims are Holm-Bonferroni
+  adjusted (family-wise alpha = 1 - ``eval.confidence``). A claim is *reproduced* when the
+  interval excludes zero in the paper's direction, the Holm-adjusted p < alpha and the seed
+  spread is smaller than the effect; *not reproduced* when the same holds the other way;
+  *inconclusive* otherwise, the line saying which condition failed. Each claim line states the
+  paper's direction, our effect with its interval, the seeds and per-seed effects, p and the
+  Holm-adjusted p.
 * **Constant velocity** (:func:`hpp.inference.constant_velocity`,
   :class:`~hpp.sim.planners.ConstantVelocityPlanner`) is evaluated on the same samples and
   scenarios and shown in the open- and closed-loop tables.
 * **Resumable**: one run directory per (variant, seed) under ``OUT/runs``; a finished
-  training (``trained.json``) is not redone, a partial one (``checkpoints/last.ckpt`` before
+  training (``trained.json``) is never redone, a partial one (``checkpoints/last.ckpt`` before
   the budget) continues with ``resume=True``; each finished evaluation is a JSON file under
   ``OUT/eval`` keyed by what it depends on (checkpoint hash, samples, settings) and is not
   recomputed while the key matches. A run directory made with another training configuration
   is an error, never silently reused. A resumed run is the uninterrupted run exactly, dropout
   included: the checkpoint carries the random state and the loaders' generators (the test kills
-  a run mid-training and checks the tables are identical).
+  a run mid-training and checks the tables are identical). Tables show what exists: a row pools
+  the seeds evaluated so far and lists them.
 
-Variants of the default study (``benchmarks/study_default.yaml``):
+Variants of the v2 study (``benchmarks/study_v2.yaml``; v1: ``benchmarks/study_default.yaml``):
 
 * **GameFormer-style** (Table 6's GameFormer: prediction-integrated planning without
-  occupancy): MS-OccFormer's output is used nowhere and not trained: ``gt_mode2occ=False,
-  planner_occ=False`` (no Mode2Occ in GTFormer's levels or in the Ego Planner, the only
-  readers of H_occ), ``LossConfig.occupancy_weight = mask_weight = 0``, refinement guidance
-  ``modes``. There is no switch that removes the module itself: it still runs (its compute is
-  spent) and its untrained output is not scored (occupancy metrics ``n/a``).
-* **Vanilla IL** (Table 6): Table 9 row 9 (no motion or occupancy interactions in the Ego
-  Planner), ``collision_weight = 0``, refined without guidance from predictions (``none``:
-  rule and comfort costs only).
-* Table 9 rows 3, 6, 9 and Table 10's "w/o attention mask" are their
-  :data:`hpp.model.config.ABLATIONS` rows; Table 11 row 1 is ``T11-1`` (no L_col) refined
-  without guidance; Table 11's other rows are guidance rows on full HPP (no retraining).
+  occupancy, a baseline): MS-OccFormer's output is used nowhere and not trained:
+  ``gt_mode2occ=False, planner_occ=False`` (no Mode2Occ in GTFormer's levels or in the Ego
+  Planner, the only readers of H_occ), ``LossConfig.occupancy_weight = mask_weight = 0``,
+  refinement guidance ``modes``. There is no switch that removes the module itself: it still
+  runs (its compute is spent) and its untrained output is not scored (occupancy metrics
+  ``n/a``).
+* **Vanilla IL** (Table 6 / 7, a baseline): a plain imitation planner
+  (``ModelConfig.planner_imitation``: the scene encoder's ego token and the plan context, no
+  GTFormer ego query, no interaction or occupancy attention), trained by the plan's imitation
+  loss alone (L_IL, L_col, L_occ and the mask loss at 0: its prediction and occupancy metrics
+  are ``n/a``), scored and driven on its raw plan (no refinement); its closed-loop claims
+  compare it with HPP's raw plan.
+* **T9-3**: the paper's row 3 only (``occ_motion_fusion``, ``occ_agent_conditioned`` off; our
+  priors on). **Occupancy priors**: our three priors off (``ablation: no-priors``; v1's T9-3
+  turned them off with the paper's switches). T9-6, T9-9 and Table 10's "w/o attention mask"
+  are their :data:`hpp.model.config.ABLATIONS` rows. **No L_col** (Table 11 row 1) is
+  ``collision_weight = 0`` refined without guidance, its one change against Table 11 row 2
+  (full HPP refined without guidance); Table 11's other rows (2-6, row 6 = occupancy +
+  most-likely, ``occupancy_most_likely``) are guidance rows on full HPP (no retraining).
 
 Modules by role: :mod:`~hpp.study.config` (the study file), :mod:`~hpp.study.metrics` (metric
 keys and directions), :mod:`~hpp.study.training`, :mod:`~hpp.study.evaluation`,
-:mod:`~hpp.study.tables` (rows, intervals, claims, tables, plot), :mod:`~hpp.study.cache`;
-this module runs them in order.
+:mod:`~hpp.study.tables` (rows, intervals, claims, tables, plot), :mod:`~hpp.study.stats`
+(pooling, seed spread, Holm, verdicts), :mod:`~hpp.study.changes` (one change per row),
+:mod:`~hpp.study.cache`; this module runs them in order.
 """
 
 from __future__ import annotations
@@ -203,7 +236,9 @@ def _run_jobs(study, out, run, model_sha, eval_data, closed, plans_cl, progress)
         )
     ]
     if closed:
-        plans = (["raw"] if "raw" in plans_cl else []) + (guidances if "refined" in plans_cl else [])
+        # A variant without refinement drives its raw plan (its only one) whatever the settings say.
+        raw = "raw" in plans_cl or run.variant.guidance is None
+        plans = (["raw"] if raw else []) + (guidances if "refined" in plans_cl else [])
         for plan in plans:
             jobs.append(
                 EvalJob(
@@ -361,9 +396,11 @@ def _eval_task(label: str, study: StudyConfig, data: list[str], out: str, thread
 
 def plan_text(study: StudyConfig, out: Path | None = None) -> str:
     """What the study will do (``hpp study --plan``): its runs, budget and rows."""
+    batch = int(study.train.get("batch_size", 8))
     lines = [
-        f"study {study.name!r}: preset {study.preset}, {study.steps} steps per run, "
-        f"{len(study.runs())} runs = {study.total_steps()} optimiser steps in all"
+        f"study {study.name!r}: preset {study.preset}, {study.steps} steps per run "
+        f"({study.steps * batch:,} samples seen at batch {batch}), {len(study.runs())} runs = "
+        f"{study.total_steps()} optimiser steps in all"
     ]
     if study.budget_note:
         lines.append(f"  budget: {study.budget_note}")
@@ -379,17 +416,21 @@ def plan_text(study: StudyConfig, out: Path | None = None) -> str:
                 else ""
             )
         v = run.variant
+        change = f"; changes {v.changes} against {v.against or study.reference_variant.name}" if v.changes else ""
+        guidance = f"guidance {v.guidance}" if v.guidance is not None else "no refinement (raw plan only)"
         lines.append(
             f"  run {run.id}: {run.row} ({v.paper or 'full HPP'}; ablation {v.ablation}, overrides "
-            f"{dict(v.model_overrides)}, loss {dict(v.loss)}, guidance {v.guidance}){state}"
+            f"{dict(v.model_overrides)}, loss {dict(v.loss)}, {guidance}{change}){state}"
         )
     for g in study.guidance_rows:
-        lines.append(f"  guidance row {g.name}: {g.guidance} on {g.variant or study.reference_variant.name}")
+        change = f"; changes {g.changes} against {g.against or study.reference_variant.name}" if g.changes else ""
+        lines.append(f"  guidance row {g.name}: {g.guidance} on every seed of {study.base_variant(g).name}{change}")
     s = study.eval
     lines.append(
         f"  eval: {s.max_eval_samples or 'all'} val samples, "
         f"{s.closed_loop_scenarios if s.closed_loop_scenarios is not None else 'all'} "
         f"closed-loop scenarios at {s.replan_hz:g} Hz ({', '.join(s.closed_loop_plans)} plans), "
-        f"{len(study.claims)} claims"
+        f"{len(study.claims)} claims (Holm-Bonferroni over all of them, family-wise alpha "
+        f"{1 - s.confidence:.2g}, {s.bootstrap_resamples} bootstrap resamples)"
     )
     return "\n".join(lines)

@@ -2,8 +2,9 @@
 
 :func:`load_study` reads a YAML (PyYAML: Lightning, which training needs, depends on it) or
 JSON file into a :class:`StudyConfig` and checks every name in it (:func:`validate_study`), so
-that a typo fails before hours of training, not after. ``benchmarks/study_default.yaml`` is the
-shipped study.
+that a typo fails before hours of training, not after, and (protocol v2) that every row is the
+one change it names (:func:`hpp.study.changes.check_one_change`). ``benchmarks/study_v2.yaml``
+is the shipped study, ``benchmarks/study_default.yaml`` the v1 one.
 
 A damaged or hand-edited file fails with a :class:`~hpp.errors.StudyError` naming the file and
 the field (issue 29, fuzzed by :mod:`hpp.data.fuzz`): every field is checked against its
@@ -88,13 +89,19 @@ class Variant:
             ``collision_weight: 0``). A variant with ``occupancy_weight: 0`` never trains its
             occupancy output, so its occupancy metrics are left out (``n/a``).
         guidance: refinement guidance of its refined plan
-            (:meth:`hpp.refine.config.RefineConfig.for_guidance`: both, occupancy, modes,
-            most_likely, none).
-        seeds: training seeds (``None``: the study's ``seeds``); one run per seed.
+            (:meth:`hpp.refine.config.RefineConfig.for_guidance`: both, occupancy_most_likely,
+            occupancy, modes, most_likely, none); ``None`` (YAML ``null``): no refinement, the
+            row has only its raw network plan (open loop and closed loop; Vanilla IL).
+        seeds: training seeds (``None``: the study's ``seeds``); one run per seed; the row's
+            values are pooled over them (:mod:`hpp.study.stats`).
         tables: the tables it appears in besides ``table7`` (every trained row drives in closed
             loop): ``table6``, ``table9``, ``table10``, ``table11``. The reference variant is
             in all.
         note: one line for the tables (what the variant is).
+        changes: the one thing the row changes, a key of :data:`hpp.study.changes.CHANGES`
+            (checked against its settings: :func:`hpp.study.changes.check_one_change`); its
+            description is printed in the row.
+        against: the row that one change is taken from (default: the reference variant).
     """
 
     name: str
@@ -102,30 +109,42 @@ class Variant:
     ablation: str | None = None
     model_overrides: Mapping[str, Any] = field(default_factory=dict)
     loss: Mapping[str, Any] = field(default_factory=dict)
-    guidance: str = "both"
+    guidance: str | None = "both"
     seeds: tuple[int, ...] | None = None
     tables: tuple[str, ...] = ()
     note: str = ""
+    changes: str = ""
+    against: str | None = None
 
     @property
     def occupancy_trained(self) -> bool:
         return float(self.loss.get("occupancy_weight", 1.0)) != 0.0
 
+    @property
+    def motion_trained(self) -> bool:
+        """Whether GTFormer's predictions are trained (L_IL on): a variant without it has no
+        motion metrics (``n/a``)."""
+        return float(self.loss.get("imitation_weight", 1.0)) != 0.0
+
 
 @dataclass(frozen=True)
 class GuidanceRow:
-    """A Table 11 row at inference: another refinement guidance on a trained variant's model
-    (no retraining).
+    """A Table 11 row at inference: another refinement guidance on a trained variant's models
+    (no retraining), evaluated on every seed of that variant.
 
     Attributes:
-        name: row name. guidance: as :attr:`Variant.guidance`. paper: the paper's row.
-        variant: whose model (default: the study's reference variant; its first seed).
+        name: row name. guidance: as :attr:`Variant.guidance` (not ``None``). paper: the
+            paper's row.
+        variant: whose models (default: the study's reference variant).
+        changes, against: as :class:`Variant`'s.
     """
 
     name: str
     guidance: str
     paper: str = ""
     variant: str | None = None
+    changes: str = ""
+    against: str | None = None
 
 
 @dataclass(frozen=True)
@@ -137,7 +156,7 @@ class Claim:
         statement: plain words, e.g. "occupancy guidance lowers collisions".
         paper: where the paper says so, e.g. "Table 11 rows 0 vs 4".
         table: the study table it is printed under (one of :data:`TABLE_KEYS`).
-        row, reference: row names (a variant's name means its first seed).
+        row, reference: row names (variants, guidance rows; pooled over their common seeds).
         metric: a metric key (:func:`metric_spec`), e.g. ``refined.collision``.
     """
 
@@ -164,8 +183,10 @@ class EvalSettings:
         replan_hz: closed-loop replanning rate (paper: 2 Hz).
         closed_loop_plans: which plans drive in closed loop: ``"refined"`` (each row's
             guidance; the paper's "optim." rows) and/or ``"raw"`` (the network plan).
-        bootstrap_resamples: scenario resamples per interval.
-        confidence: interval coverage.
+        bootstrap_resamples: scenario resamples per interval (also the resolution of the
+            claims' p-values: the smallest is ``2 / (R + 1)``, see :mod:`hpp.study.stats`).
+        confidence: interval coverage; ``1 - confidence`` is the family-wise error of the
+            Holm-corrected claims.
     """
 
     max_eval_samples: int | None = None
@@ -200,6 +221,8 @@ class StudyConfig:
         eval: :class:`EvalSettings`.
         variants, guidance_rows, claims: the rows and the paper's claims.
         budget_note: free text about the total budget (printed with the plan).
+        require_one_change: every row but the reference must name its one change
+            (:attr:`Variant.changes`; protocol v2, ``benchmarks/study_v2.yaml``).
     """
 
     name: str
@@ -218,6 +241,7 @@ class StudyConfig:
     guidance_rows: tuple[GuidanceRow, ...] = ()
     claims: tuple[Claim, ...] = ()
     budget_note: str = ""
+    require_one_change: bool = False
 
     @property
     def reference_variant(self) -> Variant:
@@ -240,17 +264,26 @@ class StudyConfig:
     def total_steps(self) -> int:
         return self.steps * len(self.runs())
 
-    def base_run(self, row: "GuidanceRow") -> "Run":
-        """The run a guidance row re-runs: the first seed of its variant (default: the
-        reference)."""
+    def base_variant(self, row: "GuidanceRow") -> Variant:
+        """The variant whose models a guidance row re-runs (default: the reference)."""
         name = row.variant or self.reference_variant.name
-        return next(r for r in self.runs() if r.variant.name == name)
+        return next(v for v in self.variants if v.name == name)
+
+    def base_run(self, row: "GuidanceRow") -> "Run":
+        """The first seed's run of a guidance row's variant."""
+        return self.runs_of(self.base_variant(row).name)[0]
+
+    def runs_of(self, variant: str) -> list["Run"]:
+        """The runs (one per seed) of a variant."""
+        return [r for r in self.runs() if r.variant.name == variant]
 
     def guidances_of(self, run: "Run") -> list[str]:
-        """The refinement guidances evaluated on a run: its variant's, then those of the
-        guidance rows on it (each once, in file order)."""
-        out = [run.variant.guidance] + [g.guidance for g in self.guidance_rows if self.base_run(g).id == run.id]
-        return list(dict.fromkeys(out))
+        """The refinement guidances evaluated on a run: its variant's (none without
+        refinement), then those of the guidance rows on its variant (each once, in file order;
+        every seed of the variant gets them)."""
+        own = [] if run.variant.guidance is None else [run.variant.guidance]
+        rows = [g.guidance for g in self.guidance_rows if self.base_variant(g).name == run.variant.name]
+        return list(dict.fromkeys(own + rows))
 
 
 @dataclass(frozen=True)
@@ -528,8 +561,11 @@ def validate_study(study: StudyConfig) -> None:
         if bad:
             raise StudyError(f"variant {v.name!r}: unknown LossConfig field(s) {bad}")
         check_types(v.loss, loss_hints, f"variant {v.name!r}: loss")
-        if v.guidance not in GUIDANCE:
-            raise StudyError(f"variant {v.name!r}: guidance must be one of {list(GUIDANCE)}, got {v.guidance!r}")
+        if v.guidance is not None and v.guidance not in GUIDANCE:
+            raise StudyError(
+                f"variant {v.name!r}: guidance must be one of {list(GUIDANCE)} or null (no refinement), "
+                f"got {v.guidance!r}"
+            )
         bad = sorted(set(v.tables) - set(TABLE_KEYS))
         if bad:
             raise StudyError(f"variant {v.name!r}: unknown table(s) {bad}; choose from {list(TABLE_KEYS)}")
@@ -546,7 +582,7 @@ def validate_study(study: StudyConfig) -> None:
     bad = sorted(set(study.eval.closed_loop_plans) - {"raw", "refined"})
     if bad:
         raise StudyError(f"eval.closed_loop_plans: {bad}; choose raw and/or refined")
-    rows = set(names) | {r.row for r in study.runs()}
+    rows = set(names)
     for c in study.claims:
         for name in (c.row, c.reference):
             if name not in rows:
@@ -555,6 +591,9 @@ def validate_study(study: StudyConfig) -> None:
             raise StudyError(f"claim {c.statement!r}: unknown table {c.table!r}")
         metric_spec(c.metric)  # raises on an unknown metric
     _check_ranges(study)
+    from hpp.study.changes import check_one_change
+
+    check_one_change(study)
 
 
 def _check_ranges(study: StudyConfig) -> None:

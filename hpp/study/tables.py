@@ -13,44 +13,82 @@ from hpp.errors import StudyError
 from hpp.study.cache import write_json
 from hpp.study.config import REFERENCE_BASELINE, TABLE_KEYS, StudyConfig
 from hpp.study.metrics import CLOSED_LOOP_PREFIXES, PREDICTION_METRICS, MetricSpec, metric_spec
+from hpp.study.stats import holm, pooled_bootstrap, verdict
 
 
 @dataclass(frozen=True)
 class Row:
-    """One table row: a trained run, a guidance row on a run, or the constant-velocity
-    baseline. ``guidance``: the guidance of its ``refined`` plan (``None``: it has none)."""
+    """One table row: a trained variant (pooled over its seeds), a guidance row on a variant's
+    runs, or the constant-velocity baseline. ``runs``: ``(seed, run id)`` per seed (the
+    baseline: ``((None, "constant-velocity"),)``); ``guidance``: the guidance of its
+    ``refined`` plan (``None``: it has none, only the raw plan); ``change``: what it changes
+    (:data:`hpp.study.changes.CHANGES`' description), ``against``: the row it changes it from."""
 
     name: str
     kind: str  # "variant" | "guidance" | "baseline"
     paper: str
-    run: str  # run id, or "constant-velocity"
+    runs: tuple[tuple[int | None, str], ...]
     guidance: str | None
     occupancy: bool = True
+    motion: bool = True
     tables: tuple[str, ...] = ()
     note: str = ""
+    change: str = ""
+    against: str = ""
+
+    @property
+    def seeds(self) -> list[int]:
+        return [s for s, _ in self.runs if s is not None]
 
 
 def study_rows(study: StudyConfig) -> list[Row]:
-    """Every row, in display order: variants (seeds in order), guidance rows, constant velocity."""
+    """Every row, in display order: variants, guidance rows, constant velocity."""
+    from hpp.study.changes import CHANGES
+
     ref = study.reference_variant
+
+    def change_of(item) -> tuple[str, str]:
+        if not item.changes:
+            return ("", "")
+        return (CHANGES[item.changes].description, item.against or ref.name)
+
     rows = []
-    for run in study.runs():
-        v = run.variant
+    for v in study.variants:
+        runs = tuple((r.seed, r.id) for r in study.runs_of(v.name))
         # Every trained row drives in closed loop (Table 7); the others are opt-in.
         tables = TABLE_KEYS if v.name == ref.name else tuple(dict.fromkeys(("table7", *v.tables)))
-        rows.append(Row(run.row, "variant", v.paper, run.id, v.guidance, v.occupancy_trained, tables, v.note))
+        change, against = change_of(v)
+        rows.append(
+            Row(
+                v.name,
+                "variant",
+                v.paper,
+                runs,
+                v.guidance,
+                v.occupancy_trained,
+                v.motion_trained,
+                tables,
+                v.note,
+                change,
+                against,
+            )
+        )
     for g in study.guidance_rows:
-        base = study.base_run(g)
+        base = study.base_variant(g)
+        change, against = change_of(g)
         rows.append(
             Row(
                 g.name,
                 "guidance",
                 g.paper,
-                base.id,
+                tuple((r.seed, r.id) for r in study.runs_of(base.name)),
                 g.guidance,
-                base.variant.occupancy_trained,
+                base.occupancy_trained,
+                base.motion_trained,
                 ("table7", "table11"),
-                f"{g.guidance} guidance on {base.row}",
+                f"{g.guidance} guidance on {base.name}'s models",
+                change,
+                against,
             )
         )
     rows.append(
@@ -58,8 +96,9 @@ def study_rows(study: StudyConfig) -> list[Row]:
             REFERENCE_BASELINE,
             "baseline",
             "",
-            "constant-velocity",
+            ((None, "constant-velocity"),),
             None,
+            True,
             True,
             TABLE_KEYS,
             "keeps the current velocity; its one plan counts as raw and refined",
@@ -69,23 +108,20 @@ def study_rows(study: StudyConfig) -> list[Row]:
 
 
 def resolve_row(study: StudyConfig, name: str) -> Row:
-    """A row by name; a variant's name means its first seed."""
-    rows = study_rows(study)
-    for r in rows:
+    """A row by name."""
+    for r in study_rows(study):
         if r.name == name:
             return r
-    for run in study.runs():
-        if run.variant.name == name:
-            return next(r for r in rows if r.name == run.row)
     raise StudyError(f"no row {name!r}")
 
 
 class StudyResults:
-    """The cached evaluations of a study, as per-sample / per-scenario values by row and metric.
+    """The cached evaluations of a study, as per-seed, per-sample / per-scenario values by row
+    and metric.
 
     ``open_loop[run_id]`` and ``closed_loop[(run_id, plan)]`` (plan: ``"raw"`` or a guidance)
     are the results of :func:`open_loop` / :func:`closed_loop`; runs not evaluated yet are
-    absent and their rows print as missing.
+    absent: a row pools the seeds evaluated so far, and prints as missing without any.
     """
 
     def __init__(self, study: StudyConfig, open_loop: dict[str, dict], closed_loop: dict[tuple[str, str], dict]):
@@ -95,25 +131,45 @@ class StudyResults:
         self.rows = study_rows(study)
         s = study.eval
         self._bootstrap = {"num_resamples": s.bootstrap_resamples, "confidence": s.confidence}
+        self._claims: list[dict] | None = None
 
-    def values(self, row: Row, metric: str) -> tuple[np.ndarray, list[str], list[str]] | None:
-        """``(values, scenario ids, sample keys)`` of ``row`` on ``metric`` (:func:`metric_spec`),
-        or ``None`` where the row has no such value (not evaluated, not measurable, occupancy
-        not trained)."""
+    def values(self, row: Row, metric: str) -> tuple[dict, list[str], list[str]] | None:
+        """``({seed: values}, scenario ids, sample keys)`` of ``row`` on ``metric``
+        (:func:`metric_spec`; the baseline's one "seed" is ``None``), over the seeds evaluated
+        so far, or ``None`` where the row has no such value (not evaluated, not measurable, the
+        output not trained). Every seed must have been evaluated on the same samples."""
         metric_spec(metric)
+        per_seed, keys, ids = {}, None, None
+        for seed, run in row.runs:
+            got = self._run_values(row, run, metric)
+            if got is None:
+                continue
+            if keys is not None and got[2] != keys:
+                raise StudyError(
+                    f"the seeds of {row.name} were evaluated on different samples; "
+                    "delete the stale files under OUT/eval"
+                )
+            per_seed[seed], ids, keys = got
+        if not per_seed:
+            return None
+        return per_seed, ids, keys
+
+    def _run_values(self, row: Row, run: str, metric: str) -> tuple[np.ndarray, list[str], list[str]] | None:
         prefix, _, name = metric.partition(".")
         if prefix in CLOSED_LOOP_PREFIXES:
             plan = self._plan_of(row, CLOSED_LOOP_PREFIXES[prefix])
-            res = None if plan is None else self.closed_loop.get((row.run, plan))
+            res = None if plan is None else self.closed_loop.get((run, plan))
             if res is None or name not in res["metrics"]:
                 return None
             ids = res["scenario_ids"]
             return np.asarray(res["metrics"][name], dtype=np.float64), ids, ids
-        res = self.open_loop.get(row.run)
+        res = self.open_loop.get(run)
         if res is None:
             return None
         if not name:
             if prefix.startswith("occ_") and not row.occupancy:
+                return None
+            if prefix in ("min_ade", "min_fde") and not row.motion:
                 return None
             vals = res["prediction"].get(prefix)
         else:
@@ -126,7 +182,8 @@ class StudyResults:
     @staticmethod
     def _plan_of(row: Row, which: str) -> str | None:
         """The plan key of a row's ``raw`` / ``refined`` plan (a baseline's one plan is both;
-        a guidance row has only its refined plan)."""
+        a guidance row has only its refined plan, a variant without refinement only its raw
+        one)."""
         if row.kind == "baseline":
             return "raw"
         if which == "raw":
@@ -134,19 +191,20 @@ class StudyResults:
         return row.guidance
 
     def interval(self, row: Row, metric: str) -> dict | None:
-        """Mean with its scenario-bootstrap interval (:func:`scenario_bootstrap`'s dict)."""
-        from hpp.metrics.bootstrap import scenario_bootstrap
-
+        """Seed-pooled mean with its scenario-bootstrap interval and the per-seed means
+        (:func:`hpp.study.stats.pooled_bootstrap`'s dict)."""
         got = self.values(row, metric)
         if got is None:
             return None
-        return scenario_bootstrap(got[0], got[1], **self._bootstrap)
+        per_seed, ids, _ = got
+        return {**pooled_bootstrap(np.stack(list(per_seed.values())), ids, **self._bootstrap), "seeds": list(per_seed)}
 
     def difference(self, row: Row, reference: Row, metric: str) -> dict | None:
-        """Paired ``row - reference`` on ``metric`` with its scenario-bootstrap interval; the
-        two must have been measured on the same samples (checked)."""
-        from hpp.metrics.per_sample import paired_difference
-
+        """Paired ``row - reference`` on ``metric``, seed ``s`` of the row with seed ``s`` of the
+        reference (a seedless baseline pairs with every seed), pooled over the common seeds,
+        with its scenario-bootstrap interval, p-value and seed spread
+        (:func:`hpp.study.stats.pooled_bootstrap`); the two must have been measured on the same
+        samples (checked)."""
         a, b = self.values(row, metric), self.values(reference, metric)
         if a is None or b is None:
             return None
@@ -155,7 +213,53 @@ class StudyResults:
                 f"{row.name} and {reference.name} were evaluated on different samples; "
                 "delete the stale files under OUT/eval"
             )
-        return paired_difference(a[0], b[0], a[1], **self._bootstrap)
+        sa, sb = a[0], b[0]
+        if None in sa or None in sb:
+            pairs = [(s, s2) for s in sa for s2 in sb]
+        else:
+            pairs = [(s, s) for s in sa if s in sb]
+        if not pairs:
+            return None
+        diffs = np.stack([sa[x] - sb[y] for x, y in pairs])
+        seeds = [x if x is not None else y for x, y in pairs]
+        return {**pooled_bootstrap(diffs, a[1], **self._bootstrap), "seeds": seeds}
+
+    def claims(self) -> list[dict]:
+        """Every claim of the study with its pooled effect, seed spread, p-value, Holm-adjusted
+        p-value (over all the study's claims) and verdict (:mod:`hpp.study.stats`)."""
+        if self._claims is None:
+            study = self.study
+            alpha = 1.0 - study.eval.confidence
+            found = []
+            for c in study.claims:
+                a, b = resolve_row(study, c.row), resolve_row(study, c.reference)
+                found.append((c, a, b, self.difference(a, b, c.metric)))
+            p_values = [math.nan if d is None else d["p_value"] for _, _, _, d in found]
+            adjusted = holm(p_values)
+            out = []
+            for (c, a, b, diff), p_adj in zip(found, adjusted):
+                spec = metric_spec(c.metric)
+                out.append(
+                    {
+                        **asdict(c),
+                        "row_resolved": a.name,
+                        "reference_resolved": b.name,
+                        "paper_direction": _direction(a.name, b.name, spec),
+                        "difference": diff,
+                        "p_value": None if diff is None else diff["p_value"],
+                        "p_holm": p_adj,
+                        "num_claims": len(found),
+                        "alpha": alpha,
+                        "verdict": verdict(diff, spec.lower_is_better, p_adj, alpha),
+                    }
+                )
+            self._claims = out
+        return self._claims
+
+
+def _direction(row: str, reference: str, spec: MetricSpec) -> str:
+    worse, sign = ("higher", ">") if spec.lower_is_better else ("lower", "<")
+    return f"{row} worse than {reference}: {worse} {spec.label} (row − reference {sign} 0)"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -210,7 +314,17 @@ TABLES = {
         "table11",
         "Hybrid-prediction guidance (paper Table 11)",
         ("refined",),
-        ("collision_1s", "collision_2s", "collision_3s", "collision", "l2_1s", "l2_2s", "l2_3s", "plan_ade"),
+        (
+            "collision_1s",
+            "collision_2s",
+            "collision_3s",
+            "collision",
+            "l2_1s",
+            "l2_2s",
+            "l2_3s",
+            "l2_5s",
+            "plan_ade",
+        ),
         "Refined plans; the reference row is row 0 (L_col + occupancy + full motion guidance), the "
         "guidance rows re-run its model with another guidance (no retraining). Collision @t s: "
         "within the first t seconds; Collision: over the whole plan.",
@@ -237,48 +351,49 @@ def _row_label(row: Row, prefix: str, multi: bool) -> str:
     return f"{row.name} · refined ({row.guidance})"
 
 
-def _row_has(row: Row, prefix: str) -> bool:
+def _row_has(row: Row, prefix: str, closed_loop_plans: Sequence[str]) -> bool:
     if row.kind == "baseline":
         return prefix != "cl_raw"  # its one plan (see build_table: shown once per table)
     if row.kind == "guidance":
         return prefix in ("refined", "cl")
-    return True
+    if row.guidance is None:  # no refinement: its raw plan is its only plan
+        return prefix in ("raw", "cl_raw")
+    return prefix != "cl_raw" or "raw" in closed_loop_plans
 
 
-def claim_verdict(diff: dict | None, spec: MetricSpec) -> str:
-    """``reproduced`` / ``not reproduced`` / ``inconclusive`` for a paired difference ``row -
-    reference`` that the paper says is worse (positive for a lower-is-better metric)."""
-    if diff is None or diff.get("num_samples", 0) == 0 or not math.isfinite(diff["mean"]):
-        return "not evaluated"
-    low, high = diff["low"], diff["high"]
-    worse_low, worse_high = (low, high) if spec.lower_is_better else (-high, -low)
-    if worse_low > 0:
-        return "reproduced"
-    if worse_high < 0:
-        return "not reproduced"
-    return "inconclusive (interval includes zero)"
+def _table_prefixes(study: StudyConfig, spec: TableSpec) -> list[str]:
+    """The plans a table shows: closed-loop ones only where they are driven (the raw plan of a
+    variant without refinement always is)."""
+    unrefined = any(v.guidance is None for v in study.variants)
+    out = []
+    for p in spec.plans:
+        if p in CLOSED_LOOP_PREFIXES:
+            plan = CLOSED_LOOP_PREFIXES[p]
+            if plan not in study.eval.closed_loop_plans and not (plan == "raw" and unrefined):
+                continue
+        out.append(p)
+    return out
 
 
 def build_table(results: StudyResults, key: str) -> dict:
-    """Table ``key`` as data: rows with each metric's interval and paired difference to the
-    reference, the seed spread, and the claims printed under it."""
+    """Table ``key`` as data: rows (pooled over seeds) with each metric's interval and paired
+    difference to the reference, and the study's claims printed under it (Holm-adjusted over
+    all the study's claims, :meth:`StudyResults.claims`)."""
+    from hpp.config import get_data_config
+
     study = results.study
     spec = TABLES[key]
     ref = resolve_row(study, study.reference_variant.name)
-    ref_runs = {run.row for run in study.runs() if run.variant.name == study.reference_variant.name}
-    ref_rows = [r for r in results.rows if r.name in ref_runs]
-    prefixes = [
-        p for p in spec.plans if not p.startswith("cl") or CLOSED_LOOP_PREFIXES[p] in study.eval.closed_loop_plans
-    ]
-    multi = len(prefixes) > 1
-    rows, missing = [], []
+    prefixes = _table_prefixes(study, spec)
     if key == "table7" and study.eval.closed_loop_scenarios == 0:
         prefixes = []  # closed loop switched off: an empty table that says so
+    multi = len(prefixes) > 1
+    rows, missing = [], []
     for row in results.rows:
         if key not in row.tables:
             continue
         for prefix in prefixes:
-            if not _row_has(row, prefix):
+            if not _row_has(row, prefix, study.eval.closed_loop_plans):
                 continue
             if row.kind == "baseline" and prefix != prefixes[0]:
                 continue  # its one plan, shown once
@@ -292,6 +407,7 @@ def build_table(results: StudyResults, key: str) -> dict:
             if not present and not _evaluated(results, row, prefix):
                 missing.append(label)
                 continue
+            seeds = sorted({s for m in metrics.values() if m is not None for s in m["seeds"] if s is not None})
             rows.append(
                 {
                     "row": label,
@@ -299,11 +415,14 @@ def build_table(results: StudyResults, key: str) -> dict:
                     "kind": row.kind,
                     "plan": prefix,
                     "paper": row.paper,
+                    "change": row.change,
+                    "against": row.against,
                     "guidance": row.guidance if prefix in ("refined", "cl") else None,
                     "note": row.note,
+                    "seeds": seeds,
+                    "seeds_planned": row.seeds,
                     "metrics": metrics,
                     "difference_to_reference": diffs,
-                    "seed_spread": row.name in ref_runs and row != ref,
                 }
             )
     # Measurable columns only (e.g. no L2 @5 s with a 3 s plan).
@@ -311,36 +430,11 @@ def build_table(results: StudyResults, key: str) -> dict:
     for r in rows:
         r["metrics"] = {c: r["metrics"][c] for c in columns}
         r["difference_to_reference"] = {c: r["difference_to_reference"][c] for c in columns}
-    claims = []
-    for c in study.claims:
-        if c.table != key:
-            continue
-        cspec = metric_spec(c.metric)
-        a, b = resolve_row(study, c.row), resolve_row(study, c.reference)
-        diff = results.difference(a, b, c.metric)
-        spread = None
-        if len(ref_rows) > 1:
-            spread = results.difference(ref_rows[1], ref_rows[0], c.metric)
-        verdict = claim_verdict(diff, cspec)
-        within = (
-            spread is not None
-            and diff is not None
-            and math.isfinite(diff["mean"])
-            and math.isfinite(spread["mean"])
-            and abs(diff["mean"]) <= abs(spread["mean"])
-        )
-        claims.append(
-            {
-                **asdict(c),
-                "row_resolved": a.name,
-                "reference_resolved": b.name,
-                "difference": diff,
-                "seed_spread": spread,
-                "within_seed_spread": within,
-                "verdict": verdict,
-            }
-        )
+    claims = [c for c in results.claims() if c["table"] == key]
     note = spec.note if prefixes or key != "table7" else "Closed loop switched off (eval.closed_loop_scenarios: 0)."
+    if key == "table11":
+        data_cfg = get_data_config(study.preset)
+        note += f" The full planning horizon of `{study.preset}` is {data_cfg.plan_steps * data_cfg.dt:g} s."
     return {
         "key": key,
         "title": spec.title,
@@ -351,14 +445,22 @@ def build_table(results: StudyResults, key: str) -> dict:
         "rows": rows,
         "missing": missing,
         "claims": claims,
+        "num_claims": len(study.claims),
+        "alpha": 1.0 - study.eval.confidence,
     }
 
 
 def _evaluated(results: StudyResults, row: Row, prefix: str) -> bool:
     if prefix in CLOSED_LOOP_PREFIXES:
         plan = StudyResults._plan_of(row, CLOSED_LOOP_PREFIXES[prefix])
-        return (row.run, plan) in results.closed_loop
-    return row.run in results.open_loop
+        return any((run, plan) in results.closed_loop for _, run in row.runs)
+    return any(run in results.open_loop for _, run in row.runs)
+
+
+def _fmt_p(p: float | None) -> str:
+    if p is None or not math.isfinite(p):
+        return "n/a"
+    return f"{p:.2g}" if p >= 0.001 else f"{p:.1e}"
 
 
 def format_table(table: dict, study: StudyConfig) -> str:
@@ -366,14 +468,14 @@ def format_table(table: dict, study: StudyConfig) -> str:
     cols = table["columns"]
     specs = {c: metric_spec(_metric_key(table["rows"][0]["plan"] if table["rows"] else "raw", c)) for c in cols}
     conf = int(round(100 * study.eval.confidence))
-    ref = study.reference_variant
     lines = [
         f"### {table['title']}",
         "",
         f"Study `{study.name}`: preset `{study.preset}`, {study.steps} optimiser steps per run "
-        f"(batch {study.train.get('batch_size', 8)}), seed(s) {list(study.seeds)} ({ref.name}: "
-        f"{list(study.seeds_of(ref))}); reference row `{table['reference']}`. "
-        f"Mean [{conf} % interval, scenario bootstrap].",
+        f"(batch {study.train.get('batch_size', 8)}: {study.steps * int(study.train.get('batch_size', 8)):,} "
+        f"samples seen per run), seeds {list(study.seeds)} per variant unless a row says otherwise; reference "
+        f"row `{table['reference']}`. Every value is pooled over the row's seeds: mean [{conf} % interval, "
+        "scenario bootstrap of the per-sample seed means].",
         "",
     ]
     if table["note"]:
@@ -384,77 +486,95 @@ def format_table(table: dict, study: StudyConfig) -> str:
         and len({r["plan"] for r in table["rows"]} - {"cl"}) <= 1
         and table["key"] != "table6"
     )
-    header = ["Row", "Paper"] + (["Guidance"] if guidance else []) + [table["labels"][c] for c in cols] + ["Samples"]
+    header = (
+        ["Row", "Changes", "Paper"]
+        + (["Guidance"] if guidance else [])
+        + [table["labels"][c] for c in cols]
+        + ["Seeds", "Samples"]
+    )
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in table["rows"]:
         n = max((m["num_samples"] for m in r["metrics"].values() if m is not None), default=0)
         s = max((m["num_scenarios"] for m in r["metrics"].values() if m is not None), default=0)
         count = f"{s} scen." if r["plan"].startswith("cl") else f"{n} / {s} scen."
+        change = r["change"] or ("— (reference)" if r["name"] == table["reference"] else (r["note"] or "—"))
+        if r["change"] and r["against"] and r["against"] != table["reference"]:
+            change += f" (vs {r['against']})"
+        seeds = ", ".join(str(x) for x in r["seeds"]) if r["seeds"] else "—"
         lines.append(
             "| "
             + " | ".join(
-                [r["row"], r["paper"] or ""]
+                [r["row"], change, r["paper"] or ""]
                 + ([r["guidance"] or "—"] if guidance else [])
                 + [_fmt_interval(r["metrics"][c], specs[c]) for c in cols]
-                + [count]
+                + [seeds, count]
             )
             + " |"
         )
-    notes = {r["name"]: r["note"] for r in table["rows"] if r["note"]}
-    if notes:
-        lines += [""] + [f"- *{name}*: {note}" for name, note in notes.items()]
     diff_rows = [r for r in table["rows"] if r["name"] != table["reference"]]
     if diff_rows:
         lines += [
             "",
-            f"Paired difference to `{table['reference']}` (row minus reference, same samples / scenarios), "
-            f"mean [{conf} % interval]; *seed spread* = the reference's other seed (training noise the "
-            "interval does not cover):",
+            f"Paired difference to `{table['reference']}` (row minus reference on the same samples / "
+            f"scenarios, seed s with seed s, pooled over the common seeds), mean [{conf} % interval]; "
+            "the seed range (max - min of the per-seed differences) is in the JSON and under each claim:",
             "",
         ]
         header = ["Row"] + [f"Δ {table['labels'][c]}" for c in cols]
         lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-        for r in sorted(diff_rows, key=lambda r: not r["seed_spread"]):
-            label = r["row"] + (" *(seed spread)*" if r["seed_spread"] else "")
+        for r in diff_rows:
             lines.append(
                 "| "
                 + " | ".join(
-                    [label] + [_fmt_interval(r["difference_to_reference"][c], specs[c], signed=True) for c in cols]
+                    [r["row"]] + [_fmt_interval(r["difference_to_reference"][c], specs[c], signed=True) for c in cols]
                 )
                 + " |"
             )
     if table["missing"]:
         lines += ["", "Not evaluated yet: " + ", ".join(table["missing"]) + "."]
     if table["claims"]:
-        lines += ["", "Claims of the paper:", ""]
+        alpha = table["alpha"]
+        lines += [
+            "",
+            f"Claims of the paper. Holm-Bonferroni over all {table['num_claims']} claims of the study "
+            f"(family-wise α = {alpha:g}; p: two-sided scenario-bootstrap p of a zero effect). A claim is "
+            f"**reproduced** when the {conf} % interval of the pooled effect excludes zero in the paper's "
+            f"direction, its Holm-adjusted p < {alpha:g} and the seed range of the effect is smaller than "
+            "the effect; **not reproduced** when the same holds the other way; else **inconclusive** "
+            "(with the condition that failed):",
+            "",
+        ]
         for c in table["claims"]:
             spec = metric_spec(c["metric"])
-            d = _fmt_interval(c["difference"], spec, signed=True)
-            spread = (
-                ""
-                if c["seed_spread"] is None
-                else f"; seed spread {_fmt_interval(c['seed_spread'], spec, signed=True)}"
-            )
-            caveat = (
-                " (but no larger than the seed spread: training noise alone could give it)"
-                if c["within_seed_spread"] and c["verdict"] in ("reproduced", "not reproduced")
-                else ""
-            )
+            d = c["difference"]
+            effect = _fmt_interval(d, spec, signed=True)
+            if d is None:
+                seeds = "seeds n/a"
+            else:
+                per_seed = ", ".join(
+                    f"{x * spec.scale:+.{spec.digits}f}" if math.isfinite(x) else "n/a" for x in d["per_seed"]
+                )
+                spread = d["seed_range"]
+                spread_text = f"{spread * spec.scale:.{spec.digits}f}" if math.isfinite(spread) else "n/a"
+                seeds = f"seeds {d['seeds']}: per seed {per_seed}, range {spread_text}"
             lines.append(
-                f"- {c['statement']} ({c['paper']}): **{c['verdict']}**{caveat}. "
-                f"{c['row_resolved']} − {c['reference_resolved']}, {c['metric']}: {d}{spread}."
+                f"- {c['statement']} ({c['paper']}): **{c['verdict']}**. Paper: {c['paper_direction']}. "
+                f"Ours, {c['metric']}: {effect}; {seeds}; p = {_fmt_p(c['p_value'])}, "
+                f"Holm-adjusted p = {_fmt_p(c['p_holm'])}."
             )
+    notes = {r["name"]: r["note"] for r in table["rows"] if r["note"] and r["change"]}
+    if notes:
+        lines += [""] + [f"- *{name}*: {note}" for name, note in notes.items()]
     return "\n".join(lines) + "\n"
 
 
 def plot_study(
     results: StudyResults, path: Path, panels: Sequence[str] | None = None, differences: bool = False
 ) -> Path:
-    """One PNG: a panel per metric with every row's mean and its interval (error bars); the
-    full-HPP seeds side by side show the seed spread. ``differences``: each row's paired
-    difference to the reference instead (a line at zero; the reference's other seed is the
-    seed spread). Guidance rows are left out of the prediction panels (their predictions are
-    their base run's)."""
+    """One PNG: a panel per metric with every row's seed-pooled mean and its interval (error
+    bars) and each seed's own mean (small crosses: the seed spread). ``differences``: each row's
+    paired difference to the reference instead (a line at zero). Guidance rows are left out of
+    the prediction panels (their predictions are their base variant's)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -479,6 +599,9 @@ def plot_study(
                 continue
             m, lo, hi = (spec.scale * d[k] for k in ("mean", "low", "high"))
             ax.errorbar([m], [i], xerr=[[m - lo], [hi - m]], fmt="o", color=colors[row.kind], capsize=3, ms=4)
+            per_seed = [spec.scale * x for x in d.get("per_seed", []) if math.isfinite(x)]
+            if len(per_seed) > 1:
+                ax.plot(per_seed, [i] * len(per_seed), "x", color="black", ms=3, alpha=0.7)
         ax.set_title(f"{'Δ ' if differences else ''}{spec.label}  [{metric}]", fontsize=8)
         ax.set_yticks(np.arange(len(rows)))
         ax.set_yticklabels([r.name for r in rows], fontsize=7)
