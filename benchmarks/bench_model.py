@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import sys
 import threading
@@ -274,11 +275,13 @@ def bench_one(
                 model(inputs)
                 _sync(device)
                 peak_mb = (torch.cuda.max_memory_allocated() - base) / 2**20
+            faults_before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
             for _ in range(reps):
                 t = time.perf_counter()
                 model(inputs)
                 _sync(device)
                 times.append(time.perf_counter() - t)
+            faults_per_forward = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults_before) / reps
             # Ceiling and forward in pairs: the machine's speed drifts (turbo, neighbours on a
             # shared host: the 2-thread ceiling moved 126-182 GFLOP/s within one run), so each
             # forward is compared with a ceiling measured right before it.
@@ -300,6 +303,7 @@ def bench_one(
         "params": params,
         "peak_mem_mb": peak_mb,
         "gemm_replay_ms": gemm_ms,
+        "minor_page_faults_per_forward": faults_per_forward,
         "fraction_of_ceiling_paired": statistics.median(pair_fractions) if pair_fractions else float("nan"),
         "modules": {
             k: {"ms": per_ms.get(k, float("nan")), "gflop": per_flops.get(k, 0.0)}
