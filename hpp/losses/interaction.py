@@ -44,7 +44,12 @@ class InteractionLoss(nn.Module):
         other_modes = other[:, :, :, None].expand(-1, -1, -1, modes).reshape(batch, agents, 1, 1, agents * modes)
         with torch.no_grad():
             # (B, N_i, M_i, T, N_j M_j): every mode of i against every mode of every j.
-            d2 = (current.detach()[:, :, :, :, None, :] - others[:, None, None]).pow(2).sum(-1)
+            # x and y apart: a sum over a last dim of 2 is a slow reduction on the CPU (~5x
+            # these three element-wise ops); the values are the same (dx^2 + dy^2).
+            mine = current.detach()[:, :, :, :, None, :]
+            dx = mine[..., 0] - others[:, None, None, :, :, 0]
+            dy = mine[..., 1] - others[:, None, None, :, :, 1]
+            d2 = dx.mul_(dx).add_(dy.mul_(dy))
             nearest = d2.masked_fill_(~other_modes, float("inf")).argmin(dim=-1)  # (B, N, M, T)
         b_index = torch.arange(batch, device=current.device)[:, None, None, None]
         t_index = torch.arange(steps, device=current.device)[None, None, None, :]

@@ -26,7 +26,7 @@ def topk_bce(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, to
         return logits.sum() * 0.0
     per_pixel = F.binary_cross_entropy_with_logits(logits, target.to(logits.dtype), reduction="none")
     k = max(1, int(round(topk_ratio * logits.shape[-1])))
-    per_mask = per_pixel.topk(k, dim=-1).values.mean(dim=-1)
+    per_mask = per_pixel.topk(k, dim=-1, sorted=False).values.mean(dim=-1)
     return per_mask[valid].mean()
 
 
@@ -119,7 +119,10 @@ class PooledOccupancy:
         if src.dtype == torch.bool:
             b, t, h, w, n = src.shape
             fh, fw = h // size[0], w // size[1]
-            pooled = src.reshape(b, t, size[0], fh, size[1], fw, n).any(dim=5).any(dim=3)
+            # As bytes: amax over uint8 is vectorised, bool ``any`` over these small dims is
+            # not (1.6 vs 7.6 ms for the womd_small batch-8 target); same values.
+            blocks = src.reshape(b, t, size[0], fh, size[1], fw, n).view(torch.uint8)
+            pooled = blocks.amax(dim=3).amax(dim=4).bool()
         else:
             pooled = downsample_occupancy(src, size)
         self.cache[size] = pooled
