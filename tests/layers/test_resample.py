@@ -7,7 +7,9 @@ import torch.nn.functional as F
 from hpp.layers.resample import max_pool_to, upsample_bilinear
 
 
-@pytest.mark.parametrize("shape,size", [((3, 110, 16, 16), (64, 64)), ((2, 20, 8, 6), (32, 18)), ((1, 4, 5, 5), (9, 9))])
+@pytest.mark.parametrize(
+    "shape,size", [((3, 110, 16, 16), (64, 64)), ((2, 20, 8, 6), (32, 18)), ((1, 4, 5, 5), (9, 9))]
+)
 def test_upsample_bilinear_equals_interpolate(shape, size):
     torch.manual_seed(0)
     x = torch.randn(*shape, requires_grad=True)
