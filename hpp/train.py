@@ -769,6 +769,13 @@ def training_endpoints(dataset, max_samples: int, seed: int = 0):
     Used to fit the intention anchors by k-means (paper Sec. III-D)."""
     import numpy as np
 
+    from hpp.errors import DataError
+
+    if len(dataset) == 0:
+        raise DataError(
+            "no training samples: every scenario of --data was unreadable, of another split or too "
+            "short for the preset's history and future (the skipped files are listed above)"
+        )
     rng = np.random.default_rng(seed)
     picks = rng.permutation(len(dataset))[:max_samples]
     ends, kinds = [], []
@@ -786,6 +793,8 @@ def training_endpoints(dataset, max_samples: int, seed: int = 0):
         local = np.stack([cos * offset[:, 0] + sin * offset[:, 1], -sin * offset[:, 0] + cos * offset[:, 1]], -1)
         ends.append(local[has])
         kinds.append(sample.agent_type[has])
+    if not ends:
+        raise DataError(f"no agent with a logged future in {len(picks)} training samples: no anchors to fit")
     return np.concatenate(ends), np.concatenate(kinds)
 
 

@@ -69,6 +69,10 @@ def bad_files(tmp_path_factory, shared_data: Path) -> dict[str, Path]:
     torch.save(checkpoint, files["other_preset"])
     files["tfrecord"] = sorted((shared_data / "womd" / "scenario").glob("*.tfrecord"))[0]
     files["pickle"] = pickle_file
+    # A directory whose only file is unreadable: skipped (counted, logged), then nothing to train on.
+    files["bad_dir"] = root / "bad_dir"
+    files["bad_dir"].mkdir()
+    (files["bad_dir"] / "sd_truncated.pkl").write_bytes(files["truncated_pickle"].read_bytes())
     files["bad_study"] = root / "bad_study.yaml"
     files["bad_study"].write_text("name: [unclosed\nsteps: : :\n")
     study = yaml.safe_load((REPO / "benchmarks" / "study_default.yaml").read_text())
@@ -292,3 +296,15 @@ def test_user_error_classification():
     assert user_error(RuntimeError("CUDA out of memory")) is None
     code, message = user_error(RuntimeError("Error(s) in loading state_dict for HPP:\n\tsize mismatch"), "file c.pt")
     assert code == EXIT_BAD_DATA and "c.pt" in message and "\n" not in message
+
+
+def test_train_on_a_directory_of_unreadable_files(bad_files, tmp_path):
+    """Every file skipped (each one logged, naming it), then one clear error, not numpy's."""
+    result = _run_hpp(
+        ["train", "--preset", "tiny", "--data", str(bad_files["bad_dir"]), "--out", str(tmp_path / "run")], tmp_path
+    )
+    assert "Traceback" not in result.stderr, result.stderr
+    assert result.returncode == BAD_DATA, (result.returncode, result.stderr)
+    lines = [line for line in result.stderr.replace("\r", "\n").splitlines() if line.strip()]
+    assert any("skipped" in line and "sd_truncated.pkl" in line for line in lines), lines
+    assert lines[-1].startswith("hpp train: no training samples"), lines[-1]
