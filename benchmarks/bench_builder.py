@@ -29,9 +29,7 @@ import cProfile
 import dataclasses
 import json
 import os
-import platform
 import pstats
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -41,17 +39,7 @@ for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-
-
-def _cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+from _common import cpu_model  # noqa: E402 (the script's folder is on sys.path)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -150,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
         "scenarios": len(jobs),
         "samples": num_samples,
         "samples_per_scenario": num_samples / max(1, len(jobs)),
-        "cpu": _cpu_model(),
+        "cpu": cpu_model(),
         "threads": 1,
     }
 

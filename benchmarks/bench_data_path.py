@@ -42,7 +42,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -53,21 +52,12 @@ for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from _common import cpu_model  # noqa: E402 (the script's folder is on sys.path)
 
 WOMD_TRAIN_SCENARIOS = 486_995
 #: specs/womd-scale.md: "GameFormer training ≈ 160 samples/s on one recent data-centre GPU".
 STATED_GPU_SAMPLES_PER_S = 160.0
 RASTER_FIELDS_BOOL = ("occ_agents", "occ_observed", "occ_occluded", "flow_origin_occupancy")
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def dir_bytes(path: Path) -> int:

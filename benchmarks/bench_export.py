@@ -23,9 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -35,6 +33,8 @@ import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
+from _common import cpu_model  # noqa: E402 (the script's folder is on sys.path)
+
 sys.path.insert(0, str(ROOT))
 
 from hpp.export import (  # noqa: E402
@@ -49,17 +49,6 @@ from hpp.export import (  # noqa: E402
     read_onnx_metadata,
 )
 from hpp.inference import load_checkpoint  # noqa: E402
-
-
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def val_loader(data: list[str], data_cfg, batch_size: int):

@@ -41,7 +41,7 @@ from torch.utils.flop_counter import FlopCounterMode, register_flop_formula, sdp
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from _checkout import use_checkout_from_argv  # noqa: E402
+from _common import cpu_model, use_checkout_from_argv  # noqa: E402
 
 SOURCE = use_checkout_from_argv(ROOT)
 sys.path.append(str(ROOT))  # tests.helpers of this checkout
@@ -69,16 +69,6 @@ def matmul_ceiling(device: str = "cpu", reps: int = 10, dtype=torch.float32) -> 
         times.append(time.perf_counter() - t)
     flop = 2 * n**3 / 1e9
     return flop / statistics.median(times), flop / min(times)
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown"
 
 
 def _sync(device: str) -> None:
@@ -339,7 +329,7 @@ def main(argv=None) -> int:
         "load_average_at_start": os.getloadavg(),
         "allocator_tuned": allocator_tuned,
         "source": str(SOURCE),
-        "cpu": _cpu_model(),
+        "cpu": cpu_model(),
         "torch": torch.__version__,
     }
     print(

@@ -34,8 +34,6 @@ import argparse
 import json
 import os
 import pickle
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -47,18 +45,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 CONFIGS = (("womd_planning", 8), ("womd_occflow_small", 4))
+from _common import cpu_model  # noqa: E402 (the script's folder is on sys.path)
+
 AGREEMENT_PRESETS = ("womd_planning", "womd_small", "womd_occflow_small", "tiny")
-
-
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.CalledProcessError):
-        pass
-    return platform.processor() or "unknown"
 
 
 def sample_args(scenario, t, ego, cfg):

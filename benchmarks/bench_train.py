@@ -24,7 +24,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
-from _checkout import use_checkout_from_argv  # noqa: E402
+from _common import use_checkout_from_argv  # noqa: E402
 
 SOURCE = use_checkout_from_argv(REPO)
 PRESETS = ("tiny", "womd_small", "womd_planning", "carla", "womd_occflow", "womd_occflow_small", "nuscenes")

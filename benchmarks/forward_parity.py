@@ -29,7 +29,7 @@ for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
 
 HERE = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(HERE / "benchmarks"))
-from _checkout import use_checkout_from_argv  # noqa: E402
+from _common import use_checkout_from_argv  # noqa: E402
 
 use_checkout_from_argv(HERE)
 sys.path.append(str(HERE))  # tests.helpers of this checkout

@@ -34,6 +34,8 @@ from typing import Sequence
 
 import numpy as np
 
+from hpp.metrics.bootstrap import resample_scenario_means
+
 
 def pooled_bootstrap(
     per_seed: np.ndarray,
@@ -64,33 +66,27 @@ def pooled_bootstrap(
     sd = float(np.std(measured, ddof=1)) if len(measured) > 1 else math.nan
     nan = math.nan
     ok = np.isfinite(pooled)
-    pooled, ids = pooled[ok], ids[ok]
-    names, group = np.unique(ids, return_inverse=True)
-    groups = len(names)
     out = {
         "num_seeds": int(v.shape[0]),
         "per_seed": per_seed_means,
         "seed_range": float(spread),
         "seed_sd": sd,
     }
-    if groups == 0:
+    resampled = resample_scenario_means(pooled[ok], ids[ok], num_resamples, seed)
+    if resampled is None:
         return {"mean": nan, "low": nan, "high": nan, "p_value": nan, "num_samples": 0, "num_scenarios": 0, **out}
-    sums = np.bincount(group, weights=pooled, minlength=groups)
-    counts = np.bincount(group, minlength=groups).astype(np.float64)
-    rng = np.random.default_rng(seed)
-    draws = rng.integers(0, groups, size=(num_resamples, groups))
-    stats = sums[draws].sum(1) / counts[draws].sum(1)
+    mean, stats, num_samples, num_scenarios = resampled
     alpha = (1.0 - confidence) / 2.0
     low, high = np.quantile(stats, [alpha, 1.0 - alpha])
     below, above = int((stats <= 0).sum()), int((stats >= 0).sum())
     p_value = min(1.0, 2.0 * (min(below, above) + 1) / (num_resamples + 1))
     return {
-        "mean": float(sums.sum() / counts.sum()),
+        "mean": mean,
         "low": float(low),
         "high": float(high),
         "p_value": float(p_value),
-        "num_samples": int(counts.sum()),
-        "num_scenarios": int(groups),
+        "num_samples": num_samples,
+        "num_scenarios": num_scenarios,
         **out,
     }
 
