@@ -93,6 +93,13 @@ class RefineConfig:
             limit where known (DIPP-style progress), else the plan's. Speeding above a known
             limit is ``w_speed_limit``'s either way.
         w_accel, w_jerk, w_steer, w_steer_rate, w_lat_accel: comfort terms.
+        accel_reference: what the acceleration term measures from. ``"zero"`` (default,
+            DIPP's and the paper's comfort cost): ``w_accel * a_t``. ``"plan"`` (ours):
+            ``w_accel * (a_t - a_plan_t)``, with ``a_plan`` the network plan's own acceleration
+            (its speed differences from the current speed). Against zero the optimum of a plan
+            that speeds up spreads the speed-up over the horizon, slower in the first 0.5 s and
+            faster at the end, so 2 Hz replanning never executes the speed: measured in
+            ``docs/results/training/womd_small_v3_interim/README.md``.
         w_lane: lateral offset d from the route centre (Frenet).
         w_heading: heading error to the route tangent (Frenet).
         w_speed_limit: speed above the route's speed limit (known limits only).
@@ -154,6 +161,7 @@ class RefineConfig:
     w_progress: float = 0.3
     progress_target: Literal["plan", "speed_limit"] = "plan"
     w_accel: float = 0.3
+    accel_reference: Literal["zero", "plan"] = "zero"
     w_jerk: float = 0.1
     w_steer: float = 1.0
     w_steer_rate: float = 0.5
@@ -193,6 +201,8 @@ class RefineConfig:
             raise ValueError(f"solver_backend must be 'auto', 'torch' or 'compiled', got {self.solver_backend!r}")
         if self.solver_backend == "compiled" and self.problem != "motion":
             raise ValueError("solver_backend='compiled' implements the motion problem only")
+        if self.accel_reference not in ("zero", "plan"):
+            raise ValueError(f"accel_reference must be 'zero' or 'plan', got {self.accel_reference!r}")
         if self.progress_target not in ("plan", "speed_limit"):
             raise ValueError(f"progress_target must be 'plan' or 'speed_limit', got {self.progress_target!r}")
         if self.dt <= 0 or self.wheelbase <= 0:

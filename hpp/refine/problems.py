@@ -402,6 +402,12 @@ class MotionProblem:
             ),
             1,
         )
+        if cfg.accel_reference == "plan":
+            # The accel group (index 4) measured from the plan's own acceleration: its speed
+            # differences, the first from the current speed, within the control bounds.
+            plan_v = torch.cat((v0.clamp_min(0.0)[:, None], ctx.plan_speed), 1)
+            plan_accel = (torch.diff(plan_v, dim=1) / cfg.dt).clamp(cfg.min_accel, cfg.max_accel)
+            self._offset[:, 4] = plan_accel.detach()
         self._stop_line = (ctx.stop_s - cfg.stop_margin_m)[:, None]
         self._u_prev = torch.stack((ctx.initial_accel, ctx.initial_steer), -1)[:, None]  # (B,1,2)
         self._lin_scale = torch.stack((w["jerk"], w["steer_rate"]), -1)[:, None] / cfg.dt

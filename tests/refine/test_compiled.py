@@ -158,3 +158,37 @@ def test_the_kernel_reads_the_problem_through_its_public_interface_only():
     assert not re.search(r"(problem|frenet|ctx)\._[a-z]", source)
     constants = _problem(mixed_batch()).kernel_constants()
     assert constants.frenet is not None and constants.source_neg_gamma.shape[1] == 2
+
+
+def test_accel_reference_plan_in_both_backends():
+    """``accel_reference="plan"``: the accel residual is measured from the plan's own
+    acceleration (its speed differences from the current speed), the same in both backends,
+    and it moves the optimum of a plan that speeds up."""
+    scene = mixed_batch()
+    steps = scene["plan"].shape[1]
+    scene["plan"][..., 0] *= 1 + 0.03 * torch.arange(steps, dtype=scene["plan"].dtype)  # accelerating
+    cfg = RefineConfig(accel_reference="plan")
+    problem = _problem(scene, cfg)
+    plain = _problem(scene)
+    v = torch.cat((problem.ctx.initial_state[:, 3:4].clamp_min(0), problem.ctx.plan_speed), 1)
+    expected = (torch.diff(v, dim=1) / cfg.dt).clamp(cfg.min_accel, cfg.max_accel)
+    torch.testing.assert_close(problem._offset[:, 4], expected)
+    assert bool((plain._offset[:, 4] == 0).all()) and not bool((expected == 0).all())
+    with torch.no_grad():
+        for x in _points(problem, torch.Generator().manual_seed(2)):
+            cost, grad, H = problem.normal_equations(x)
+            c2, g2, H2 = compiled.motion_normal_equations(problem, x)
+            np.testing.assert_allclose(c2, cost.numpy(), rtol=1e-11)
+            np.testing.assert_allclose(g2, grad.numpy(), rtol=1e-9, atol=1e-9 * np.abs(g2).max())
+            # Same Hessian as the default: the reference is a constant offset.
+            H_plain = plain.normal_equations(x)[2].numpy()
+            np.testing.assert_allclose(H2, H_plain, rtol=1e-9, atol=1e-10 * np.abs(H2).max())
+    x0 = problem.initial_variables()
+    out = compiled.solve_motion(problem, x0, **SOLVER)
+    out_plain = compiled.solve_motion(plain, plain.initial_variables(), **SOLVER)
+    assert bool(out.finite.all()) and not torch.allclose(out.x, out_plain.x, atol=1e-3)
+
+
+def test_accel_reference_is_checked():
+    with pytest.raises(ValueError, match="accel_reference"):
+        RefineConfig(accel_reference="plan_speed")
